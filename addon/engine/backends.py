@@ -1,0 +1,146 @@
+"""Two backends behind one interface (the Mitsuba idea: one API, several implementations, one test
+suite). Each method is one stage; the CPU backend passes numpy arrays between stages, the GPU
+backend passes GPU-resident objects and offers `upload_*` / `read_*` so that tests can feed both
+the same input and compare outputs stage by stage."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+
+from . import inject, lookup, occlusion, propagate, rsm
+from .gl import get_gpu
+from .grid import Grid
+
+
+class CpuBackend:
+    name = "cpu"
+    device = "numpy"
+
+    def render_rsm(self, tris: rsm.RsmTriangles, view: rsm.RsmView) -> rsm.Rsm:
+        return rsm.render_rsm_cpu(tris, view)
+
+    def inject(self, rsms: list, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+        result = inject.inject_cpu(rsms, grid)
+        return result.intensity_sh, result.flux_outside
+
+    def geometry_volume(self, prepared: occlusion.SampledTriangles, grid: Grid) -> np.ndarray:
+        return occlusion.geometry_volume_cpu(prepared, grid)
+
+    def face_transmittance(self, blocking, grid: Grid) -> list:
+        return occlusion.face_transmittance_cpu(blocking)
+
+    def propagate(self, injected, transmittance, grid: Grid, iterations: int, reemission: str = "beam", progress=None):
+        return propagate.propagate_cpu(injected, transmittance, iterations, reemission, progress)
+
+    def irradiance(self, volume: np.ndarray, grid: Grid, points, normals) -> np.ndarray:
+        return lookup.irradiance_cpu(volume, grid, points, normals)
+
+    def release(self, *objects) -> None:
+        pass
+
+    # numpy in, numpy out: the conversions are identities.
+    def upload_rsm(self, value):
+        return value
+
+    def upload_grid(self, value):
+        return value
+
+    def read_rsm(self, value):
+        return value
+
+    def read_grid(self, value, grid: Grid, components: int):
+        return value
+
+    def read_transmittance(self, value, grid: Grid):
+        return value
+
+
+class GpuBackend:
+    name = "gpu"
+
+    def __init__(self, gpu):
+        self.gpu = gpu
+        self.device = gpu.describe()
+
+    def render_rsm(self, tris, view):
+        return rsm.render_rsm_gpu(self.gpu, tris, view)
+
+    def inject(self, rsms: list, grid: Grid):
+        return inject.inject_gpu(self.gpu, rsms, grid)
+
+    def geometry_volume(self, prepared, grid: Grid):
+        return occlusion.geometry_volume_gpu(self.gpu, prepared, grid)
+
+    def face_transmittance(self, blocking_buffer, grid: Grid) -> list:
+        return occlusion.face_transmittance_gpu(self.gpu, blocking_buffer, grid)
+
+    def propagate(self, injected_buffer, transmittance, grid: Grid, iterations: int, reemission: str = "beam", progress=None):
+        injected_flux = propagate.total_flux(self.read_grid(injected_buffer, grid, 4))
+        run = propagate.PropagationGpu(self.gpu, grid, injected_buffer, transmittance, reemission)
+        try:
+            run.run(iterations, progress)
+            return run.read(injected_flux)
+        finally:
+            run.release()
+
+    def irradiance(self, volume: np.ndarray, grid: Grid, points, normals) -> np.ndarray:
+        buf = self.upload_grid(volume)
+        try:
+            return lookup.irradiance_gpu(self.gpu, buf, grid, points, normals)
+        finally:
+            buf.release()
+
+    def release(self, *objects) -> None:
+        for obj in objects:
+            if isinstance(obj, (list, tuple)):
+                self.release(*obj)
+            elif obj is not None and hasattr(obj, "release"):
+                obj.release()
+
+    def upload_rsm(self, value: rsm.Rsm) -> rsm.RsmGpu:
+        return rsm.RsmGpu.upload(self.gpu, value)
+
+    def upload_grid(self, value: np.ndarray):
+        return self.gpu.ctx.buffer(np.ascontiguousarray(value, dtype=np.float32).tobytes())
+
+    def read_rsm(self, value: rsm.RsmGpu) -> rsm.Rsm:
+        return value.read()
+
+    def read_grid(self, buffer, grid: Grid, components: int, corners: bool = False) -> np.ndarray:
+        nx, ny, nz = grid.dims
+        if corners:
+            nx, ny, nz = nx + 1, ny + 1, nz + 1
+        data = np.frombuffer(buffer.read(), dtype=np.float32)
+        if components == 6:  # the geometry volume: (6, nz+1, ny+1, nx+1)
+            return data.reshape(6, nz, ny, nx).copy()
+        return data.reshape(3, components, nz, ny, nx).copy()
+
+    def read_transmittance(self, buffers: list, grid: Grid) -> list:
+        nx, ny, nz = grid.dims
+        out = []
+        for axis, buf in enumerate(buffers):
+            dims = [nz, ny, nx]
+            dims[2 - axis] -= 1
+            count = int(np.prod(dims))
+            out.append(np.frombuffer(buf.read(), dtype=np.float32)[: 5 * count].reshape([5] + dims).copy())
+        return out
+
+
+def select_backend(requested: str) -> tuple[object, str]:
+    """(backend, reason). 'auto' takes the GPU where an OpenGL 4.3 context can be had; 'gpu'
+    without one is an error, since the user asked for it."""
+    if requested == "cpu":
+        return CpuBackend(), "cpu backend requested"
+    gpu, failure = get_gpu()
+    if gpu is not None:
+        return GpuBackend(gpu), ("gpu backend requested" if requested == "gpu" else f"OpenGL 4.3 context available: {gpu.describe()}")
+    if requested == "gpu":
+        raise RuntimeError(f"the GPU backend was requested but is unavailable: {failure}")
+    return CpuBackend(), f"fell back to numpy: {failure}"
+
+
+def gpu_backend() -> Optional[GpuBackend]:
+    gpu, _ = get_gpu()
+    return GpuBackend(gpu) if gpu is not None else None

@@ -1,0 +1,264 @@
+"""Stage 3: the geometry volume (blocking potential) and the transmittance of every cell face.
+
+Blocking potential of a surface of area A and normal n in a cell of side h, for light crossing the
+cell in direction w: B(w) = A |n.w| / h^2 (projected area over the cell's cross-section; Kaplanyan &
+Dachsbacher 2010 use the same ratio). Every scene triangle counts, lit or not, and from both sides:
+a wall blocks light whichever side it comes from (a one-sided lobe leaks through the back of every
+single-sided plane, the classic LPV leak). |n.w| is even, so its band-1 SH is zero and band 0+1 would
+make blocking isotropic (a floor would block light running along it as much as light falling on
+it); we store band 0 and 2, which keeps the direction: sh.abs_cosine_sh.
+
+The geometry volume lives on the light volume's cell corners (its cells are offset by half a cell):
+blocking_sh has shape (6, nz + 1, ny + 1, nx + 1). A triangle is split into m x m congruent
+sub-triangles with edges no longer than half a cell, and each adds its area to the corner cell that
+holds its centroid. The face between two light-volume cells takes the mean of its 4 corners, and its
+transmittance for a face flux is 1 - clamp(B(w), 0, 1), w the direction from the source cell's centre
+to the target face (propagate.FACES.central_direction).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import sh
+from .gl import dispatch_size
+from .grid import Grid
+from .propagate import DIRECTIONS, FACES
+
+SUBDIVISION_EDGE = 0.5  # longest sub-triangle edge, in cells
+MAX_SAMPLES = 1 << 31  # sample indices are 32-bit on the GPU
+
+
+@dataclass
+class SampledTriangles:
+    """Triangles that reach the geometry volume, with their subdivision counts."""
+
+    vertices: np.ndarray  # (T, 3, 3) float64
+    subdivisions: np.ndarray  # (T,) int64, m
+    normal: np.ndarray  # (T, 3) unit
+    area: np.ndarray  # (T,)
+
+    @property
+    def sample_count(self) -> int:
+        return int((self.subdivisions**2).sum())
+
+
+def _clip_polygon(poly: list[np.ndarray], axis: int, value: float, keep_above: bool) -> list[np.ndarray]:
+    out = []
+    n = len(poly)
+    for i in range(n):
+        a, b = poly[i], poly[(i + 1) % n]
+        da, db = a[axis] - value, b[axis] - value
+        if not keep_above:
+            da, db = -da, -db
+        if da >= 0:
+            out.append(a)
+        if (da >= 0) != (db >= 0):
+            out.append(a + (b - a) * (da / (da - db)))
+    return out
+
+
+def _clip_to_box(tri: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list[np.ndarray]:
+    """Triangles covering the part of `tri` inside the box (Sutherland-Hodgman, then a fan)."""
+    poly = [tri[0], tri[1], tri[2]]
+    for axis in range(3):
+        poly = _clip_polygon(poly, axis, lo[axis], True)
+        if len(poly) < 3:
+            return []
+        poly = _clip_polygon(poly, axis, hi[axis], False)
+        if len(poly) < 3:
+            return []
+    return [np.array([poly[0], poly[k], poly[k + 1]]) for k in range(1, len(poly) - 1)]
+
+
+def prepare_triangles(triangles: np.ndarray, grid: Grid) -> SampledTriangles:
+    """Drop triangles outside the geometry volume and those without area; clip the few that are
+    much larger than the volume so that no sample is wasted outside it; choose m per triangle."""
+    h = grid.cell_size
+    lo = np.asarray(grid.origin) - 0.5 * h  # the corner cells reach half a cell past the grid
+    hi = np.asarray(grid.upper) + 0.5 * h
+    tris = triangles.astype(np.float64)
+    inside = np.all(tris.max(axis=1) >= lo, axis=1) & np.all(tris.min(axis=1) <= hi, axis=1)
+    tris = tris[inside]
+    span = float(np.max(hi - lo))
+    reach = np.max(tris.max(axis=1) - tris.min(axis=1), axis=1) if len(tris) else np.zeros(0)
+    oversized = reach > 2.0 * span
+    if oversized.any():
+        clipped = [piece for tri in tris[oversized] for piece in _clip_to_box(tri, lo, hi)]
+        tris = np.concatenate([tris[~oversized], np.array(clipped).reshape(-1, 3, 3)])
+    cross = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+    double_area = np.linalg.norm(cross, axis=1)
+    keep = double_area > 0.0
+    tris, cross, double_area = tris[keep], cross[keep], double_area[keep]
+    edges = np.stack([tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 1], tris[:, 0] - tris[:, 2]], axis=1)
+    longest = np.linalg.norm(edges, axis=2).max(axis=1)
+    m = np.maximum(1, np.ceil(longest / (SUBDIVISION_EDGE * h))).astype(np.int64)
+    if int((m * m).sum()) >= MAX_SAMPLES:
+        raise ValueError(
+            f"the geometry volume would need {int((m * m).sum()):,} surface samples (limit {MAX_SAMPLES:,}): "
+            "use larger cells or tighter bounds"
+        )
+    return SampledTriangles(tris, m, cross / double_area[:, None], 0.5 * double_area)
+
+
+def sub_triangle_barycentrics(q: np.ndarray, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centroid (u, v) along (v1 - v0, v2 - v0) of sub-triangle q of an m x m subdivision.
+    Row i holds 2 (m - i) - 1 sub-triangles (alternately pointing up and down) and starts at
+    q = i (2m - i); the GLSL in geometry_volume.vert computes the same."""
+    q = q.astype(np.int64)
+    m = m.astype(np.int64)
+    i = np.floor(m - np.sqrt((m * m - q).astype(np.float64))).astype(np.int64)
+    i = np.where((i + 1) * (2 * m - i - 1) <= q, i + 1, i)
+    i = np.where(i * (2 * m - i) > q, i - 1, i)
+    r = q - i * (2 * m - i)
+    j = r // 2
+    offset = np.where(r % 2 == 0, 1.0 / 3.0, 2.0 / 3.0)
+    return (i + offset) / m, (j + offset) / m
+
+
+def geometry_volume_cpu(prepared: SampledTriangles, grid: Grid) -> np.ndarray:
+    nx, ny, nz = grid.dims
+    corner_dims = np.array([nx + 1, ny + 1, nz + 1])
+    n_corners = int(np.prod(corner_dims))
+    out = np.zeros((6, n_corners))
+    counts = prepared.subdivisions**2
+    h = grid.cell_size
+    origin = np.asarray(grid.origin)
+    lobe = sh.abs_cosine_sh(prepared.normal) * (prepared.area / (counts * h * h))[:, None]  # (T, 6)
+    # Chunks of whole triangles keep the sample arrays bounded.
+    budget = 1 << 22
+    cum = np.cumsum(counts)
+    start = 0
+    while start < len(counts):
+        base = cum[start - 1] if start else 0
+        stop = max(int(np.searchsorted(cum, base + budget, "right")), start + 1)
+        tri = np.repeat(np.arange(start, stop), counts[start:stop])
+        q = np.arange(len(tri)) - np.repeat(cum[start:stop] - counts[start:stop], counts[start:stop])
+        u, v = sub_triangle_barycentrics(q, prepared.subdivisions[tri])
+        verts = prepared.vertices[tri]
+        p = verts[:, 0] + u[:, None] * (verts[:, 1] - verts[:, 0]) + v[:, None] * (verts[:, 2] - verts[:, 0])
+        corner = np.floor((p - origin) / h + 0.5).astype(np.int64)
+        ok = np.all((corner >= 0) & (corner < corner_dims), axis=1)
+        flat = corner[ok, 0] + corner_dims[0] * (corner[ok, 1] + corner_dims[1] * corner[ok, 2])
+        w = lobe[tri[ok]]
+        for k in range(6):
+            out[k] += np.bincount(flat, weights=w[:, k], minlength=n_corners)
+        start = stop
+    return out.reshape(6, nz + 1, ny + 1, nx + 1).astype(np.float32)
+
+
+def face_transmittance_cpu(blocking_sh: np.ndarray) -> list[np.ndarray]:
+    """Transmittance of the interior faces normal to x, y, z: (5, nz, ny, nx - 1), (5, nz, ny - 1,
+    nx), (5, nz - 1, ny, nx), for the 5 target faces of the positive direction along that axis."""
+    g = blocking_sh.astype(np.float64)
+    faces = [
+        0.25 * (g[:, :-1, :-1, 1:-1] + g[:, 1:, :-1, 1:-1] + g[:, :-1, 1:, 1:-1] + g[:, 1:, 1:, 1:-1]),
+        0.25 * (g[:, :-1, 1:-1, :-1] + g[:, 1:, 1:-1, :-1] + g[:, :-1, 1:-1, 1:] + g[:, 1:, 1:-1, 1:]),
+        0.25 * (g[:, 1:-1, :-1, :-1] + g[:, 1:-1, 1:, :-1] + g[:, 1:-1, :-1, 1:] + g[:, 1:-1, 1:, 1:]),
+    ]
+    out = []
+    for axis, face_sh in enumerate(faces):
+        d = DIRECTIONS.index((axis, +1))
+        basis = sh.eval_band02(FACES.central_direction[d])  # (5, 6)
+        blocking = np.tensordot(basis, face_sh, axes=([1], [0]))  # (5, ...)
+        out.append((1.0 - np.clip(blocking, 0.0, 1.0)).astype(np.float32))
+    return out
+
+
+# --- GPU ------------------------------------------------------------------------------------------
+
+
+def geometry_volume_gpu(gpu, prepared: SampledTriangles, grid: Grid):
+    """Splat the sub-triangle centroids as points with additive blending into a z-slice atlas of
+    the corner grid (two RGBA32F targets for the 6 coefficients), then copy it into a planar SSBO
+    laid out like blocking_sh. Returns the buffer."""
+    ctx, mgl = gpu.ctx, gpu.moderngl
+    nx, ny, nz = grid.dims
+    cdims = (nx + 1, ny + 1, nz + 1)
+    cols = math.ceil(math.sqrt(cdims[2]))
+    rows = math.ceil(cdims[2] / cols)
+    width, height = cdims[0] * cols, cdims[1] * rows
+    targets = [ctx.texture((width, height), 4, dtype="f4") for _ in range(2)]
+    fbo = ctx.framebuffer(color_attachments=targets)
+    fbo.use()
+    fbo.viewport = (0, 0, width, height)
+    fbo.clear(0.0, 0.0, 0.0, 0.0)
+    total = prepared.sample_count
+    if total:
+        counts = prepared.subdivisions**2
+        first = (np.cumsum(counts) - counts).astype(np.uint32)
+        h = grid.cell_size
+        tri_data = np.zeros((len(counts), 12), dtype=np.float32)  # v0, v1 - v0, v2 - v0 as vec4s
+        tri_data[:, 0:3] = prepared.vertices[:, 0]
+        tri_data[:, 4:7] = prepared.vertices[:, 1] - prepared.vertices[:, 0]
+        tri_data[:, 8:11] = prepared.vertices[:, 2] - prepared.vertices[:, 0]
+        weight = (prepared.area / (counts * h * h)).astype(np.float32)
+        lobe = sh.abs_cosine_sh(prepared.normal).astype(np.float32)  # (T, 6)
+        coeffs = np.concatenate([lobe * weight[:, None], np.zeros((len(counts), 2), np.float32)], axis=1)
+        tri_buf = ctx.buffer(tri_data.tobytes())
+        coeff_buf = ctx.buffer(np.ascontiguousarray(coeffs).tobytes())
+        first_buf = ctx.buffer(first.tobytes())
+        m_buf = ctx.buffer(prepared.subdivisions.astype(np.uint32).tobytes())
+        prog = gpu.program("geometry_volume.vert", "geometry_volume.frag")
+        prog["triangle_count"].value = len(counts)
+        prog["grid_origin"].value = tuple(grid.origin)
+        prog["cell_size"].value = h
+        prog["corner_dims"].value = cdims
+        prog["atlas_columns"].value = cols
+        prog["atlas_size"].value = (width, height)
+        for binding, buf in enumerate((tri_buf, coeff_buf, first_buf, m_buf)):
+            buf.bind_to_storage_buffer(binding)
+        vao = ctx.vertex_array(prog, [])
+        ctx.enable(mgl.BLEND)
+        ctx.blend_func = mgl.ONE, mgl.ONE
+        ctx.blend_equation = mgl.FUNC_ADD
+        # Draw in batches: one draw call of 1e9 points would stall the driver's watchdog.
+        batch = 1 << 24
+        for offset in range(0, total, batch):
+            prog["first_sample"].value = offset
+            vao.render(mgl.POINTS, vertices=min(batch, total - offset))
+        ctx.disable(mgl.BLEND)
+        vao.release()
+        for buf in (tri_buf, coeff_buf, first_buf, m_buf):
+            buf.release()
+    out = ctx.buffer(reserve=6 * 4 * int(np.prod(cdims)))
+    copy = gpu.compute("geometry_atlas_to_grid.comp")
+    copy["corner_dims"].value = cdims
+    copy["atlas_columns"].value = cols
+    for unit, tex in enumerate(targets):
+        tex.use(location=unit)
+        copy[f"atlas_{unit}"].value = unit
+    out.bind_to_storage_buffer(0)
+    copy.run(*dispatch_size(cdims))
+    ctx.finish()
+    fbo.release()
+    for t in targets:
+        t.release()
+    return out
+
+
+def face_transmittance_gpu(gpu, blocking_buffer, grid: Grid) -> list:
+    """The three interior-face transmittance buffers (layout of face_transmittance_cpu)."""
+    ctx = gpu.ctx
+    nx, ny, nz = grid.dims
+    prog = gpu.compute("face_transmittance.comp")
+    prog["grid_dims"].value = grid.dims
+    out = []
+    for axis in range(3):
+        face_dims = [nx, ny, nz]
+        face_dims[axis] -= 1
+        count = int(np.prod(face_dims))
+        buf = ctx.buffer(reserve=max(5 * 4 * count, 16))
+        if count:
+            d = DIRECTIONS.index((axis, +1))
+            prog["axis"].value = axis
+            prog["face_basis"].write(sh.eval_band02(FACES.central_direction[d]).astype(np.float32).tobytes())
+            blocking_buffer.bind_to_storage_buffer(0)
+            buf.bind_to_storage_buffer(1)
+            prog.run(*dispatch_size(face_dims))
+        out.append(buf)
+    ctx.finish()
+    return out

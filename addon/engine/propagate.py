@@ -1,0 +1,315 @@
+"""Stage 4: propagation (Kaplanyan 2009, 6 neighbours x 5 faces), made flux-conserving.
+
+Each step every cell gathers from its 6 face neighbours. Seen from a source cell's centre, the face
+it shares with the destination subtends 2 pi / 3 sr; rays through it leave the destination cell
+through its far face (0.4006696846 sr) or one of its 4 side faces (0.4234313545 sr each). The flux
+through face f is re-emitted from the destination's centre as a cosine lobe along f's normal.
+
+What we do differently from the classic scheme, and why:
+- Face flux is the exact integral of the source's SH intensity over the face's solid angle,
+  Phi_f = sum_k a_k B_fk with B_fk = integral over face f of Y_k (closed form below), not the SH
+  value at the face centre times the solid angle. The 30 faces tile the sphere, so the sum of B_f
+  over them is (2 sqrt(pi), 0, 0, 0): the face fluxes add up to the cell's flux exactly.
+- Band 0+1 SH goes negative behind a lobe (a fresh cosine lobe is Phi/pi (1/4 + 1/2 cos), < 0 past
+  120 degrees). Negative face fluxes are clamped to zero, which alone would *add* flux (the classic
+  scheme's first-step gain); the remaining face fluxes of that cell are then scaled so that they
+  again add up to the cell's flux. The scale is <= 1 and is the only normalisation: no fudge factor.
+  The amount moved this way is reported as `flux_redistributed`.
+- Re-emission. Kaplanyan re-emits the flux through a face as a cosine lobe along the face's normal
+  (REEMISSION 'cosine'). That turns light that crossed a side face while travelling mostly forward
+  into light travelling sideways, and half of that turns back at the next step: the scheme's strong
+  diffusion. By default ('beam') we re-emit it as what it is: light spread over the directions of
+  the face's solid angle, I(w) = Phi_f / Omega_f on Omega_f, whose SH is Phi_f B_f / Omega_f. On the
+  analytic floor (tests/test_analytic_floor.py) 'beam' halves the fall-off with height. Either
+  lobe carries exactly the face's flux (its band 0 is Phi_f Y00).
+- Occlusion multiplies each face flux by the transmittance of the shared face (occlusion.py); what
+  it removes is reported as `flux_occluded`. Flux whose destination lies outside the grid leaves
+  and is reported as `flux_left_grid`. Nothing else changes the total.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from . import settings, sh
+from .gl import dispatch_size
+from .grid import Grid
+
+# Directions in a fixed order, and for each axis its two lateral axes (increasing order).
+DIRECTIONS = [(0, +1), (0, -1), (1, +1), (1, -1), (2, +1), (2, -1)]  # (axis, sign): +x -x +y -y +z -z
+LATERAL = {0: (1, 2), 1: (0, 2), 2: (0, 1)}
+FACES_PER_DIRECTION = 5  # far, +b, -b, +c, -c (b, c = the lateral axes)
+
+
+def polygon_solid_angle(vertices: np.ndarray) -> float:
+    """Solid angle of a planar convex polygon seen from the origin (fan of Van Oosterom-Strackee
+    triangles: tan(Omega/2) = |a.(b x c)| / (abc + (a.b)c + (a.c)b + (b.c)a))."""
+    total = 0.0
+    a = vertices[0]
+    for b, c in zip(vertices[1:-1], vertices[2:]):
+        la, lb, lc = np.linalg.norm(a), np.linalg.norm(b), np.linalg.norm(c)
+        num = abs(float(np.dot(a, np.cross(b, c))))
+        den = la * lb * lc + np.dot(a, b) * lc + np.dot(a, c) * lb + np.dot(b, c) * la
+        total += 2.0 * math.atan2(num, den)
+    return total
+
+
+def polygon_direction_integral(vertices: np.ndarray) -> np.ndarray:
+    """integral of w over the polygon's solid angle (Arvo 1995, by Stokes' theorem):
+    (1/2) sum over edges of theta_e * unit(v_i x v_i+1), theta_e the edge's angle at the origin;
+    the sign is fixed so that the result points towards the polygon."""
+    total = np.zeros(3)
+    n = len(vertices)
+    for i in range(n):
+        a, b = vertices[i], vertices[(i + 1) % n]
+        cross = np.cross(a, b)
+        theta = math.atan2(np.linalg.norm(cross), float(np.dot(a, b)))
+        total += 0.5 * theta * cross / np.linalg.norm(cross)
+    if np.dot(total, vertices.mean(axis=0)) < 0.0:
+        total = -total
+    return total
+
+
+def _unit(axis: int, sign: float = 1.0) -> np.ndarray:
+    v = np.zeros(3)
+    v[axis] = sign
+    return v
+
+
+def _square(centre, a, b) -> np.ndarray:
+    """Vertices of the unit square centred at `centre` spanned by unit vectors a and b, in order."""
+    return np.array([centre - 0.5 * a - 0.5 * b, centre + 0.5 * a - 0.5 * b, centre + 0.5 * a + 0.5 * b, centre - 0.5 * a + 0.5 * b])
+
+
+@dataclass(frozen=True)
+class FaceTables:
+    """For direction d (DIRECTIONS order) and face f (far, +b, -b, +c, -c):
+    basis_integral[d, f]: integral of [Y00, Y1-1, Y10, Y11] over the face's solid angle (4,)
+    reemission[mode][d, f]: SH of the re-emitted light per watt (4,): 'cosine', cosine_lobe_sh(normal)
+    / pi; 'beam', basis_integral / solid_angle
+    solid_angle[d, f], normal[d, f], central_direction[d, f] (source centre to face centre)
+    transmittance_index[d, f]: which of the shared face's 5 transmittances applies (occlusion.py
+    evaluates them for the positive direction; blocking is even, so for a negative direction the
+    +side and -side entries swap)."""
+
+    basis_integral: np.ndarray  # (6, 5, 4)
+    reemission: dict  # mode -> (6, 5, 4)
+    solid_angle: np.ndarray  # (6, 5)
+    normal: np.ndarray  # (6, 5, 3)
+    central_direction: np.ndarray  # (6, 5, 3)
+    transmittance_index: np.ndarray  # (6, 5) int
+
+
+def _build_face_tables() -> FaceTables:
+    basis = np.zeros((6, 5, 4))
+    reemit = np.zeros((6, 5, 4))
+    omega = np.zeros((6, 5))
+    normals = np.zeros((6, 5, 3))
+    central = np.zeros((6, 5, 3))
+    t_index = np.zeros((6, 5), dtype=np.int64)
+    for d, (axis, sign) in enumerate(DIRECTIONS):
+        D = _unit(axis, sign)
+        b_axis, c_axis = LATERAL[axis]
+        faces = [(D, _square(1.5 * D, _unit(b_axis), _unit(c_axis)), D)]
+        for lat, other in ((b_axis, c_axis), (c_axis, b_axis)):
+            for s in (+1.0, -1.0):
+                n = _unit(lat, s)
+                faces.append((n, _square(D + 0.5 * n, D, _unit(other)), D + 0.5 * n))
+        for f, (n, verts, centre) in enumerate(faces):
+            omega[d, f] = polygon_solid_angle(verts)
+            vec = polygon_direction_integral(verts)
+            basis[d, f] = [sh.Y00 * omega[d, f], sh.Y1 * vec[1], sh.Y1 * vec[2], sh.Y1 * vec[0]]
+            reemit[d, f] = sh.cosine_lobe_sh(n) / math.pi
+            normals[d, f] = n
+            central[d, f] = centre / np.linalg.norm(centre)
+            t_index[d, f] = f if (sign > 0 or f == 0) else (f + 1 if f % 2 == 1 else f - 1)
+    beam = basis / omega[..., None]
+    return FaceTables(basis, {"beam": beam, "cosine": reemit}, omega, normals, central, t_index)
+
+
+FACES = _build_face_tables()
+REEMISSION_MODES = settings.REEMISSION_MODES
+
+
+def total_flux(intensity_sh: np.ndarray) -> np.ndarray:
+    """Flux (W, per colour) of an intensity SH grid (3, 4, ...): band 0 times 2 sqrt(pi)."""
+    return intensity_sh[:, 0].reshape(3, -1).astype(np.float64).sum(axis=1) * sh.FLUX_PER_BAND0
+
+
+@dataclass
+class Propagation:
+    accumulated: np.ndarray  # (3, 4, nz, ny, nx) float32: injected + every step
+    flux_injected: np.ndarray  # (3,) W in the injected state
+    final: np.ndarray  # (3, 4, nz, ny, nx) float32: the last step alone
+    flux_occluded: np.ndarray  # (3,) W, summed over steps
+    flux_left_grid: np.ndarray  # (3,) W, summed over steps
+    flux_redistributed: np.ndarray  # (3,) W moved by the negative-lobe clamp, summed over steps
+
+
+# --- CPU ------------------------------------------------------------------------------------------
+
+_ARRAY_AXIS = {0: 4, 1: 3, 2: 2}  # grid axis -> axis of a (3, k, nz, ny, nx) array
+
+
+def _slices(axis: int, sign: int, n: int, ndim: int = 5) -> tuple[tuple, tuple, tuple]:
+    """Index tuples (sources that have a destination, their destinations, sources on the
+    boundary whose destination is outside) for a shift along `axis` by `sign`."""
+    ax = _ARRAY_AXIS[axis]
+
+    def along(s):
+        idx = [slice(None)] * ndim
+        idx[ax] = s
+        return tuple(idx)
+
+    if sign > 0:
+        return along(slice(0, n - 1)), along(slice(1, n)), along(slice(n - 1, n))
+    return along(slice(1, n)), along(slice(0, n - 1)), along(slice(0, 1))
+
+
+def outflow_normalisation(state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per cell and colour, the scale that makes the clamped face fluxes add up to the cell's
+    flux, and the flux the clamp would have added (3, nz, ny, nx) each."""
+    positive = np.zeros((3,) + state.shape[2:])
+    for d in range(6):
+        phi = np.tensordot(state, FACES.basis_integral[d], axes=([1], [1]))  # (3, nz, ny, nx, 5)
+        positive += np.maximum(phi, 0.0).sum(axis=-1)
+    flux = state[:, 0].astype(np.float64) * sh.FLUX_PER_BAND0
+    scale = np.divide(flux, positive, out=np.zeros_like(flux), where=positive > 0.0)
+    return scale, positive - flux
+
+
+def face_fluxes(state, scale, direction: int) -> np.ndarray:
+    """Clamped, normalised flux through the 5 faces of `direction` for every source cell
+    (3, 5, nz, ny, nx), before occlusion."""
+    phi = np.tensordot(state, FACES.basis_integral[direction], axes=([1], [1]))  # (3, nz, ny, nx, 5)
+    phi = np.maximum(phi, 0.0) * scale[..., None]
+    return np.moveaxis(phi, -1, 1)
+
+
+def step_cpu(state: np.ndarray, transmittance: Optional[list[np.ndarray]], reemission: str = "beam"):
+    """One propagation step. transmittance[axis] has shape (5, nz, ny, nx) with the grid axis
+    shortened by one (interior faces), or None without occlusion.
+    Returns (new_state, occluded (3,), left_grid (3,), redistributed (3,))."""
+    nz, ny, nx = state.shape[2:]
+    n_along = {0: nx, 1: ny, 2: nz}
+    new = np.zeros(state.shape, dtype=np.float64)
+    occluded = np.zeros(3)
+    left = np.zeros(3)
+    scale, redistributed = outflow_normalisation(state)
+    for d, (axis, sign) in enumerate(DIRECTIONS):
+        phi = face_fluxes(state, scale, d)  # (3, 5, nz, ny, nx)
+        src, dst, edge = _slices(axis, sign, n_along[axis])
+        left += phi[edge].sum(axis=(1, 2, 3, 4))
+        through = phi[src]
+        if transmittance is not None:
+            t = transmittance[axis][FACES.transmittance_index[d]]  # (5, ...)
+            occluded += (through * (1.0 - t)).sum(axis=(1, 2, 3, 4))
+            through = through * t
+        lobes = FACES.reemission[reemission][d]
+        new[dst] += np.tensordot(through, lobes, axes=([1], [0])).transpose(0, 4, 1, 2, 3)
+    return new.astype(np.float32), occluded, left, redistributed.sum(axis=(1, 2, 3))
+
+
+def propagate_cpu(injected: np.ndarray, transmittance, iterations: int, reemission: str = "beam", progress=None) -> Propagation:
+    state = injected.astype(np.float32)
+    accumulated = state.astype(np.float64)
+    occluded = np.zeros(3)
+    left = np.zeros(3)
+    redistributed = np.zeros(3)
+    for k in range(iterations):
+        state, occ, lft, red = step_cpu(state, transmittance, reemission)
+        accumulated += state
+        occluded += occ
+        left += lft
+        redistributed += red
+        if progress is not None:
+            progress(k + 1, iterations)
+    return Propagation(accumulated.astype(np.float32), total_flux(injected), state, occluded, left, redistributed)
+
+
+# --- GPU ------------------------------------------------------------------------------------------
+
+
+def _face_uniforms(prog, reemission: str) -> None:
+    prog["basis_integral"].write(FACES.basis_integral.astype(np.float32).tobytes())
+    if "reemission" in prog:
+        prog["reemission"].write(FACES.reemission[reemission].astype(np.float32).tobytes())
+    if "transmittance_index" in prog:
+        prog["transmittance_index"].write(FACES.transmittance_index.astype(np.int32).tobytes())
+
+
+class PropagationGpu:
+    """Ping-pong SSBOs on the GPU. Buffers (binding points in propagate*.comp):
+    0 source state, 1 destination state, 2 accumulated, 3 outflow scale, 4 redistributed (per cell),
+    5 occluded (per cell), 6-8 transmittance of the x, y, z faces."""
+
+    def __init__(self, gpu, grid: Grid, injected_buffer, transmittance_buffers: Optional[list], reemission: str = "beam"):
+        ctx = gpu.ctx
+        self.gpu = gpu
+        self.grid = grid
+        cells = grid.cell_count
+        nbytes = 12 * 4 * cells
+        self.state = injected_buffer
+        self.spare = ctx.buffer(reserve=nbytes)
+        self.accumulated = ctx.buffer(reserve=nbytes)
+        ctx.copy_buffer(self.accumulated, self.state)
+        self.scale = ctx.buffer(reserve=3 * 4 * cells)
+        self.redistributed = ctx.buffer(reserve=3 * 4 * cells)
+        self.occluded = ctx.buffer(reserve=3 * 4 * cells)
+        self.redistributed.clear()
+        self.occluded.clear()
+        self.occlusion = transmittance_buffers is not None
+        if self.occlusion:
+            self.transmittance = transmittance_buffers
+        else:
+            dummy = ctx.buffer(reserve=16)
+            self.transmittance = [dummy, dummy, dummy]
+        self.norm_prog = gpu.compute("propagate_normalise.comp")
+        self.step_prog = gpu.compute("propagate.comp")
+        for prog in (self.norm_prog, self.step_prog):
+            prog["grid_dims"].value = grid.dims
+            _face_uniforms(prog, reemission)
+        self.step_prog["use_occlusion"].value = int(self.occlusion)
+
+    def run(self, iterations: int, progress=None) -> None:
+        groups = dispatch_size(self.grid.dims)
+        for k in range(iterations):
+            self.state.bind_to_storage_buffer(0)
+            self.scale.bind_to_storage_buffer(3)
+            self.redistributed.bind_to_storage_buffer(4)
+            self.norm_prog.run(*groups)
+            self.gpu.ctx.memory_barrier()
+            self.spare.bind_to_storage_buffer(1)
+            self.accumulated.bind_to_storage_buffer(2)
+            self.occluded.bind_to_storage_buffer(5)
+            for axis, buf in enumerate(self.transmittance):
+                buf.bind_to_storage_buffer(6 + axis)
+            self.step_prog.run(*groups)
+            self.gpu.ctx.memory_barrier()
+            self.state, self.spare = self.spare, self.state
+            if progress is not None:
+                self.gpu.ctx.finish()
+                progress(k + 1, iterations)
+        self.gpu.ctx.finish()
+
+    def read(self, injected_flux: np.ndarray) -> Propagation:
+        nz, ny, nx = self.grid.shape_zyx
+
+        def grid_array(buf, k):
+            return np.frombuffer(buf.read(), dtype=np.float32).reshape(3, k, nz, ny, nx)
+
+        final = grid_array(self.state, 4).copy()
+        occluded = grid_array(self.occluded, 1).astype(np.float64).sum(axis=(1, 2, 3, 4))
+        redistributed = grid_array(self.redistributed, 1).astype(np.float64).sum(axis=(1, 2, 3, 4))
+        # Every step conserves flux up to occlusion and the grid's boundary (tests prove it on the
+        # CPU path, which counts the outflow face by face), so what left is the remainder.
+        left = injected_flux - total_flux(final) - occluded
+        return Propagation(grid_array(self.accumulated, 4).copy(), injected_flux, final, occluded, left, redistributed)
+
+    def release(self) -> None:
+        for buf in (self.state, self.spare, self.accumulated, self.scale, self.redistributed, self.occluded):
+            buf.release()
