@@ -143,6 +143,26 @@ def prepare_triangles(scene: SceneData, sun: Sun, view: RsmView) -> RsmTriangles
     )
 
 
+def map_corner_world(view: RsmView) -> np.ndarray:
+    """The world point at the map's lower-left corner, at depth 0 along the sun."""
+    return view.corner_uv[0] * view.right + view.corner_uv[1] * view.up
+
+
+def texel_world_positions(view: RsmView, i, j, plane_point, plane_normal) -> np.ndarray:
+    """World position seen at texel centre (i, j): the sun ray through the centre meets the
+    triangle's plane. Both backends compute it this way (rsm.frag too) rather than interpolating
+    vertex positions, so that they agree to float32 rounding on the same plane equation."""
+    t = view.texel_size
+    lateral = (
+        map_corner_world(view)
+        + ((np.asarray(i) + 0.5) * t)[:, None] * view.right
+        + ((np.asarray(j) + 0.5) * t)[:, None] * view.up
+    )
+    n = plane_normal.astype(np.float64)
+    along = np.einsum("ij,ij->i", n, plane_point.astype(np.float64) - lateral) / (n @ view.forward)
+    return lateral + along[:, None] * view.forward
+
+
 # --- CPU: vectorised rasteriser ------------------------------------------------------------------
 
 _PIXELS_PER_CHUNK = 1 << 22
@@ -160,7 +180,6 @@ def render_rsm_cpu(tris: RsmTriangles, view: RsmView) -> Rsm:
     n_pix = size * size
     best_depth = np.full(n_pix, np.inf)
     best_tri = np.full(n_pix, -1, dtype=np.int64)
-    best_b = np.zeros((n_pix, 2))  # barycentric weights of vertices 1 and 2
 
     X = tris.window_fixed[..., 0].copy()
     Y = tris.window_fixed[..., 1].copy()
@@ -223,33 +242,26 @@ def render_rsm_cpu(tris: RsmTriangles, view: RsmView) -> Rsm:
         if not inside.any():
             continue
         t, px, py = t[inside], px[inside], py[inside]
-        # e_val[k] is opposite vertex (k + 2) % 3: edge 0-1 weighs vertex 2, edge 1-2 vertex 0.
+        # Depth only decides visibility. e_val[k] is opposite vertex (k + 2) % 3: edge 0-1 weighs
+        # vertex 2, edge 1-2 vertex 0.
         w2 = e_val[0][inside] / area[t]
         w0 = e_val[1][inside] / area[t]
-        w1 = 1.0 - w0 - w2
-        depth = w0 * Z[t, 0] + w1 * Z[t, 1] + w2 * Z[t, 2]
+        depth = w0 * Z[t, 0] + (1.0 - w0 - w2) * Z[t, 1] + w2 * Z[t, 2]
         pix = py * size + px
         order = np.lexsort((t, depth, pix))
-        pix, depth, t, w1, w2 = pix[order], depth[order], t[order], w1[order], w2[order]
+        pix, depth, t = pix[order], depth[order], t[order]
         first = np.ones(len(pix), dtype=bool)
         first[1:] = pix[1:] != pix[:-1]
-        pix, depth, t, w1, w2 = pix[first], depth[first], t[first], w1[first], w2[first]
+        pix, depth, t = pix[first], depth[first], t[first]
         wins = (depth < best_depth[pix]) | ((depth == best_depth[pix]) & (t < best_tri[pix]))
         pix = pix[wins]
         best_depth[pix] = depth[wins]
         best_tri[pix] = t[wins]
-        best_b[pix, 0] = w1[wins]
-        best_b[pix, 1] = w2[wins]
 
     covered = best_tri >= 0
     tri = best_tri[covered]
-    # Positions interpolate the flipped vertex order: map back to the original vertices.
-    b1, b2 = best_b[covered, 0], best_b[covered, 1]
-    fl = flip[tri]
-    v1w = np.where(fl, b2, b1)
-    v2w = np.where(fl, b1, b2)
-    world = tris.world[tri].astype(np.float64)
-    pos = (1.0 - v1w - v2w)[:, None] * world[:, 0] + v1w[:, None] * world[:, 1] + v2w[:, None] * world[:, 2]
+    texel = np.flatnonzero(covered)
+    pos = texel_world_positions(view, texel % size, texel // size, tris.world[tri, 0], tris.normal[tri])
 
     position = np.zeros((n_pix, 3), dtype=np.float32)
     normal = np.zeros((n_pix, 3), dtype=np.float32)
@@ -338,7 +350,7 @@ def render_rsm_gpu(gpu, tris: RsmTriangles, view: RsmView) -> RsmGpu:
             [
                 ndc,
                 (tris.depth * 2.0 - 1.0).astype(np.float32)[..., None],
-                tris.world,
+                np.repeat(tris.world[:, :1], 3, axis=1),
                 np.repeat(tris.normal[:, None], 3, axis=1),
                 np.repeat(tris.flux[:, None], 3, axis=1),
             ],
@@ -347,8 +359,12 @@ def render_rsm_gpu(gpu, tris: RsmTriangles, view: RsmView) -> RsmGpu:
         vbo = ctx.buffer(np.ascontiguousarray(vertices, dtype=np.float32).tobytes())
         prog = gpu.program("rsm.vert", "rsm.frag")
         vao = ctx.vertex_array(
-            prog, [(vbo, "2f 1f 3f 3f 3f", "in_ndc", "in_depth", "in_world", "in_normal", "in_flux")]
+            prog, [(vbo, "2f 1f 3f 3f 3f", "in_ndc", "in_depth", "in_plane_point", "in_normal", "in_flux")]
         )
+        prog["map_corner"].value = tuple(map_corner_world(view))
+        prog["texel_right"].value = tuple(view.right * view.texel_size)
+        prog["texel_up"].value = tuple(view.up * view.texel_size)
+        prog["sun_forward"].value = tuple(view.forward)
         vao.render(mgl.TRIANGLES)
         vao.release()
         vbo.release()
