@@ -26,7 +26,7 @@ void main() {
     vec4 a[3] = vec4[3](vec4(0.0), vec4(0.0), vec4(0.0));
     for (int corner = 0; corner < 8; ++corner) {
         ivec3 pick = ivec3(corner & 1, (corner >> 1) & 1, (corner >> 2) & 1);
-        ivec3 c = mix(i0, i1, bvec3(pick));
+        ivec3 c = i0 + (i1 - i0) * pick;
         vec3 w3 = mix(1.0 - f, f, vec3(pick));
         float w = w3.x * w3.y * w3.z;
         int cell = c.x + grid_dims.x * (c.y + grid_dims.y * c.z);

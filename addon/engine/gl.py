@@ -30,10 +30,20 @@ def shader_dirs() -> list[Path]:
 
 
 def load_shader_source(name: str) -> str:
+    """The shader's text, with each `#include "file"` line replaced by that file (GLSL has no
+    includes of its own; shared code such as fixed_point.glsl lives in one place)."""
     for folder in shader_dirs():
         path = folder / name
         if path.is_file():
-            return path.read_text(encoding="utf-8")
+            lines = path.read_text(encoding="utf-8").splitlines()
+            out = []
+            for line in lines:
+                stripped = line.strip()
+                if stripped.startswith("#include"):
+                    out.append(load_shader_source(stripped.split('"')[1]))
+                else:
+                    out.append(line)
+            return "\n".join(out) + "\n"
     raise FileNotFoundError(f"shader {name!r} not found in {[str(d) for d in shader_dirs()]}")
 
 
@@ -94,3 +104,56 @@ def get_gpu() -> tuple[Optional[GpuContext], Optional[str]]:
         except Exception as exc:  # no moderngl, no driver, no 4.3: all mean "use numpy"
             _failure = f"no OpenGL {REQUIRED_GL // 100}.{REQUIRED_GL % 100 // 10} context: {type(exc).__name__}: {exc}".strip()
         return _context, _failure
+
+
+class FixedPointSum:
+    """GPU counters for exact, order-independent sums (shaders/fixed_point.glsl): `coefficients`
+    rows of `slots` sums each. The quantum q is chosen from an upper bound on the magnitude of any
+    single contribution and the number of contributions N: q = max(N, 2^10) * bound / 2^62, so no
+    sum can exceed 2^62 quanta (no overflow of the signed 64-bit counter), and one contribution
+    needs at most 2^52 quanta (exact in the double the shader rounds in). Each contribution is
+    rounded to the nearest quantum, so a sum of n contributions is off by at most n q / 2: for
+    N = 2^24 (a 4096^2 RSM) that is 2^-15 of one contribution's bound, far below float32 rounding."""
+
+    def __init__(self, gpu, coefficients: int, slots: int, bound: float, contributions: int):
+        self.gpu = gpu
+        self.coefficients = coefficients
+        self.slots = slots
+        bound = float(bound) if bound > 0.0 else 1.0
+        self.quantum = max(int(contributions), 1 << 10) * bound / float(1 << 62)
+        self.counters = gpu.ctx.buffer(reserve=8 * coefficients * slots)
+        self.counters.clear()
+
+    def bind(self, prog) -> None:
+        """Bind the counters at binding 0 and set the quantum, for a shader that includes
+        fixed_point.glsl."""
+        self.counters.bind_to_storage_buffer(0)
+        prog["quantum"].value = self.quantum
+
+    def resolve(self, values_per_coefficient: int):
+        """A float32 buffer of coefficients x values_per_coefficient: the first values of each
+        row of sums (the rest of a row are extra slots the caller reads with `read_slots`)."""
+        count = self.coefficients * values_per_coefficient
+        out = self.gpu.ctx.buffer(reserve=max(4 * count, 4))
+        prog = self.gpu.compute("resolve_fixed_point.comp")
+        prog["quantum"].value = self.quantum
+        prog["values_per_coefficient"].value = values_per_coefficient
+        prog["slots_per_coefficient"].value = self.slots
+        prog["coefficient_count"].value = self.coefficients
+        self.counters.bind_to_storage_buffer(0)
+        out.bind_to_storage_buffer(1)
+        groups = -(-count // 64)
+        for first in range(0, groups, 65535):
+            prog["first_group"].value = first
+            prog.run(min(65535, groups - first))
+        return out
+
+    def read_slots(self, slot_indices) -> "np.ndarray":
+        """The sums in the given slots (coefficient * slots + slot), float64, read on the CPU."""
+        import numpy as np
+
+        words = np.frombuffer(self.counters.read(), dtype=np.uint32).reshape(-1, 2)[np.asarray(slot_indices)]
+        return (words[:, 1].astype(np.int32).astype(np.float64) * 4294967296.0 + words[:, 0]) * self.quantum
+
+    def release(self) -> None:
+        self.counters.release()

@@ -5,12 +5,13 @@ moved half a cell along its normal (so a surface lights the cell in front of it,
 
 Output: intensity_sh, float32 (3 colours, 4 coefficients, nz, ny, nx).
 
-GPU choice: OpenGL 4.3 has no float atomics, so the GPU splats the VPLs as points with additive
-blending into a 2D atlas of z-slices (three RGBA32F targets: one SH vector per colour). Blending is
-IEEE float32 addition and GL applies it in primitive order, so the sum is deterministic, needs no
-quantisation (integer atomics would bound the error by the fixed-point step times the VPL count)
-and no sort (a gather would need one). VPLs that land outside the grid are splatted into one
-extra texel so that the flux they carry is reported, not silently dropped.
+GPU choice: OpenGL 4.3 has no float atomics. Additive blending of points into a float32 atlas
+works but rounds in float32 in primitive order: with ~1000 VPLs per cell the sums drift by ~1e-5 and
+a mirrored scene (VPLs added in mirrored order) no longer gives a mirrored volume. A gather needs a
+sort. We use integer atomics on 64-bit fixed point (gl.FixedPointSum, shaders/fixed_point.glsl):
+exact, order-independent sums, with an error bound of half a quantum per VPL (stated there) that is
+far below float32 rounding. VPLs that land outside the grid go to one extra slot per coefficient so
+that the flux they carry is reported, not silently dropped.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import numpy as np
 
 from . import sh
 from .grid import Grid
-from .gl import dispatch_size
+from .gl import FixedPointSum
 from .rsm import Rsm
 
 
@@ -65,61 +66,31 @@ def inject_cpu(rsms: list[Rsm], grid: Grid) -> Injection:
 # --- GPU ------------------------------------------------------------------------------------------
 
 
-def atlas_layout(grid: Grid) -> tuple[int, int, int]:
-    """(columns, width, height) of the z-slice atlas; one extra row holds the outside texel."""
-    nx, ny, nz = grid.dims
-    cols = math.ceil(math.sqrt(nz))
-    rows = math.ceil(nz / cols)
-    return cols, nx * cols, ny * rows + 1
-
-
 def inject_gpu(gpu, rsms_gpu: list, grid: Grid):
-    """Splat RSMs (textures on the GPU; every sun's adds up) into a planar float32 SSBO laid out as
+    """Inject RSMs held on the GPU (every sun's adds up) into a planar float32 SSBO laid out as
     intensity_sh. Returns (buffer, flux_outside)."""
-    ctx, mgl = gpu.ctx, gpu.moderngl
-    cols, width, height = atlas_layout(grid)
-    targets = [ctx.texture((width, height), 4, dtype="f4") for _ in range(3)]
-    fbo = ctx.framebuffer(color_attachments=targets)
-    prog = gpu.program("inject.vert", "inject.frag")
-    nx, ny, nz = grid.dims
+    cells = grid.cell_count
+    # The largest coefficient of one VPL: its flux / pi times the larger lobe factor (band 1).
+    bound = max((r.max_texel_flux for r in rsms_gpu), default=0.0) / math.pi * sh.COSINE_LOBE_BAND1
+    vpls = sum(r.size * r.size for r in rsms_gpu)
+    sums = FixedPointSum(gpu, coefficients=12, slots=cells + 1, bound=bound, contributions=vpls)
+    prog = gpu.compute("inject.comp")
     prog["grid_origin"].value = tuple(grid.origin)
     prog["cell_size"].value = grid.cell_size
-    prog["grid_dims"].value = (nx, ny, nz)
-    prog["atlas_columns"].value = cols
-    prog["atlas_size"].value = (width, height)
+    prog["grid_dims"].value = grid.dims
     prog["lobe"].value = (sh.COSINE_LOBE_BAND0 / math.pi, sh.COSINE_LOBE_BAND1 / math.pi)
     for unit, name in enumerate(("rsm_position", "rsm_normal", "rsm_flux")):
         prog[name].value = unit
-    vao = ctx.vertex_array(prog, [])
-    fbo.use()
-    fbo.viewport = (0, 0, width, height)
-    fbo.clear(0.0, 0.0, 0.0, 0.0)
-    ctx.enable(mgl.BLEND)
-    ctx.blend_func = mgl.ONE, mgl.ONE
-    ctx.blend_equation = mgl.FUNC_ADD
+    sums.bind(prog)
     for rsm_gpu in rsms_gpu:
         for unit, tex in enumerate((rsm_gpu.position, rsm_gpu.normal, rsm_gpu.flux)):
             tex.use(location=unit)
         prog["rsm_size"].value = rsm_gpu.size
-        vao.render(mgl.POINTS, vertices=rsm_gpu.size * rsm_gpu.size)
-    ctx.disable(mgl.BLEND)
-    vao.release()
-
-    out = ctx.buffer(reserve=12 * 4 * grid.cell_count)
-    copy = gpu.compute("atlas_to_grid.comp")
-    copy["grid_dims"].value = (nx, ny, nz)
-    copy["atlas_columns"].value = cols
-    for unit, tex in enumerate(targets):
-        tex.use(location=unit)
-        copy[f"atlas_{'rgb'[unit]}"].value = unit
-    out.bind_to_storage_buffer(0)
-    copy.run(*dispatch_size(grid.dims))
-    outside = [
-        np.frombuffer(fbo.read(viewport=(0, height - 1, 1, 1), components=4, attachment=i, dtype="f4"), np.float32)[0]
-        for i in range(3)
-    ]
-    flux_outside = np.array(outside, dtype=np.float64) * sh.FLUX_PER_BAND0
-    fbo.release()
-    for t in targets:
-        t.release()
+        groups = -(-rsm_gpu.size // 8)
+        prog.run(groups, groups)
+    gpu.ctx.memory_barrier()
+    out = sums.resolve(values_per_coefficient=cells)
+    outside_slots = [(colour * 4) * (cells + 1) + cells for colour in range(3)]  # band 0 of each colour
+    flux_outside = sums.read_slots(outside_slots) * sh.FLUX_PER_BAND0
+    sums.release()
     return out, flux_outside

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import sh
-from .gl import dispatch_size
+from .gl import FixedPointSum, dispatch_size
 from .grid import Grid
 from .propagate import DIRECTIONS, FACES
 
@@ -172,71 +172,51 @@ def face_transmittance_cpu(blocking_sh: np.ndarray) -> list[np.ndarray]:
 
 
 def geometry_volume_gpu(gpu, prepared: SampledTriangles, grid: Grid):
-    """Splat the sub-triangle centroids as points with additive blending into a z-slice atlas of
-    the corner grid (two RGBA32F targets for the 6 coefficients), then copy it into a planar SSBO
-    laid out like blocking_sh. Returns the buffer."""
-    ctx, mgl = gpu.ctx, gpu.moderngl
+    """One invocation per sub-triangle adds its blocking SH to its corner cell with exact
+    fixed-point sums (gl.FixedPointSum). Returns a planar float32 SSBO laid out like blocking_sh."""
+    ctx = gpu.ctx
     nx, ny, nz = grid.dims
     cdims = (nx + 1, ny + 1, nz + 1)
-    cols = math.ceil(math.sqrt(cdims[2]))
-    rows = math.ceil(cdims[2] / cols)
-    width, height = cdims[0] * cols, cdims[1] * rows
-    targets = [ctx.texture((width, height), 4, dtype="f4") for _ in range(2)]
-    fbo = ctx.framebuffer(color_attachments=targets)
-    fbo.use()
-    fbo.viewport = (0, 0, width, height)
-    fbo.clear(0.0, 0.0, 0.0, 0.0)
+    corners = int(np.prod(cdims))
     total = prepared.sample_count
+    counts = prepared.subdivisions**2
+    h = grid.cell_size
+    weight = prepared.area / (np.maximum(counts, 1) * h * h)
+    coeffs = np.zeros((len(counts), 8), dtype=np.float32)  # 6 coefficients, padded to 2 vec4s
+    coeffs[:, :6] = sh.abs_cosine_sh(prepared.normal) * weight[:, None]
+    bound = float(np.abs(coeffs).max()) if len(coeffs) else 0.0
+    sums = FixedPointSum(gpu, coefficients=6, slots=corners, bound=bound, contributions=total)
     if total:
-        counts = prepared.subdivisions**2
-        first = (np.cumsum(counts) - counts).astype(np.uint32)
-        h = grid.cell_size
         tri_data = np.zeros((len(counts), 12), dtype=np.float32)  # v0, v1 - v0, v2 - v0 as vec4s
         tri_data[:, 0:3] = prepared.vertices[:, 0]
         tri_data[:, 4:7] = prepared.vertices[:, 1] - prepared.vertices[:, 0]
         tri_data[:, 8:11] = prepared.vertices[:, 2] - prepared.vertices[:, 0]
-        weight = (prepared.area / (counts * h * h)).astype(np.float32)
-        lobe = sh.abs_cosine_sh(prepared.normal).astype(np.float32)  # (T, 6)
-        coeffs = np.concatenate([lobe * weight[:, None], np.zeros((len(counts), 2), np.float32)], axis=1)
-        tri_buf = ctx.buffer(tri_data.tobytes())
-        coeff_buf = ctx.buffer(np.ascontiguousarray(coeffs).tobytes())
-        first_buf = ctx.buffer(first.tobytes())
-        m_buf = ctx.buffer(prepared.subdivisions.astype(np.uint32).tobytes())
-        prog = gpu.program("geometry_volume.vert", "geometry_volume.frag")
+        first = (np.cumsum(counts) - counts).astype(np.uint32)
+        inputs = [
+            ctx.buffer(tri_data.tobytes()),
+            ctx.buffer(coeffs.tobytes()),
+            ctx.buffer(first.tobytes()),
+            ctx.buffer(prepared.subdivisions.astype(np.uint32).tobytes()),
+        ]
+        prog = gpu.compute("geometry_volume.comp")
         prog["triangle_count"].value = len(counts)
+        prog["sample_count"].value = total
         prog["grid_origin"].value = tuple(grid.origin)
         prog["cell_size"].value = h
         prog["corner_dims"].value = cdims
-        prog["atlas_columns"].value = cols
-        prog["atlas_size"].value = (width, height)
-        for binding, buf in enumerate((tri_buf, coeff_buf, first_buf, m_buf)):
+        sums.bind(prog)
+        for binding, buf in enumerate(inputs, start=1):
             buf.bind_to_storage_buffer(binding)
-        vao = ctx.vertex_array(prog, [])
-        ctx.enable(mgl.BLEND)
-        ctx.blend_func = mgl.ONE, mgl.ONE
-        ctx.blend_equation = mgl.FUNC_ADD
-        # Draw in batches: one draw call of 1e9 points would stall the driver's watchdog.
-        batch = 1 << 24
-        for offset in range(0, total, batch):
-            prog["first_sample"].value = offset
-            vao.render(mgl.POINTS, vertices=min(batch, total - offset))
-        ctx.disable(mgl.BLEND)
-        vao.release()
-        for buf in (tri_buf, coeff_buf, first_buf, m_buf):
+        groups = -(-total // 64)
+        for first_group in range(0, groups, 65535):  # work-group counts are limited to 65535
+            prog["first_group"].value = first_group
+            prog.run(min(65535, groups - first_group))
+        ctx.memory_barrier()
+        for buf in inputs:
             buf.release()
-    out = ctx.buffer(reserve=6 * 4 * int(np.prod(cdims)))
-    copy = gpu.compute("geometry_atlas_to_grid.comp")
-    copy["corner_dims"].value = cdims
-    copy["atlas_columns"].value = cols
-    for unit, tex in enumerate(targets):
-        tex.use(location=unit)
-        copy[f"atlas_{unit}"].value = unit
-    out.bind_to_storage_buffer(0)
-    copy.run(*dispatch_size(cdims))
+    out = sums.resolve(values_per_coefficient=corners)
     ctx.finish()
-    fbo.release()
-    for t in targets:
-        t.release()
+    sums.release()
     return out
 
 

@@ -292,17 +292,18 @@ class RsmGpu:
     """An RSM held on the GPU as three RGBA32F textures (position + coverage, normal, flux), the
     form injection reads; `read()` brings it back as an Rsm."""
 
-    def __init__(self, gpu, view: RsmView):
+    def __init__(self, gpu, view: RsmView, max_texel_flux: float):
         size = view.size
         self.view = view
         self.size = size
+        self.max_texel_flux = float(max_texel_flux)  # bounds the injection's fixed-point sums
         self.position = gpu.ctx.texture((size, size), 4, dtype="f4")
         self.normal = gpu.ctx.texture((size, size), 4, dtype="f4")
         self.flux = gpu.ctx.texture((size, size), 4, dtype="f4")
 
     @classmethod
     def upload(cls, gpu, rsm: Rsm) -> "RsmGpu":
-        out = cls(gpu, rsm.view)
+        out = cls(gpu, rsm.view, float(rsm.flux.max(initial=0.0)))
 
         def rgba(rgb, w):
             return np.ascontiguousarray(np.concatenate([rgb, w[..., None]], axis=-1), dtype=np.float32).tobytes()
@@ -333,7 +334,7 @@ class RsmGpu:
 
 def render_rsm_gpu(gpu, tris: RsmTriangles, view: RsmView) -> RsmGpu:
     ctx, mgl = gpu.ctx, gpu.moderngl
-    out = RsmGpu(gpu, view)
+    out = RsmGpu(gpu, view, float(tris.flux.max(initial=0.0)))
     depth = ctx.depth_texture((view.size, view.size))
     fbo = ctx.framebuffer(color_attachments=[out.position, out.normal, out.flux], depth_attachment=depth)
     fbo.use()

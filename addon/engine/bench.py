@@ -1,0 +1,606 @@
+"""Benchmark of the bake's stages on both backends. It prints numbers and asserts nothing.
+
+    python -m addon.engine.bench [--quick] [--backends cpu,gpu] [--grids 16,32,64,128]
+                                 [--repeats 5] [--stage-budget 90] [--json PATH]
+
+Every stage is timed by calling the backend's stage method directly, the way bake.py strings them
+together, so that no full cartesian product has to be baked: geometry is timed once per grid, RSM
+and injection once per grid and RSM size, propagation once per grid and iteration count (on the
+injection of the smallest RSM size: propagation does the same work whatever the light is).
+
+Repeats: each figure is the median of --repeats runs, but one measurement (all runs of one stage at
+one size) stops adding runs once the next would take it past --stage-budget seconds (never below
+one run), and a propagation whose single run would not fit in the budget is not run: its time is
+extrapolated from the shortest iteration count as t(short) + (extra steps) x (median step time).
+Both cases are marked in the table, so that the numpy backend at 128^3, which costs about ten
+seconds per step on a 2-core machine, does not turn a benchmark into an afternoon.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+
+from . import occlusion, rsm
+from .backends import CpuBackend, GpuBackend
+from .gl import get_gpu
+from .grid import Grid, make_grid
+from .scene import SceneData, Sun
+
+DEFAULT_GRIDS = (16, 32, 64, 128)
+QUICK_GRIDS = (16, 32)
+DEFAULT_REPEATS = 5
+QUICK_REPEATS = 2
+DEFAULT_STAGE_BUDGET_S = 90.0
+RSM_SIZES = (512, 1024)
+ITERATION_COUNTS = (8, 32)
+OCCLUSION = True  # the default setting; the traffic model below includes its transmittance reads
+REEMISSION = "beam"
+
+FLOAT32 = 4
+FLOAT64 = 8
+MB = 1e6
+
+# --- memory traffic model of one propagation step ---------------------------------------------
+# Bytes one cell moves per step, the figure the GB/s columns divide by. Ideal caching: a cell's
+# state is counted once, although the normalise pass and 6 gathering neighbours all read it.
+STEP_TRAFFIC = (
+    ("read the 12-float state", 12 * FLOAT32),
+    ("normalise pass: write the 3-float outflow scale", 3 * FLOAT32),
+    ("step pass: read the 3-float outflow scale", 3 * FLOAT32),
+    ("write the 12-float new state", 12 * FLOAT32),
+    ("read + write the 12-float accumulated volume", 2 * 12 * FLOAT32),
+    ("read + write the 3-float redistributed counter", 2 * 3 * FLOAT32),
+    ("read + write the 3-float occluded counter", 2 * 3 * FLOAT32),
+)
+OCCLUSION_TRAFFIC = (("read 15 transmittance floats (5 per face, 3 face arrays)", 15 * FLOAT32),)
+
+
+def step_traffic(occlusion_on: bool) -> tuple[tuple[str, int], ...]:
+    return STEP_TRAFFIC + (OCCLUSION_TRAFFIC if occlusion_on else ())
+
+
+def bytes_per_cell_step(occlusion_on: bool) -> int:
+    return sum(nbytes for _, nbytes in step_traffic(occlusion_on))
+
+
+# --- the main arrays, per backend -------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    name: str
+    values: int  # per element
+    value_bytes: int
+    element: str  # 'cell', 'corner' (geometry volume) or 'face' (interior cell faces)
+
+
+GPU_ARRAYS = (
+    ArraySpec("state, ping (the injected buffer)", 12, FLOAT32, "cell"),
+    ArraySpec("state, pong", 12, FLOAT32, "cell"),
+    ArraySpec("accumulated volume", 12, FLOAT32, "cell"),
+    ArraySpec("outflow scale", 3, FLOAT32, "cell"),
+    ArraySpec("redistributed + occluded counters", 6, FLOAT32, "cell"),
+    ArraySpec("face transmittance", 5, FLOAT32, "face"),
+    ArraySpec("geometry volume (geometry stage only)", 6, FLOAT32, "corner"),
+)
+CPU_ARRAYS = (
+    ArraySpec("state", 12, FLOAT32, "cell"),
+    ArraySpec("new state (float64 sum)", 12, FLOAT64, "cell"),
+    ArraySpec("accumulated volume (float64)", 12, FLOAT64, "cell"),
+    ArraySpec("outflow scale + clamp excess (float64)", 6, FLOAT64, "cell"),
+    ArraySpec("face transmittance", 5, FLOAT32, "face"),
+    ArraySpec("face-flux temporary (one direction)", 15, FLOAT64, "cell"),
+    ArraySpec("geometry volume (float64 while splatting)", 6, FLOAT64, "corner"),
+)
+
+
+def element_count(grid: Grid, element: str) -> int:
+    nx, ny, nz = grid.dims
+    if element == "cell":
+        return nx * ny * nz
+    if element == "corner":
+        return (nx + 1) * (ny + 1) * (nz + 1)
+    return (nx - 1) * ny * nz + nx * (ny - 1) * nz + nx * ny * (nz - 1)
+
+
+def array_bytes(spec: ArraySpec, grid: Grid) -> int:
+    return spec.values * spec.value_bytes * element_count(grid, spec.element)
+
+
+# --- the test scene ---------------------------------------------------------------------------
+
+ROOM_SIDE = 4.0  # metres; a cube, so that resolution N gives exactly N^3 cells
+ROOM_DIVISIONS = 20  # quads per side of the floor and of each wall
+BOX_DIVISIONS = 6  # quads per side of each box face
+SUN_DIRECTION = (0.3, 0.2, -0.9)
+SUN_IRRADIANCE = (3.0, 3.0, 3.0)
+
+
+def subdivided_quad(corner, edge_u, edge_v, divisions: int) -> np.ndarray:
+    """The parallelogram corner + [0, 1] edge_u + [0, 1] edge_v as 2 divisions^2 triangles."""
+    corner, edge_u, edge_v = (np.asarray(v, dtype=np.float64) for v in (corner, edge_u, edge_v))
+    steps = np.linspace(0.0, 1.0, divisions + 1)
+    points = corner + steps[:, None, None] * edge_u + steps[None, :, None] * edge_v  # (d+1, d+1, 3)
+    p00, p10 = points[:-1, :-1], points[1:, :-1]
+    p01, p11 = points[:-1, 1:], points[1:, 1:]
+    lower = np.stack([p00, p10, p11], axis=2).reshape(-1, 3, 3)
+    upper = np.stack([p00, p11, p01], axis=2).reshape(-1, 3, 3)
+    return np.concatenate([lower, upper])
+
+
+def box_without_bottom(lower, size, divisions: int) -> list[np.ndarray]:
+    """The 5 visible faces of a box standing on the floor (its bottom would hide in the floor)."""
+    (x, y, z), (sx, sy, sz) = lower, size
+    ex, ey, ez = (sx, 0, 0), (0, sy, 0), (0, 0, sz)
+    return [
+        subdivided_quad((x, y, z + sz), ex, ey, divisions),
+        subdivided_quad((x, y, z), ex, ez, divisions),
+        subdivided_quad((x, y + sy, z), ex, ez, divisions),
+        subdivided_quad((x, y, z), ey, ez, divisions),
+        subdivided_quad((x + sx, y, z), ey, ez, divisions),
+    ]
+
+
+def bench_scene() -> tuple[SceneData, tuple]:
+    """A sunlit room open at the front and the top: floor, 3 walls and 3 boxes. Returns the scene
+    and its bounds (the room's cube)."""
+    s, d = ROOM_SIDE, ROOM_DIVISIONS
+    surfaces = [  # (triangles, albedo)
+        (subdivided_quad((0, 0, 0), (s, 0, 0), (0, s, 0), d), (0.7, 0.7, 0.7)),  # floor
+        (subdivided_quad((0, s, 0), (s, 0, 0), (0, 0, s), d), (0.8, 0.6, 0.5)),  # back wall
+        (subdivided_quad((0, 0, 0), (0, s, 0), (0, 0, s), d), (0.5, 0.8, 0.5)),  # left wall
+        (subdivided_quad((s, 0, 0), (0, s, 0), (0, 0, s), d), (0.5, 0.6, 0.8)),  # right wall
+    ]
+    boxes = [((0.5, 0.5, 0.0), (1.0, 1.0, 1.0)), ((2.3, 0.8, 0.0), (1.2, 0.8, 1.6)), ((1.0, 2.6, 0.0), (0.8, 0.8, 2.4))]
+    for lower, size in boxes:
+        surfaces += [(face, (0.6, 0.6, 0.6)) for face in box_without_bottom(lower, size, BOX_DIVISIONS)]
+    triangles = np.concatenate([tris for tris, _ in surfaces])
+    albedo = np.concatenate([np.tile(colour, (len(tris), 1)) for tris, colour in surfaces])
+    sun = Sun(direction=SUN_DIRECTION, irradiance=SUN_IRRADIANCE)
+    return SceneData(triangles, albedo, sun=sun), ((0.0, 0.0, 0.0), (s, s, s))
+
+
+# --- the stages, as bake.py runs them ---------------------------------------------------------
+
+
+def run_rsm(backend, scene: SceneData, grid: Grid, size: int):
+    sun = scene.suns[0]
+    view = rsm.make_view(grid, scene, sun, size)
+    return backend.render_rsm(rsm.prepare_triangles(scene, sun, view), view)
+
+
+def run_geometry(backend, scene: SceneData, grid: Grid):
+    prepared = occlusion.prepare_triangles(scene.triangles, grid)
+    blocking = backend.geometry_volume(prepared, grid)
+    try:
+        return backend.face_transmittance(blocking, grid)
+    finally:
+        backend.release(blocking)
+
+
+def propagation_inputs(backend, injected) -> Callable[[], tuple]:
+    """The GPU backend's propagate turns its input buffer into one of its ping-pong buffers and
+    releases it, so every GPU run gets a fresh copy (made outside the timer)."""
+    if not isinstance(backend, GpuBackend):
+        return lambda: (injected,)
+    ctx = backend.gpu.ctx
+
+    def fresh_copy() -> tuple:
+        copy = ctx.buffer(reserve=injected.size)
+        ctx.copy_buffer(copy, injected)
+        return (copy,)
+
+    return fresh_copy
+
+
+class StepClock:
+    """The progress callback of propagate: records the duration of every step but the first of a
+    run (which also holds the stage's setup). The GPU backend finishes the GPU before calling it,
+    as it does in a bake, so the steps are complete when their time is taken."""
+
+    def __init__(self) -> None:
+        self.step_seconds: list[float] = []
+        self._last = 0.0
+
+    def start(self) -> None:
+        self._last = time.perf_counter()
+
+    def __call__(self, step: int, total: int) -> None:
+        now = time.perf_counter()
+        if step > 1:
+            self.step_seconds.append(now - self._last)
+        self._last = now
+
+
+# --- timing -----------------------------------------------------------------------------------
+
+
+def time_repeatedly(run, *, repeats: int, budget_s: float, sync, release, prepare=lambda: ()):
+    """(seconds of each run, result of the last run). `prepare` makes each run's arguments outside
+    the timer; `sync` waits for queued GPU work on both sides of it; earlier results are released
+    before the next run so that only one is alive."""
+    samples: list[float] = []
+    result = None
+    while len(samples) < repeats:
+        if samples and sum(samples) + statistics.median(samples) > budget_s:
+            break
+        if result is not None:
+            release(result)
+        args = prepare()
+        sync()
+        start = time.perf_counter()
+        result = run(*args)
+        sync()
+        samples.append(time.perf_counter() - start)
+    return samples, result
+
+
+@dataclass
+class Measurement:
+    backend: str
+    resolution: int
+    cells: int
+    stage: str  # rsm, inject, geometry, propagate, step, total
+    variant: str = ""  # '512^2', '32 it', ...
+    samples_s: list[float] = field(default_factory=list)
+    rsm_size: Optional[int] = None
+    iterations: Optional[int] = None
+    note: str = ""  # how a figure was obtained when it is not a plain median of runs
+    estimated: bool = False  # extrapolated or summed from an extrapolation
+    cell_iterations_per_s: Optional[float] = None
+    gb_per_s: Optional[float] = None
+
+    @property
+    def median_s(self) -> float:
+        return statistics.median(self.samples_s)
+
+    def with_throughput(self, steps_per_sample: int, traffic_per_cell_step: int) -> "Measurement":
+        rate = self.cells * steps_per_sample / self.median_s
+        self.cell_iterations_per_s = rate
+        self.gb_per_s = rate * traffic_per_cell_step / 1e9
+        return self
+
+    def to_json(self) -> dict:
+        return {**asdict(self), "median_s": self.median_s}
+
+
+TABLE_COLUMNS = (("grid", 7), ("stage", 10), ("variant", 8), ("runs", 5), ("median s", 10), ("min s", 10),
+                 ("Mcell*it/s", 11), ("GB/s", 8), ("note", 0))
+
+
+def table_row(values) -> str:
+    return "".join(str(v).ljust(width) if width else str(v) for v, (_, width) in zip(values, TABLE_COLUMNS)).rstrip()
+
+
+def print_measurement(m: Measurement) -> None:
+    measured = not m.estimated and m.stage != "total"
+    runs = len(m.samples_s) if measured else "-"
+    fmt = (lambda x: f"{x:.4f}") if m.stage != "step" else (lambda x: f"{x * 1e3:.2f} ms")
+    rate = "" if m.cell_iterations_per_s is None else f"{m.cell_iterations_per_s / 1e6:.2f}"
+    gbps = "" if m.gb_per_s is None else f"{m.gb_per_s:.2f}"
+    marker = "*" if m.estimated else ""
+    print(table_row([f"{m.resolution}^3", m.stage, m.variant, runs, fmt(m.median_s) + marker,
+                     fmt(min(m.samples_s)) if measured else "", rate, gbps, m.note]), flush=True)
+
+
+# --- one backend ------------------------------------------------------------------------------
+
+
+class BackendBench:
+    def __init__(self, backend, scene: SceneData, bounds, repeats: int, budget_s: float):
+        self.backend = backend
+        self.scene = scene
+        self.bounds = bounds
+        self.repeats = repeats
+        self.budget_s = budget_s
+        self.traffic = bytes_per_cell_step(OCCLUSION)
+        gpu = getattr(backend, "gpu", None)
+        self.sync = gpu.ctx.finish if gpu is not None else (lambda: None)
+        self.results: list[Measurement] = []
+
+    def time(self, run, **kwargs) -> tuple[list[float], object]:
+        return time_repeatedly(run, repeats=self.repeats, budget_s=self.budget_s, sync=self.sync,
+                               release=self.backend.release, **kwargs)
+
+    def record(self, m: Measurement) -> Measurement:
+        cut_short = m.stage not in ("step", "total") and not m.estimated and len(m.samples_s) < self.repeats
+        if cut_short:
+            m.note = f"budget allowed {len(m.samples_s)} of {self.repeats} runs"
+        self.results.append(m)
+        print_measurement(m)
+        return m
+
+    def warm_up(self) -> None:
+        """One untimed small bake, so that shader compilation and first-touch costs are not timed."""
+        grid = make_grid(*self.bounds, 8)
+        rsm_map = run_rsm(self.backend, self.scene, grid, 64)
+        injected, _ = self.backend.inject([rsm_map], grid)
+        transmittance = run_geometry(self.backend, self.scene, grid)
+        (state,) = propagation_inputs(self.backend, injected)()
+        self.backend.propagate(state, transmittance, grid, 2, REEMISSION, lambda k, n: None)
+        self.backend.release(rsm_map, injected, transmittance)
+        self.sync()
+
+    def run(self, resolutions) -> list[Measurement]:
+        self.warm_up()
+        print(table_row([name for name, _ in TABLE_COLUMNS]))
+        print(table_row(["-" * max(width - 1, 4) for _, width in TABLE_COLUMNS]), flush=True)
+        for n in resolutions:
+            self.bench_grid(n)
+        return self.results
+
+    def bench_grid(self, n: int) -> None:
+        backend = self.backend
+        grid = make_grid(*self.bounds, n)
+        base = dict(backend=backend.name, resolution=n, cells=grid.cell_count)
+        samples, transmittance = self.time(lambda: run_geometry(backend, self.scene, grid))
+        geometry = self.record(Measurement(**base, stage="geometry", samples_s=samples))
+        by_rsm_size = {}  # (stage, rsm size) -> Measurement
+        injected_for_propagation = None
+        for size in RSM_SIZES:
+            variant = f"{size}^2"
+            samples, rsm_map = self.time(lambda: run_rsm(backend, self.scene, grid, size))
+            by_rsm_size[("rsm", size)] = self.record(Measurement(**base, stage="rsm", variant=variant, samples_s=samples, rsm_size=size))
+            samples, (injected, _) = self.time(lambda: backend.inject([rsm_map], grid))
+            by_rsm_size[("inject", size)] = self.record(Measurement(**base, stage="inject", variant=variant, samples_s=samples, rsm_size=size))
+            backend.release(rsm_map)
+            if injected_for_propagation is None:
+                injected_for_propagation = injected
+            else:
+                backend.release(injected)
+        propagation = self.bench_propagation(grid, base, injected_for_propagation, transmittance)
+        backend.release(injected_for_propagation, transmittance)
+        # What a bake at the default RSM size and the longest iteration count would report as total.
+        size, longest = RSM_SIZES[0], propagation[-1]
+        parts = [by_rsm_size[("rsm", size)], by_rsm_size[("inject", size)], geometry, longest]
+        self.record(Measurement(**base, stage="total", variant=f"{size}^2", samples_s=[sum(p.median_s for p in parts)],
+                                estimated=any(p.estimated for p in parts),
+                                note=f"sum of medians: rsm + inject at {size}^2, geometry, propagate {longest.iterations} it"))
+
+    def bench_propagation(self, grid: Grid, base: dict, injected, transmittance) -> list[Measurement]:
+        """Propagation at every iteration count, shortest first; a longer count whose single run
+        would not fit in the budget is extrapolated from the shortest one's median step time."""
+        backend = self.backend
+        clock = StepClock()
+        prepare = propagation_inputs(backend, injected)
+        measured: list[Measurement] = []
+        for iterations in sorted(ITERATION_COUNTS):
+
+            def run(state, iterations=iterations):
+                clock.start()
+                return backend.propagate(state, transmittance, grid, iterations, REEMISSION, clock)
+
+            variant = f"{iterations} it"
+            if measured and clock.step_seconds:
+                shortest = measured[0]
+                step_s = statistics.median(clock.step_seconds)
+                estimate = shortest.median_s + (iterations - shortest.iterations) * step_s
+                if estimate > self.budget_s:
+                    note = f"extrapolated: {shortest.iterations} it median + {iterations - shortest.iterations} x median step"
+                    m = Measurement(**base, stage="propagate", variant=variant, samples_s=[estimate],
+                                    iterations=iterations, estimated=True, note=note)
+                    measured.append(self.record(m.with_throughput(iterations, self.traffic)))
+                    continue
+            samples, _ = self.time(run, prepare=prepare)
+            m = Measurement(**base, stage="propagate", variant=variant, samples_s=samples, iterations=iterations)
+            measured.append(self.record(m.with_throughput(iterations, self.traffic)))
+        if clock.step_seconds:
+            step = Measurement(**base, stage="step", variant="steady", samples_s=clock.step_seconds,
+                               note="one propagation step, all steps of the runs above but each run's first")
+            self.record(step.with_throughput(1, self.traffic))
+        return measured
+
+
+# --- memory -----------------------------------------------------------------------------------
+
+
+def reset_peak_rss() -> bool:
+    """Linux resets the process's peak resident set when 5 is written to clear_refs; getrusage's
+    ru_maxrss then reports the peak since the reset (threads that exit can keep an older peak)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def current_rss() -> Optional[int]:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def peak_rss() -> int:
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak if sys.platform == "darwin" else peak * 1024  # bytes on macOS, KiB elsewhere
+
+
+def print_memory(backend, resolutions, bounds, peak_was_reset: bool, rss_before: Optional[int]) -> dict:
+    specs = GPU_ARRAYS if isinstance(backend, GpuBackend) else CPU_ARRAYS
+    grids = {n: make_grid(*bounds, n) for n in resolutions}
+    names, layouts = 44, 18
+    print(f"\nmain arrays of the {backend.name} backend, MB (1e6 B):")
+    print("  array".ljust(names) + "layout".ljust(layouts) + "".join(f"{n}^3".rjust(10) for n in resolutions))
+    table = {}
+    for spec in specs:
+        row = {n: array_bytes(spec, grids[n]) for n in resolutions}
+        table[spec.name] = row
+        layout = f"{spec.values} x {spec.value_bytes} B/{spec.element}"
+        print(f"  {spec.name}".ljust(names) + layout.ljust(layouts) + "".join(f"{row[n] / MB:10.1f}" for n in resolutions))
+    print("  sum".ljust(names + layouts) + "".join(f"{sum(r[n] for r in table.values()) / MB:10.1f}" for n in resolutions))
+    peak = peak_rss()
+    scope = "while this backend ran (peak reset before it)" if peak_was_reset else "over the whole process so far"
+    before = f"; {rss_before / MB:.0f} MB resident when it started" if rss_before else ""
+    print(f"peak RSS (getrusage ru_maxrss): {peak / MB:.0f} MB {scope}{before}")
+    if isinstance(backend, GpuBackend):
+        print("  (GPU buffers count towards RSS only where GPU memory is process memory, as on llvmpipe)", flush=True)
+    return {"array_bytes": {name: {str(n): b for n, b in row.items()} for name, row in table.items()},
+            "peak_rss_bytes": peak, "peak_rss_scope": scope, "rss_bytes_at_start": rss_before}
+
+
+# --- the report -------------------------------------------------------------------------------
+
+
+def cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def print_header(args, scene: SceneData, renderer: str) -> dict:
+    traffic = step_traffic(OCCLUSION)
+    info = {
+        "cpu": f"{cpu_model()} ({os.cpu_count()} logical cores)",
+        "gl_renderer": renderer,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "triangles": int(len(scene.triangles)),
+        "grids": list(args.grids),
+        "rsm_sizes": list(RSM_SIZES),
+        "iterations": list(ITERATION_COUNTS),
+        "repeats": args.repeats,
+        "stage_budget_s": args.stage_budget,
+        "occlusion": OCCLUSION,
+        "reemission": REEMISSION,
+        "bytes_per_cell_step": bytes_per_cell_step(OCCLUSION),
+        "traffic_model": [{"what": what, "bytes": nbytes} for what, nbytes in traffic],
+    }
+    print("LPV engine benchmark (python -m addon.engine.bench)")
+    print(f"CPU: {info['cpu']}; python {info['python']}, numpy {info['numpy']}")
+    print(f"GL renderer: {renderer}")
+    print(f"scene: open room {ROOM_SIDE:g} m cube (floor, 3 walls, 3 boxes), {info['triangles']} triangles, "
+          f"sun {SUN_DIRECTION} normalised, irradiance {SUN_IRRADIANCE} W/m^2; bounds = the room, grid N^3 cells")
+    print(f"occlusion {'on' if OCCLUSION else 'off'}, re-emission '{REEMISSION}', RSM sizes {list(RSM_SIZES)}, "
+          f"iterations {list(ITERATION_COUNTS)}; propagation runs on the {RSM_SIZES[0]}^2 injection")
+    print(f"median of up to {args.repeats} runs per figure, each after one untimed warm-up bake; a measurement stops "
+          f"adding runs once the next would pass {args.stage_budget:g} s (at least one run)")
+    print("'*' = not measured: extrapolated from shorter runs, or a sum that includes such a figure")
+    print("stage times are wall clock; GPU work is finished (ctx.finish) before each timer starts and stops;")
+    print("propagate = backend.propagate as a bake calls it (with the per-step progress callback; the GPU backend")
+    print("  reads back the injected flux before and the results after the steps); step = one steady-state step")
+    print(f"propagation traffic model, bytes per cell per step ({bytes_per_cell_step(OCCLUSION)} B in all):")
+    for what, nbytes in traffic:
+        print(f"  {nbytes:4d} B  {what}")
+    print("  Mcell*it/s = cells x iterations / median time; GB/s = that x the bytes per cell per step", flush=True)
+    return info
+
+
+def print_ratios(results: list[Measurement], resolutions) -> dict:
+    def pick(backend, stage, variant, n):
+        for m in results:
+            if (m.backend, m.stage, m.variant, m.resolution) == (backend, stage, variant, n):
+                return m
+        return None
+
+    longest = f"{max(ITERATION_COUNTS)} it"
+    ratios = {}
+    parts = []
+    for n in resolutions:
+        cpu, gpu = pick("cpu", "propagate", longest, n), pick("gpu", "propagate", longest, n)
+        cpu_step, gpu_step = pick("cpu", "step", "steady", n), pick("gpu", "step", "steady", n)
+        if cpu is None or gpu is None:
+            continue
+        ratio = cpu.median_s / gpu.median_s
+        step_ratio = cpu_step.median_s / gpu_step.median_s if cpu_step and gpu_step else None
+        ratios[str(n)] = {"propagate": ratio, "step": step_ratio, "estimated": cpu.estimated or gpu.estimated}
+        marker = "*" if cpu.estimated or gpu.estimated else ""
+        step_text = f" (per step {step_ratio:.2f}x)" if step_ratio else ""
+        parts.append(f"{n}^3 {ratio:.2f}x{marker}{step_text}")
+    if parts:
+        print(f"\ncpu/gpu cost ratio of propagation ({longest}, median time cpu / gpu): " + ", ".join(parts))
+    return ratios
+
+
+def parse_args(argv=None):
+    parser = argparse.ArgumentParser(prog="python -m addon.engine.bench", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help=f"grids {list(QUICK_GRIDS)}, {QUICK_REPEATS} repeats (a smoke run)")
+    parser.add_argument("--backends", default="cpu,gpu", help="comma-separated: cpu, gpu (default cpu,gpu)")
+    parser.add_argument("--grids", default=None, help=f"comma-separated cells per side (default {','.join(map(str, DEFAULT_GRIDS))})")
+    parser.add_argument("--repeats", type=int, default=None, help=f"runs per figure, the median is reported (default {DEFAULT_REPEATS})")
+    parser.add_argument("--stage-budget", type=float, default=DEFAULT_STAGE_BUDGET_S,
+                        help=f"seconds one measurement may take before it stops adding runs (default {DEFAULT_STAGE_BUDGET_S:g})")
+    parser.add_argument("--json", metavar="PATH", help="also write every number to PATH as JSON")
+    args = parser.parse_args(argv)
+    args.backends = [b.strip() for b in args.backends.split(",") if b.strip()]
+    unknown = set(args.backends) - {"cpu", "gpu"}
+    if unknown:
+        parser.error(f"unknown backend(s): {', '.join(sorted(unknown))}")
+    if args.grids is not None:
+        args.grids = [int(g) for g in args.grids.split(",") if g.strip()]
+    else:
+        args.grids = list(QUICK_GRIDS if args.quick else DEFAULT_GRIDS)
+    if args.repeats is None:
+        args.repeats = QUICK_REPEATS if args.quick else DEFAULT_REPEATS
+    if args.repeats < 1 or any(g < 2 for g in args.grids):
+        parser.error("--repeats must be >= 1 and every grid >= 2 cells per side")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    started = time.perf_counter()
+    scene, bounds = bench_scene()
+    backends = []
+    renderer = "not queried (gpu backend not selected)"
+    skipped_gpu = None
+    for name in args.backends:
+        if name == "cpu":
+            backends.append(CpuBackend())
+            continue
+        gpu, failure = get_gpu()
+        if gpu is None:
+            skipped_gpu = f"gpu backend skipped: {failure}"
+            renderer = "unavailable"
+            continue
+        backends.append(GpuBackend(gpu))
+        renderer = gpu.renderer
+    info = print_header(args, scene, renderer)
+    if skipped_gpu:
+        print(skipped_gpu)
+    report = {"info": info, "gpu_skipped": skipped_gpu, "backends": {}}
+    results: list[Measurement] = []
+    for backend in backends:
+        print(f"\n== backend {backend.name}: {backend.device} ==", flush=True)
+        rss_before = current_rss()
+        peak_was_reset = reset_peak_rss()
+        backend_started = time.perf_counter()
+        measurements = BackendBench(backend, scene, bounds, args.repeats, args.stage_budget).run(args.grids)
+        results += measurements
+        print(f"({backend.name} backend: {time.perf_counter() - backend_started:.0f} s)")
+        memory = print_memory(backend, args.grids, bounds, peak_was_reset, rss_before)
+        report["backends"][backend.name] = {"device": backend.device, "measurements": [m.to_json() for m in measurements],
+                                            "memory": memory}
+    report["cpu_over_gpu_propagation"] = print_ratios(results, args.grids)
+    report["wall_s"] = time.perf_counter() - started
+    print(f"\nbenchmark wall time: {report['wall_s']:.0f} s")
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as f:
+            json.dump(report, f, indent=2)
+        print(f"numbers written to {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
