@@ -82,6 +82,6 @@ def test_huge_triangles_are_clipped_to_the_volume():
     grid = make_grid((-2, -2, 0), (2, 2, 4), 16)
     ground = quad((-5000, -5000, 0.5), (10000, 0, 0), (0, 10000, 0))
     prepared = occlusion.prepare_triangles(ground, grid)
-    assert prepared.sample_count < 20000
+    assert prepared.sample_count < 100_000  # unclipped it would be ~10^13
     inside_area = (4.0 + grid.cell_size) ** 2
     assert prepared.area.sum() == pytest.approx(inside_area, rel=1e-6)

@@ -92,9 +92,12 @@ GPU_ARRAYS = (
     ArraySpec("outflow scale", 3, FLOAT32, "cell"),
     ArraySpec("redistributed + occluded counters", 6, FLOAT32, "cell"),
     ArraySpec("face transmittance", 5, FLOAT32, "face"),
-    ArraySpec("geometry volume (geometry stage only)", 6, FLOAT32, "corner"),
+    ArraySpec("injection fixed-point sums (inject only)", 12, 8, "cell"),
+    ArraySpec("geometry fixed-point sums (geometry only)", 6, 8, "corner"),
+    ArraySpec("geometry volume (geometry only)", 6, FLOAT32, "corner"),
 )
 CPU_ARRAYS = (
+    ArraySpec("injected volume", 12, FLOAT32, "cell"),
     ArraySpec("state", 12, FLOAT32, "cell"),
     ArraySpec("new state (float64 sum)", 12, FLOAT64, "cell"),
     ArraySpec("accumulated volume (float64)", 12, FLOAT64, "cell"),
@@ -444,7 +447,7 @@ def print_memory(backend, resolutions, bounds, peak_was_reset: bool, rss_before:
         table[spec.name] = row
         layout = f"{spec.values} x {spec.value_bytes} B/{spec.element}"
         print(f"  {spec.name}".ljust(names) + layout.ljust(layouts) + "".join(f"{row[n] / MB:10.1f}" for n in resolutions))
-    print("  sum".ljust(names + layouts) + "".join(f"{sum(r[n] for r in table.values()) / MB:10.1f}" for n in resolutions))
+    print("  sum (not all alive at once)".ljust(names + layouts) + "".join(f"{sum(r[n] for r in table.values()) / MB:10.1f}" for n in resolutions))
     peak = peak_rss()
     scope = "while this backend ran (peak reset before it)" if peak_was_reset else "over the whole process so far"
     before = f"; {rss_before / MB:.0f} MB resident when it started" if rss_before else ""
@@ -469,6 +472,13 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine() or "unknown"
 
 
+def load_average() -> str:
+    try:
+        return ", ".join(f"{v:.2f}" for v in os.getloadavg())
+    except OSError:
+        return "unknown"
+
+
 def print_header(args, scene: SceneData, renderer: str) -> dict:
     traffic = step_traffic(OCCLUSION)
     info = {
@@ -489,6 +499,7 @@ def print_header(args, scene: SceneData, renderer: str) -> dict:
     }
     print("LPV engine benchmark (python -m addon.engine.bench)")
     print(f"CPU: {info['cpu']}; python {info['python']}, numpy {info['numpy']}")
+    print(f"load average at start: {load_average()} (other processes on these cores slow every figure down)")
     print(f"GL renderer: {renderer}")
     print(f"scene: open room {ROOM_SIDE:g} m cube (floor, 3 walls, 3 boxes), {info['triangles']} triangles, "
           f"sun {SUN_DIRECTION} normalised, irradiance {SUN_IRRADIANCE} W/m^2; bounds = the room, grid N^3 cells")
@@ -594,7 +605,7 @@ def main(argv=None) -> int:
                                             "memory": memory}
     report["cpu_over_gpu_propagation"] = print_ratios(results, args.grids)
     report["wall_s"] = time.perf_counter() - started
-    print(f"\nbenchmark wall time: {report['wall_s']:.0f} s")
+    print(f"\nbenchmark wall time: {report['wall_s']:.0f} s; load average at the end: {load_average()}")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:
             json.dump(report, f, indent=2)

@@ -10,7 +10,7 @@ it); we store band 0 and 2, which keeps the direction: sh.abs_cosine_sh.
 
 The geometry volume lives on the light volume's cell corners (its cells are offset by half a cell):
 blocking_sh has shape (6, nz + 1, ny + 1, nx + 1). A triangle is split into m x m congruent
-sub-triangles with edges no longer than half a cell, and each adds its area to the corner cell that
+sub-triangles with edges no longer than a quarter of a cell, and each adds its area to the corner cell that
 holds its centroid. The face between two light-volume cells takes the mean of its 4 corners, and its
 transmittance for a face flux is 1 - clamp(B(w), 0, 1), w the direction from the source cell's centre
 to the target face (propagate.FACES.central_direction).
@@ -28,7 +28,7 @@ from .gl import FixedPointSum, dispatch_size
 from .grid import Grid
 from .propagate import DIRECTIONS, FACES
 
-SUBDIVISION_EDGE = 0.5  # longest sub-triangle edge, in cells
+SUBDIVISION_EDGE = 0.25  # longest sub-triangle edge, in cells: area lands in its corner cell to 1/8 cell
 MAX_SAMPLES = 1 << 31  # sample indices are 32-bit on the GPU
 
 
