@@ -1,0 +1,47 @@
+"""The sample scenes and the main job: every scene builds, bakes and renders; the job's contract
+(files written, one-line error and non-zero exit on failure) holds."""
+
+import dataclasses
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from addon.engine import Settings, bake
+from sample_scenes import procedural, raycast
+
+from conftest import ROOT
+
+
+@pytest.mark.parametrize("name", sorted(procedural.SCENES))
+def test_scene_bakes_and_bounce_light_only_adds(name):
+    sample = procedural.load(name)
+    lo, hi = (np.array(b) for b in sample.bounds)
+    assert np.all(hi > lo)
+    vol = bake(sample.scene, Settings(resolution=12, bounds=sample.bounds, iterations=8, rsm_size=128, backend="cpu"))
+    assert np.all(np.array(vol.stats["flux"]["injected"]) > 0)
+    camera = dataclasses.replace(sample.camera, width=48, height=36)
+    hits = raycast.trace_camera(sample.scene, camera)
+    assert hits.hit.mean() > 0.5  # the camera looks at the scene
+    direct = raycast.direct_irradiance(sample.scene, hits)
+    indirect = np.zeros_like(direct)
+    indirect[hits.hit] = vol.irradiance(hits.position[hits.hit], hits.normal[hits.hit])
+    assert np.all(np.isfinite(indirect)) and indirect.min() >= 0.0 and indirect.max() > 0.0
+    # Somewhere in the image the sun does not reach but bounce light does.
+    shadowed = hits.hit & (raycast.luminance(direct) == 0.0)
+    assert (raycast.luminance(indirect)[shadowed] > 0.0).any()
+
+
+def test_main_job_writes_its_files_and_fails_with_one_line(tmp_path):
+    job = [sys.executable, str(ROOT / "scripts" / "main_job.py"), "--scene", "cornell_open", "--backend", "cpu"]
+    done = subprocess.run(job + ["--output", str(tmp_path)], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    for suffix in ("_before.png", "_after.png", "_indirect.png", ".npz"):
+        assert (tmp_path / f"cornell_open{suffix}").stat().st_size > 0
+    assert "cornell_open: backend=cpu" in done.stdout
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    failed = subprocess.run(job + ["--output", str(blocker)], capture_output=True, text=True, timeout=600)
+    assert failed.returncode != 0
+    assert len(failed.stderr.strip().splitlines()) == 1 and "main_job failed" in failed.stderr
