@@ -129,3 +129,33 @@ def test_gpu_propagation_matches_cpu(cpu, gpu, occlusion, reemission):
     assert relative_cell_difference(expected.final, got.final) < 1e-3
     for name in ("flux_injected", "flux_occluded", "flux_left_grid", "flux_redistributed"):
         np.testing.assert_allclose(getattr(got, name), getattr(expected, name), rtol=1e-3, atol=1e-6, err_msg=name)
+
+
+from hypothesis import given, settings as hypothesis_settings, strategies as st  # noqa: E402
+
+
+@hypothesis_settings(max_examples=40, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    dims=st.tuples(st.integers(1, 5), st.integers(1, 5), st.integers(1, 5)),
+    occlusion=st.booleans(),
+    reemission=st.sampled_from(["beam", "cosine"]),
+)
+def test_conservation_holds_for_any_grid_and_state(seed, dims, occlusion, reemission):
+    # Any non-negative state in any grid shape (one-cell and flat grids included), with or
+    # without occlusion: in = out + occluded + left, and nothing becomes negative flux or NaN.
+    state = random_state(seed, dims)
+    rng = np.random.default_rng(seed)
+    nz, ny, nx = dims
+    transmittance = None
+    if occlusion:
+        transmittance = [
+            rng.uniform(0.0, 1.0, (5, nz, ny, nx - 1)).astype(np.float32),
+            rng.uniform(0.0, 1.0, (5, nz, ny - 1, nx)).astype(np.float32),
+            rng.uniform(0.0, 1.0, (5, nz - 1, ny, nx)).astype(np.float32),
+        ]
+    before = total_flux(state)
+    new, occluded, left, _ = step_cpu(state, transmittance, reemission)
+    assert np.all(np.isfinite(new))
+    assert np.all(new[:, 0] >= 0.0)
+    np.testing.assert_allclose(total_flux(new) + occluded + left, before, rtol=1e-5, atol=1e-12)
