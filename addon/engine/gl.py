@@ -85,25 +85,31 @@ class GpuContext:
 
 
 _lock = threading.Lock()
-_context: Optional[GpuContext] = None
+_per_thread = threading.local()  # an OpenGL context is current in one thread: one context per thread
 _failure: Optional[str] = None
 
 
 def get_gpu() -> tuple[Optional[GpuContext], Optional[str]]:
-    """(context, None) where an OpenGL 4.3 context can be had, else (None, reason). Cached.
-    LPV_DISABLE_GPU=1 in the environment forces the numpy backend (to test the fallback)."""
-    global _context, _failure
+    """(context, None) where an OpenGL 4.3 context can be had, else (None, reason). The context is
+    created once per thread and cached (the add-on bakes on a worker thread, tests on the main
+    one); a failure is cached for the process. LPV_DISABLE_GPU=1 in the environment forces the
+    numpy backend (to test the fallback)."""
+    global _failure
+    context = getattr(_per_thread, "context", None)
+    if context is not None:
+        return context, None
     with _lock:
-        if _context is not None or _failure is not None:
-            return _context, _failure
+        if _failure is not None:
+            return None, _failure
         if os.environ.get("LPV_DISABLE_GPU"):
             _failure = "the GPU backend is disabled by LPV_DISABLE_GPU"
             return None, _failure
         try:
-            _context = GpuContext()
+            _per_thread.context = GpuContext()
         except Exception as exc:  # no moderngl, no driver, no 4.3: all mean "use numpy"
             _failure = f"no OpenGL {REQUIRED_GL // 100}.{REQUIRED_GL % 100 // 10} context: {type(exc).__name__}: {exc}".strip()
-        return _context, _failure
+            return None, _failure
+        return _per_thread.context, None
 
 
 class FixedPointSum:
