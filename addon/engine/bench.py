@@ -278,7 +278,7 @@ class Measurement:
         return {**asdict(self), "median_s": self.median_s}
 
 
-TABLE_COLUMNS = (("grid", 7), ("stage", 10), ("variant", 8), ("runs", 5), ("median s", 10), ("min s", 10),
+TABLE_COLUMNS = (("grid", 7), ("stage", 10), ("variant", 8), ("runs", 5), ("median s", 13), ("min s", 13),
                  ("Mcell*it/s", 11), ("GB/s", 8), ("note", 0))
 
 
@@ -483,6 +483,7 @@ def print_header(args, scene: SceneData, renderer: str) -> dict:
     traffic = step_traffic(OCCLUSION)
     info = {
         "cpu": f"{cpu_model()} ({os.cpu_count()} logical cores)",
+        "load_average_at_start": load_average(),
         "gl_renderer": renderer,
         "python": platform.python_version(),
         "numpy": np.__version__,
@@ -605,6 +606,7 @@ def main(argv=None) -> int:
                                             "memory": memory}
     report["cpu_over_gpu_propagation"] = print_ratios(results, args.grids)
     report["wall_s"] = time.perf_counter() - started
+    report["load_average_at_end"] = load_average()
     print(f"\nbenchmark wall time: {report['wall_s']:.0f} s; load average at the end: {load_average()}")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as f:
