@@ -1,5 +1,18 @@
-"""LPV Sun Bounce: Light Propagation Volumes for Blender.
+"""LPV Sun Bounce: sun bounce light baked into Light Propagation Volumes, for Blender.
 
-`addon.engine` holds the bpy-free engine. Nothing here imports bpy at module level, so the engine
-can be imported (and tested) without Blender.
+`addon.engine` is the bpy-free engine; `addon.blender` is everything that touches Blender. Nothing
+here imports bpy at module level, so the engine can be imported (and tested) without Blender;
+register() and unregister() load the Blender side when Blender enables the extension.
 """
+
+
+def register() -> None:
+    from .blender import register as register_blender
+
+    register_blender()
+
+
+def unregister() -> None:
+    from .blender import unregister as unregister_blender
+
+    unregister_blender()

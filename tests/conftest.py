@@ -1,4 +1,4 @@
-"""Shared fixtures: both backends, and scenes built to exercise them."""
+"""Fixtures shared by every test: both backends. Shared scenes and helpers live in lpv_testing.py."""
 
 from __future__ import annotations
 
@@ -6,14 +6,12 @@ import os
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from addon.engine import SceneData, Sun  # noqa: E402
 from addon.engine.backends import CpuBackend, gpu_backend  # noqa: E402
 
 
@@ -35,60 +33,3 @@ def gpu():
             pytest.fail(f"LPV_REQUIRE_GPU is set but no OpenGL 4.3 context: {reason}")
         pytest.skip(f"no OpenGL 4.3 context: {reason}")
     return backend
-
-
-def quad(corner, edge_a, edge_b) -> np.ndarray:
-    """Two triangles covering the parallelogram corner + s edge_a + t edge_b, s, t in [0, 1]."""
-    c, a, b = (np.asarray(v, dtype=np.float64) for v in (corner, edge_a, edge_b))
-    return np.array([[c, c + a, c + a + b], [c, c + a + b, c + b]], dtype=np.float32)
-
-
-def box(lower, upper) -> np.ndarray:
-    """The 12 triangles of an axis-aligned box."""
-    lo, hi = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
-    d = hi - lo
-    ex, ey, ez = np.diag(d)
-    faces = [
-        quad(lo, ey, ex), quad(lo + ez, ex, ey),  # bottom, top
-        quad(lo, ex, ez), quad(lo + ey, ez, ex),  # front, back
-        quad(lo, ez, ey), quad(lo + ex, ey, ez),  # left, right
-    ]
-    return np.concatenate(faces)
-
-
-def random_scene(seed: int, n_boxes: int = 3, n_loose: int = 20) -> tuple[SceneData, tuple]:
-    """A floor, a few boxes and loose random triangles, random albedo, a sun from above.
-    Returns the scene and bounds that hold it."""
-    rng = np.random.default_rng(seed)
-    parts = [quad((-2, -2, 0), (4, 0, 0), (0, 4, 0))]
-    for _ in range(n_boxes):
-        lo = rng.uniform([-1.7, -1.7, 0.0], [1.0, 1.0, 0.5])
-        parts.append(box(lo, lo + rng.uniform(0.2, 0.8, 3)))
-    centres = rng.uniform([-1.5, -1.5, 0.3], [1.5, 1.5, 1.8], (n_loose, 1, 3))
-    parts.append((centres + rng.normal(0.0, 0.25, (n_loose, 3, 3))).astype(np.float32))
-    tris = np.concatenate(parts).astype(np.float32)
-    albedo = rng.uniform(0.05, 0.95, (len(tris), 3)).astype(np.float32)
-    direction = rng.normal(size=3)
-    direction[2] = -abs(direction[2]) - 0.5
-    sun = Sun(direction=tuple(direction), irradiance=tuple(rng.uniform(1.0, 5.0, 3)))
-    return SceneData(tris, albedo, sun), ((-2.0, -2.0, -0.01), (2.0, 2.0, 2.0))
-
-
-def floor_scene(side: float = 8.0, albedo: float = 0.5, irradiance: float = 2.0) -> SceneData:
-    """A square floor centred at the origin at z = 0, sun at the zenith."""
-    h = side / 2.0
-    tris = quad((-h, -h, 0.0), (side, 0.0, 0.0), (0.0, side, 0.0))
-    return SceneData(tris, np.full((2, 3), albedo, np.float32), Sun((0.0, 0.0, -1.0), (irradiance,) * 3))
-
-
-def relative_cell_difference(a: np.ndarray, b: np.ndarray, threshold: float = 1e-3) -> float:
-    """Largest |a - b| over cells holding at least `threshold` of the peak, relative to each cell's
-    magnitude (the band-0 value, which bounds the band-1 values of a non-negative lobe; for
-    (k, nz, ny, nx) arrays without colour the largest |coefficient|)."""
-    if a.ndim == 5:  # (3, 4, nz, ny, nx): per colour and cell
-        magnitude = np.abs(a[:, 0])[:, None]
-    else:
-        magnitude = np.abs(a).max(axis=0, keepdims=True)
-    significant = np.broadcast_to(magnitude >= threshold * magnitude.max(), a.shape)
-    diff = np.abs(a.astype(np.float64) - b) / np.maximum(np.broadcast_to(magnitude, a.shape), 1e-30)
-    return float(diff[significant].max()) if significant.any() else 0.0

@@ -12,7 +12,7 @@ import pytest
 
 from addon.engine import Settings, bake
 
-from conftest import floor_scene
+from lpv_testing import floor_scene
 
 SIDE, ALBEDO, SUN = 8.0, 0.5, 2.0
 CELL = 0.25

@@ -7,7 +7,7 @@ from addon.engine import Settings, bake
 from addon.engine import occlusion, rsm as rsm_stage
 from addon.engine.grid import grid_for
 
-from conftest import random_scene, relative_cell_difference
+from lpv_testing import random_scene, relative_cell_difference
 
 
 def receivers(seed: int, n: int = 3000):

@@ -11,7 +11,7 @@ import pytest
 from addon.engine import BakeCancelled, SceneData, SceneError, Settings, Sun, bake
 from addon.engine.grid import grid_for, make_grid
 
-from conftest import ROOT, floor_scene, random_scene
+from lpv_testing import ROOT, floor_scene, random_scene
 
 
 @pytest.mark.parametrize("backend", ["cpu", "gpu"])
@@ -35,7 +35,7 @@ def test_auto_falls_back_to_numpy_and_says_why():
     code = (
         "from addon.engine import bake, Settings\n"
         "import sys; sys.path.insert(0, 'tests')\n"
-        "from conftest import floor_scene\n"
+        "from lpv_testing import floor_scene\n"
         "v = bake(floor_scene(2.0), Settings(resolution=4, iterations=1, rsm_size=16))\n"
         "print(v.stats['backend']); print(v.stats['backend_reason'])\n"
     )
@@ -43,7 +43,7 @@ def test_auto_falls_back_to_numpy_and_says_why():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, check=True)
     backend, reason = out.stdout.strip().splitlines()
     assert backend == "cpu" and "LPV_DISABLE_GPU" in reason
-    code_gpu = "from addon.engine import bake, Settings\nimport sys; sys.path.insert(0, 'tests')\nfrom conftest import floor_scene\nbake(floor_scene(2.0), Settings(backend='gpu'))"
+    code_gpu = "from addon.engine import bake, Settings\nimport sys; sys.path.insert(0, 'tests')\nfrom lpv_testing import floor_scene\nbake(floor_scene(2.0), Settings(backend='gpu'))"
     failed = subprocess.run([sys.executable, "-c", code_gpu], cwd=ROOT, env=env, capture_output=True, text=True)
     assert failed.returncode != 0 and "GPU backend was requested" in failed.stderr
 

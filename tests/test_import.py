@@ -3,7 +3,7 @@
 import subprocess
 import sys
 
-from conftest import ROOT
+from lpv_testing import ROOT
 
 
 def test_engine_imports_without_bpy_or_moderngl():

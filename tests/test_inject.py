@@ -11,7 +11,7 @@ from addon.engine import rsm as rsm_stage
 from addon.engine.grid import make_grid
 from addon.engine.propagate import total_flux
 
-from conftest import floor_scene, random_scene, relative_cell_difference
+from lpv_testing import floor_scene, random_scene, relative_cell_difference
 
 
 def rsms_for(backend, scene, grid, size):

@@ -10,7 +10,7 @@ from addon.engine import SceneData, Settings, Sun, bake, sh
 from addon.engine import occlusion
 from addon.engine.grid import make_grid
 
-from conftest import box, quad, random_scene, relative_cell_difference
+from lpv_testing import box, quad, random_scene, relative_cell_difference
 
 
 def test_subdivision_samples_cover_each_triangle_evenly():

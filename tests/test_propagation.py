@@ -12,7 +12,7 @@ from addon.engine import sh
 from addon.engine.grid import make_grid
 from addon.engine.propagate import FACES, propagate_cpu, step_cpu, total_flux
 
-from conftest import relative_cell_difference
+from lpv_testing import relative_cell_difference
 
 DIMS = (9, 9, 9)  # (nz, ny, nx)
 

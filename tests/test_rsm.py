@@ -8,7 +8,7 @@ from addon.engine import SceneData, Sun
 from addon.engine import rsm as rsm_stage
 from addon.engine.grid import make_grid
 
-from conftest import quad, random_scene
+from lpv_testing import quad, random_scene
 
 
 def render(backend, scene, grid, size, sun_index=0):

@@ -11,7 +11,7 @@ import pytest
 from addon.engine import Settings, bake
 from sample_scenes import procedural, raycast
 
-from conftest import ROOT
+from lpv_testing import ROOT
 
 
 @pytest.mark.parametrize("name", sorted(procedural.SCENES))

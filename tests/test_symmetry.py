@@ -5,7 +5,7 @@ import pytest
 
 from addon.engine import SceneData, Settings, Sun, bake
 
-from conftest import box, quad, relative_cell_difference
+from lpv_testing import box, quad, relative_cell_difference
 
 
 def mirrored_scene() -> SceneData:

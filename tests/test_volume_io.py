@@ -5,7 +5,7 @@ import pytest
 
 from addon.engine import LightVolume, Settings, bake
 
-from conftest import random_scene
+from lpv_testing import random_scene
 
 
 def test_round_trip_is_exact(tmp_path):

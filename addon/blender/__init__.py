@@ -1,0 +1,32 @@
+"""Everything that imports bpy: extraction from the depsgraph (extract), write-back into Blender
+data (writeback), the bake pipeline shared by the button and scripts (pipeline), properties,
+operators and panels. The engine (addon.engine) never imports from here."""
+
+from __future__ import annotations
+
+
+def _modules():
+    from . import operators, panels, properties
+
+    return properties, operators, panels
+
+
+def register() -> None:
+    import bpy
+
+    properties, operators, panels = _modules()
+    properties.register()
+    for cls in operators.CLASSES + panels.CLASSES:
+        bpy.utils.register_class(cls)
+
+
+def unregister() -> None:
+    import bpy
+
+    from . import pipeline
+
+    properties, operators, panels = _modules()
+    for cls in reversed(operators.CLASSES + panels.CLASSES):
+        bpy.utils.unregister_class(cls)
+    properties.unregister()
+    pipeline.shutdown_worker()

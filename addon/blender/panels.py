@@ -1,0 +1,107 @@
+"""Panels only draw: Properties > Render, the 3D viewport's "LPV" sidebar tab, and the object's
+exclusion toggle in Properties > Object."""
+
+from __future__ import annotations
+
+import json
+
+import bpy
+
+
+def draw_lpv_settings(layout, context) -> None:
+    settings = context.scene.lpv
+    row = layout.row(align=True)
+    row.scale_y = 1.4
+    row.operator("lpv.bake", icon="LIGHT_SUN")
+    row.operator("lpv.clear", icon="X", text="Clear")
+
+    col = layout.column()
+    col.use_property_split = True
+    col.use_property_decorate = False
+    col.prop(settings, "resolution")
+    col.prop(settings, "iterations")
+    col.prop(settings, "rsm_size")
+    col.prop(settings, "occlusion")
+    col.prop(settings, "intensity")
+    col.prop(settings, "backend")
+    col.prop(settings, "reemission")
+    col.prop(settings, "bounds_mode")
+    if settings.bounds_mode == "OBJECT":
+        col.prop(settings, "bounds_object")
+    elif settings.bounds_mode == "MANUAL":
+        col.prop(settings, "bounds_min")
+        col.prop(settings, "bounds_max")
+    col.prop(settings, "output_dir")
+    draw_last_report(layout, settings.last_report)
+
+
+def draw_last_report(layout, report_json: str) -> None:
+    if not report_json:
+        return
+    try:
+        report = json.loads(report_json)
+    except ValueError:
+        return
+    box = layout.box()
+    box.label(text="Last bake", icon="INFO")
+    dims = report.get("grid", {}).get("dims", [])
+    box.label(text=f"Backend: {report.get('backend', '?')} ({report.get('device', '')})")
+    box.label(text=f"Cells: {' x '.join(map(str, dims))} = {report.get('cells', 0):,}")
+    box.label(text=f"Objects: {report.get('objects', 0)}, triangles: {report.get('triangles', 0):,}")
+    seconds = report.get("seconds", {})
+    stages = ", ".join(f"{name} {seconds[name]:.2f}" for name in ("rsm", "inject", "geometry", "propagate") if name in seconds)
+    box.label(text=f"Seconds: {stages}; total {seconds.get('total', 0.0):.2f}")
+    flux = report.get("flux", {})
+
+    def watts(key):
+        values = flux.get(key, [0.0, 0.0, 0.0])
+        return sum(values) / max(len(values), 1)
+
+    box.label(text=f"Flux injected {watts('injected'):.3g} W")
+    box.label(text=f"Occluded {watts('occluded'):.3g} W, left the volume {watts('left_grid'):.3g} W")
+    for warning in report.get("warnings", []):
+        box.label(text=warning, icon="ERROR")
+
+
+class LPV_PT_render(bpy.types.Panel):
+    bl_label = "Light Propagation Volume"
+    bl_idname = "LPV_PT_render"
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "render"
+
+    def draw(self, context):
+        draw_lpv_settings(self.layout, context)
+
+
+class LPV_PT_view3d(bpy.types.Panel):
+    bl_label = "Light Propagation Volume"
+    bl_idname = "LPV_PT_view3d"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "LPV"
+
+    def draw(self, context):
+        draw_lpv_settings(self.layout, context)
+        obj = context.active_object
+        if obj is not None and obj.type == "MESH":
+            self.layout.prop(obj, "lpv_exclude", text=f"Exclude '{obj.name}'")
+
+
+class LPV_PT_object(bpy.types.Panel):
+    bl_label = "Light Propagation Volume"
+    bl_idname = "LPV_PT_object"
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "object"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    @classmethod
+    def poll(cls, context):
+        return context.object is not None and context.object.type == "MESH"
+
+    def draw(self, context):
+        self.layout.prop(context.object, "lpv_exclude")
+
+
+CLASSES = (LPV_PT_render, LPV_PT_view3d, LPV_PT_object)

@@ -1,0 +1,115 @@
+"""One bake, the same for the button, the scripting API and headless runs:
+
+    prepare()    on the main thread: read the evaluated scene (extract.py) and the settings
+    run_engine() anywhere: the engine bake, on one persistent worker thread (its GPU context
+                 stays current there), with progress and cancellation
+    finish()     on the main thread: write the volume back into Blender (writeback.py) and keep
+                 the report in scene.lpv.last_report
+
+Nothing here changes the user's file before finish(), and finish() is transactional, so a bake
+that fails or is cancelled at any point leaves the file as it was."""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import json
+import logging
+import time
+from typing import Callable, Optional
+
+from ..engine import LightVolume, Settings, bake
+from . import extract, writeback
+
+log = logging.getLogger(__name__)
+
+_worker: Optional[concurrent.futures.ThreadPoolExecutor] = None
+
+
+def worker() -> concurrent.futures.ThreadPoolExecutor:
+    """The single engine thread. One thread, so the GPU context it creates is always current
+    where it is used, and bakes never run two at a time."""
+    global _worker
+    if _worker is None:
+        _worker = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="lpv-bake")
+    return _worker
+
+
+def shutdown_worker() -> None:
+    global _worker
+    if _worker is not None:
+        _worker.shutdown(wait=True)
+        _worker = None
+
+
+@dataclasses.dataclass
+class BakeJob:
+    scene_name: str
+    frame: int
+    extraction: extract.Extraction
+    settings: Settings
+
+
+def prepare(scene, depsgraph, overrides: Optional[dict] = None) -> BakeJob:
+    """Read the scene; raise SceneError/ValueError with a readable message if it cannot bake.
+    `overrides` replace Settings fields (the scripting API) without touching scene.lpv."""
+    extraction = extract.extract(depsgraph)
+    bounds = extract.volume_bounds(scene.lpv, extraction)
+    settings = scene.lpv.to_engine_settings(bounds)
+    if overrides:
+        unknown = set(overrides) - {f.name for f in dataclasses.fields(Settings)}
+        if unknown:
+            raise ValueError(f"unknown bake settings: {', '.join(sorted(unknown))}")
+        settings = dataclasses.replace(settings, **overrides)
+    return BakeJob(scene.name, scene.frame_current, extraction, settings)
+
+
+def run_engine(
+    job: BakeJob,
+    progress: Optional[Callable[[str, float], None]] = None,
+    should_cancel: Optional[Callable[[], bool]] = None,
+) -> concurrent.futures.Future:
+    """Start the engine bake on the worker thread; the future's result is the LightVolume."""
+    return worker().submit(bake, job.extraction.scene, job.settings, progress, should_cancel)
+
+
+def finish(scene, job: BakeJob, volume: LightVolume) -> dict:
+    """Write the volume back and record the report; returns the report."""
+    start = time.perf_counter()
+    files = writeback.write_back(scene, volume, job.frame, job.extraction.object_names)
+    report = {
+        "frame": job.frame,
+        "objects": len(job.extraction.object_names),
+        "triangles": job.extraction.triangle_count,
+        "suns": job.extraction.sun_names,
+        "warnings": job.extraction.warnings,
+        "write_back_seconds": time.perf_counter() - start,
+        "write_back": _jsonable(files),
+        **volume.stats,
+    }
+    scene.lpv.last_report = json.dumps(report)
+    log.info("LPV bake of %s frame %d: %s", scene.name, job.frame, summary_line(report))
+    return report
+
+
+def bake_scene(scene, depsgraph, overrides: Optional[dict] = None, progress=None, should_cancel=None) -> LightVolume:
+    """The whole bake, synchronously (headless runs, the scripting API, the operator's execute)."""
+    job = prepare(scene, depsgraph, overrides)
+    volume = run_engine(job, progress, should_cancel).result()
+    finish(scene, job, volume)
+    return volume
+
+
+def summary_line(report: dict) -> str:
+    seconds = report.get("seconds", {})
+    dims = report.get("grid", {}).get("dims", [])
+    injected = report.get("flux", {}).get("injected", [0.0, 0.0, 0.0])
+    return (
+        f"{report.get('backend', '?')} backend, {'x'.join(map(str, dims))} cells, "
+        f"{seconds.get('total', 0.0):.2f} s, {sum(injected) / 3.0:.3g} W injected"
+    )
+
+
+def _jsonable(value):
+    """The write-back report may hold paths and tuples: keep what JSON can say."""
+    return json.loads(json.dumps(value, default=str))

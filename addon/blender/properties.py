@@ -1,0 +1,117 @@
+"""Scene settings (`scene.lpv`) and the per-object exclusion toggle (`object.lpv_exclude`).
+
+Field names match the engine's Settings where they mean the same thing, so the scripting API's
+overrides and the panel speak one vocabulary (to_engine_settings is the only translation)."""
+
+from __future__ import annotations
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, PointerProperty, StringProperty
+
+from ..engine import Settings
+
+BACKEND_ITEMS = [
+    ("auto", "Auto", "GPU compute where an OpenGL 4.3 context can be created, otherwise numpy"),
+    ("gpu", "GPU", "moderngl compute shaders (OpenGL 4.3); fails where there is no such context"),
+    ("cpu", "CPU", "numpy; slower, runs everywhere"),
+]
+
+BOUNDS_ITEMS = [
+    ("SCENE", "Scene", "The bounding box of every baked object, with one cell to spare"),
+    ("OBJECT", "Object", "The bounding box of a chosen object (an empty or a cube that marks the volume)"),
+    ("MANUAL", "Manual", "Explicit minimum and maximum corners in world space"),
+]
+
+REEMISSION_ITEMS = [
+    ("beam", "Beam", "Light that crossed a cell face keeps the directions of that face (less diffusive)"),
+    ("cosine", "Cosine", "Kaplanyan's cosine lobe along the face normal (the classic scheme)"),
+]
+
+
+class LPV_SceneSettings(bpy.types.PropertyGroup):
+    resolution: IntProperty(
+        name="Resolution",
+        description="Cells along the longest side of the volume (cells are cubes)",
+        default=32,
+        min=1,
+        soft_max=128,
+        max=512,
+    )
+    iterations: IntProperty(
+        name="Iterations",
+        description="Propagation steps: light travels one cell per step",
+        default=32,
+        min=0,
+        soft_max=128,
+        max=10000,
+    )
+    rsm_size: IntProperty(
+        name="Shadow Map Size",
+        description="Side of the reflective shadow map in texels; every lit texel becomes a virtual light",
+        default=512,
+        min=16,
+        max=8192,
+    )
+    occlusion: BoolProperty(
+        name="Occlusion",
+        description="Let geometry block bounce light while it propagates (stops light leaking through walls)",
+        default=True,
+    )
+    intensity: FloatProperty(
+        name="Intensity",
+        description="Multiplier on the baked indirect light (1 is physically correct)",
+        default=1.0,
+        min=0.0,
+        soft_max=4.0,
+    )
+    backend: EnumProperty(name="Backend", description="Where the bake runs", items=BACKEND_ITEMS, default="auto")
+    reemission: EnumProperty(
+        name="Re-emission", description="How propagated light leaves a cell", items=REEMISSION_ITEMS, default="beam"
+    )
+    bounds_mode: EnumProperty(name="Bounds", description="What the light volume covers", items=BOUNDS_ITEMS, default="SCENE")
+    bounds_object: PointerProperty(
+        name="Bounds Object", description="The object whose bounding box the volume covers", type=bpy.types.Object
+    )
+    bounds_min: FloatVectorProperty(name="Min", description="Volume corner with the smallest coordinates", subtype="XYZ", unit="LENGTH", default=(-5.0, -5.0, 0.0))
+    bounds_max: FloatVectorProperty(name="Max", description="Volume corner with the largest coordinates", subtype="XYZ", unit="LENGTH", default=(5.0, 5.0, 5.0))
+    output_dir: StringProperty(
+        name="Output Folder",
+        description="Where the baked EXR and VDB files go (// is the folder of the .blend file)",
+        default="//lpv/",
+        subtype="DIR_PATH",
+    )
+    last_report: StringProperty(
+        name="Last Bake", description="What the last bake did (JSON, shown in the panel)", default="", options={"HIDDEN"}
+    )
+
+    def to_engine_settings(self, bounds=None) -> Settings:
+        return Settings(
+            resolution=self.resolution,
+            bounds=bounds,
+            iterations=self.iterations,
+            rsm_size=self.rsm_size,
+            occlusion=self.occlusion,
+            backend=self.backend,
+            reemission=self.reemission,
+        )
+
+
+CLASSES = (LPV_SceneSettings,)
+
+
+def register() -> None:
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    bpy.types.Scene.lpv = PointerProperty(type=LPV_SceneSettings)
+    bpy.types.Object.lpv_exclude = BoolProperty(
+        name="Exclude from LPV",
+        description="Leave this object out of the bake: it neither reflects nor blocks bounce light",
+        default=False,
+    )
+
+
+def unregister() -> None:
+    del bpy.types.Object.lpv_exclude
+    del bpy.types.Scene.lpv
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)

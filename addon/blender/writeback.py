@@ -1,0 +1,885 @@
+"""Write a baked LightVolume back into Blender: EXR atlases, the "LPV Indirect" node group, the
+material insertions that add the indirect light, and the "LPV Volume" object.
+
+Files (one set per frame, in scene.lpv.output_dir):
+    lpv_r_0001.exr, lpv_g_0001.exr, lpv_b_0001.exr   one RGBA float atlas per colour
+    lpv_volume_0001.vdb                               OpenVDB float grids for the Volume object
+
+Atlas layout. There is no 3D image node, so the nz z-slices of the grid are tiles of a 2D image,
+`columns` tiles per row, tile s at column s % columns, row s // columns (rows counted from the
+bottom, as Blender's image space counts them). Each tile holds nx * ny texels plus a one-texel
+gutter that repeats the tile's edge texels, so a bilinear footprint at a tile's last texel never
+reaches into the neighbouring tile. Texel (x, y) of slice s has its centre at
+    u = (column * (nx + 2) + 1.5 + x) / width,  v = (row * (ny + 2) + 1.5 + y) / height.
+The node group reads 'Closest' texels and does both interpolations itself (within a slice from
+2 x 2 texels, then between the two nearest slices): EEVEE samples 'Linear' images through
+mipmaps picked from screen-space UV derivatives, which jump by a tile wherever the slice changes
+and blur a seam along every slice boundary (up to 70% off, measured); 'Closest' reads level 0.
+
+Channels. Each colour's image holds that colour's 4 SH coefficients as
+    R = Y11 (x), G = Y1-1 (y), B = Y10 (z), A = Y00
+i.e. RGB is the band-1 vector in xyz order (so the node group takes one dot product with the
+normal) and alpha is band 0. Band 0 goes to alpha because it is the one coefficient that is never
+negative (it is the mean of a non-negative intensity), and image loaders treat alpha specially
+(clamping, zeroing colour where alpha is 0); where band 0 is 0 so is band 1, so nothing is lost.
+
+Scale. The files hold radiance SH, L = A * <1/P> / h^2 (addon.engine.lookup.irradiance_scale), so
+values are O(radiance) whatever the cell size, and the node group evaluates
+    E = max(0, 0.886227 L00 - 1.023327 (L1 . n)) * scene.lpv.intensity
+which is exactly lookup.irradiance_cpu. The scale, the grid and the atlas layout are stored on the
+node group as custom properties (prefix "lpv_") and as the defaults of its constant nodes.
+
+Transactions. write_back writes every file under a temporary name first, then moves the frame's
+old files aside and renames the new ones into place, then builds new datablocks under temporary
+names and only at the very end swaps them in for the old ones (ID.user_remap). If anything fails,
+every datablock change is undone, the old files are put back, and the exception propagates.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from typing import Callable, Optional
+
+import bpy
+import numpy as np
+
+from ..engine import lookup, sh
+from ..engine.grid import Grid
+
+NODE_GROUP_NAME = "LPV Indirect"
+VOLUME_OBJECT_NAME = "LPV Volume"
+
+# Every datablock and node this module creates carries this custom property, and every inserted
+# node's name starts with NODE_PREFIX, so clear() and re-bakes find exactly what was added.
+MARKER = "lpv_writeback"
+NODE_PREFIX = "LPV "
+
+COLOURS = ("r", "g", "b")
+IMAGE_NAMES = {c: f"LPV Radiance {c.upper()}" for c in COLOURS}
+# (engine SH index, atlas channel): RGB = band 1 in xyz order, A = band 0 (see module docstring).
+SH_TO_CHANNEL = ((3, 0), (1, 1), (2, 2), (0, 3))
+SH_GRID_NAMES = ("Y00", "Y1-1", "Y10", "Y11")
+REC709_LUMINANCE = (0.2126, 0.7152, 0.0722)
+PENDING_SUFFIX = " (pending)"  # names of new datablocks until they replace the old ones
+
+
+# --- atlas -------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class AtlasLayout:
+    nx: int
+    ny: int
+    nz: int
+    columns: int
+    rows: int
+
+    @staticmethod
+    def for_grid(grid: Grid) -> "AtlasLayout":
+        nx, ny, nz = grid.dims
+        # Near-square atlases stay under GPU texture size limits (16384) for grids up to ~100^3
+        # even where a single row of 100 tiles would not.
+        columns = max(1, math.ceil(math.sqrt(nz * (ny + 2) / (nx + 2))))
+        columns = min(columns, nz)
+        return AtlasLayout(nx, ny, nz, columns, math.ceil(nz / columns))
+
+    @property
+    def tile_width(self) -> int:
+        return self.nx + 2
+
+    @property
+    def tile_height(self) -> int:
+        return self.ny + 2
+
+    @property
+    def width(self) -> int:
+        return self.columns * self.tile_width
+
+    @property
+    def height(self) -> int:
+        return self.rows * self.tile_height
+
+    def tile_corner(self, z: int) -> tuple[int, int]:
+        """Pixel (column, row) of the gutter's lower-left texel of slice z, rows from the bottom."""
+        return (z % self.columns) * self.tile_width, (z // self.columns) * self.tile_height
+
+
+def atlas_from_volume(radiance_sh: np.ndarray, layout: AtlasLayout) -> list[np.ndarray]:
+    """(3, 4, nz, ny, nx) -> one float32 (height, width, 4) RGBA atlas per colour, rows from the
+    bottom (Blender's image order)."""
+    atlases = []
+    for colour in range(3):
+        texels = np.zeros((layout.nz, layout.ny, layout.nx, 4), dtype=np.float32)
+        for sh_index, channel in SH_TO_CHANNEL:
+            texels[..., channel] = radiance_sh[colour, sh_index]
+        # The gutter repeats the edge texels: 'edge' padding of y and x by one.
+        tiles = np.pad(texels, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="edge")
+        atlas = np.zeros((layout.height, layout.width, 4), dtype=np.float32)
+        for z in range(layout.nz):
+            x0, y0 = layout.tile_corner(z)
+            atlas[y0 : y0 + layout.tile_height, x0 : x0 + layout.tile_width] = tiles[z]
+        atlases.append(atlas)
+    return atlases
+
+
+def volume_from_atlas(atlases: list[np.ndarray], layout: AtlasLayout) -> np.ndarray:
+    """The inverse of atlas_from_volume (gutters dropped): -> float32 (3, 4, nz, ny, nx)."""
+    out = np.zeros((3, 4, layout.nz, layout.ny, layout.nx), dtype=np.float32)
+    for colour, atlas in enumerate(atlases):
+        for z in range(layout.nz):
+            x0, y0 = layout.tile_corner(z)
+            tile = atlas[y0 + 1 : y0 + 1 + layout.ny, x0 + 1 : x0 + 1 + layout.nx]
+            for sh_index, channel in SH_TO_CHANNEL:
+                out[colour, sh_index, z] = tile[..., channel]
+    return out
+
+
+def radiance_sh(volume) -> np.ndarray:
+    """The volume's accumulated intensity SH turned into radiance SH (what the files store)."""
+    return (volume.intensity_sh.astype(np.float64) * lookup.irradiance_scale(volume.grid)).astype(np.float32)
+
+
+# --- files -------------------------------------------------------------------------------------
+
+
+def output_directory(scene) -> str:
+    """scene.lpv.output_dir as an absolute path. '//' is the .blend file's folder; an unsaved file
+    has none, so (as Blender's own caches do) it falls back to the session's temporary folder."""
+    settings = getattr(scene, "lpv", None)
+    configured = settings.output_dir if settings is not None else "//lpv/"
+    if configured.startswith("//") and not bpy.data.filepath:
+        return os.path.join(bpy.app.tempdir, configured[2:])
+    return bpy.path.abspath(configured)
+
+
+def frame_file_names(frame: int, generation: int) -> dict[str, str]:
+    names = {c: f"lpv_{c}_{frame:04d}.exr" for c in COLOURS}
+    names["volume"] = vdb_file_name(frame, generation)
+    return names
+
+
+def vdb_file_name(frame: int, generation: int) -> str:
+    """Blender caches every .vdb it reads by path for the whole session and never re-reads it, so
+    a re-bake must not reuse a path: the name carries a generation (one per write_back) before
+    the frame number (the last digits, which Blender's sequence replaces)."""
+    return f"lpv_volume_g{generation}_{frame:04d}.vdb"
+
+
+def write_exr(path: str, rgba_bottom_up: np.ndarray) -> None:
+    import OpenEXR
+
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    # EXR scanlines run top to bottom; Blender's pixel rows run bottom to top.
+    pixels = np.ascontiguousarray(rgba_bottom_up[::-1], dtype=np.float32)
+    OpenEXR.File(header, {"RGBA": pixels}).write(path)
+
+
+def read_exr(path: str) -> np.ndarray:
+    """RGBA float32 (height, width, 4), rows from the bottom (the inverse of write_exr)."""
+    import OpenEXR
+
+    with OpenEXR.File(path) as exr:
+        return np.ascontiguousarray(exr.channels()["RGBA"].pixels[::-1], dtype=np.float32)
+
+
+def _import_openvdb():
+    bpy.utils.expose_bundled_modules()
+    import openvdb
+
+    return openvdb
+
+
+def write_vdb(path: str, radiance: np.ndarray, grid: Grid) -> list[str]:
+    """One float grid per colour and SH coefficient (radiance SH) plus 'density', the luminance of
+    the mean radiance (L00 * Y00), for display. Voxel (i, j, k) is cell (i, j, k): the transform
+    scales by the cell size and puts voxel centres on cell centres, so the object needs no matrix.
+    Returns the grid names."""
+    openvdb = _import_openvdb()
+
+    def make_grid(name: str, values_zyx: np.ndarray):
+        vdb_grid = openvdb.FloatGrid()
+        vdb_grid.name = name
+        # VDB arrays are indexed [x, y, z]. A negative tolerance keeps every voxel active (zeros
+        # included) so the grid's extent is the bake's extent.
+        vdb_grid.copyFromArray(np.ascontiguousarray(values_zyx.transpose(2, 1, 0), dtype=np.float32), tolerance=-1.0)
+        transform = openvdb.createLinearTransform(voxelSize=grid.cell_size)
+        transform.postTranslate(tuple(float(o + 0.5 * grid.cell_size) for o in grid.origin))
+        vdb_grid.transform = transform
+        return vdb_grid
+
+    mean_radiance = radiance[:, 0] * sh.Y00
+    density = sum(weight * mean_radiance[c] for c, weight in enumerate(REC709_LUMINANCE))
+    grids = [make_grid("density", density)]
+    for c, colour in enumerate(COLOURS):
+        for k, coefficient in enumerate(SH_GRID_NAMES):
+            grids.append(make_grid(f"{colour}_{coefficient}", radiance[c, k]))
+    openvdb.write(path, grids=grids)
+    return [g.name for g in grids]
+
+
+class _StagedFiles:
+    """Files written under temporary names, renamed into place together, and put back as they
+    were (old contents restored, new files removed) if the write-back fails later on."""
+
+    def __init__(self) -> None:
+        self._pending: list[tuple[str, str]] = []  # (temporary, final)
+        self._placed: list[tuple[str, Optional[str]]] = []  # (final, backup of the old file or None)
+        self._created_directories: list[str] = []  # deepest last
+        self._moved: list[tuple[str, str]] = []  # (from, to)
+        self._obsolete: list[str] = []  # deleted on commit
+
+    def make_directory(self, directory: str) -> None:
+        missing = []
+        path = os.path.abspath(directory)
+        while not os.path.isdir(path):
+            missing.append(path)
+            path = os.path.dirname(path)
+        for path in reversed(missing):
+            os.mkdir(path)
+            self._created_directories.append(path)
+
+    def stage(self, final_path: str, write: Callable[[str], object]) -> None:
+        temporary = f"{final_path}.{os.getpid()}.tmp"
+        self._pending.append((temporary, final_path))
+        write(temporary)
+
+    def move(self, source: str, destination: str) -> None:
+        os.replace(source, destination)
+        self._moved.append((source, destination))
+
+    def delete_on_commit(self, path: str) -> None:
+        self._obsolete.append(path)
+
+    def place(self) -> None:
+        for temporary, final_path in self._pending:
+            backup = None
+            if os.path.exists(final_path):
+                backup = f"{final_path}.{os.getpid()}.old"
+                os.replace(final_path, backup)
+            self._placed.append((final_path, backup))
+            os.replace(temporary, final_path)
+        self._pending.clear()
+
+    def commit(self) -> None:
+        for _, backup in self._placed:
+            if backup is not None and os.path.exists(backup):
+                os.unlink(backup)
+        for path in self._obsolete:
+            if os.path.exists(path):
+                os.unlink(path)
+        self._placed.clear()
+        self._moved.clear()
+        self._obsolete.clear()
+
+    def rollback(self) -> None:
+        for temporary, _ in self._pending:
+            if os.path.exists(temporary):
+                os.unlink(temporary)
+        for final_path, backup in reversed(self._placed):
+            if backup is not None:
+                os.replace(backup, final_path)
+            elif os.path.exists(final_path):
+                os.unlink(final_path)
+        for source, destination in reversed(self._moved):
+            os.replace(destination, source)
+        for path in reversed(self._created_directories):
+            if not os.listdir(path):
+                os.rmdir(path)
+        self._pending.clear()
+        self._placed.clear()
+        self._moved.clear()
+        self._obsolete.clear()
+        self._created_directories.clear()
+
+
+class _UndoLog:
+    """Datablock changes register how to undo themselves before they are made; rollback runs
+    them newest first."""
+
+    def __init__(self) -> None:
+        self._steps: list[Callable[[], None]] = []
+
+    def push(self, undo: Callable[[], None]) -> None:
+        self._steps.append(undo)
+
+    def rollback(self) -> None:
+        while self._steps:
+            step = self._steps.pop()
+            try:
+                step()
+            except Exception:  # keep undoing the rest; the original error is what gets raised
+                pass
+
+
+# --- frames ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SequenceFrames:
+    """How an Image Texture's ImageUser and a Volume datablock map scene frames to files.
+
+    Blender computes the image file number as clamp(frame - start + 1, 0, duration) + offset
+    (with cycling when use_cyclic), the volume's as clamp(frame - start + 1, 1, duration) + offset
+    (sequence_mode EXTEND). Both give file N at scene frame N inside the baked range; past the end
+    both hold the last file. Before the first baked frame the image clamp stops at 0, one frame
+    short, so a single baked frame is made cyclic: one file then serves every scene frame."""
+
+    start: int
+    duration: int
+    offset: int
+    cyclic: bool
+
+    @staticmethod
+    def for_frames(frames) -> "SequenceFrames":
+        first, last = min(frames), max(frames)
+        return SequenceFrames(first, last - first + 1, first - 1, cyclic=(first == last))
+
+
+def _apply_to_image_user(image_user, frames: SequenceFrames) -> None:
+    image_user.frame_start = frames.start
+    image_user.frame_duration = frames.duration
+    image_user.frame_offset = frames.offset
+    image_user.use_cyclic = frames.cyclic
+    image_user.use_auto_refresh = True
+
+
+# --- node group --------------------------------------------------------------------------------
+
+
+class _NodeBuilder:
+    """Adds nodes to a tree, links or sets their inputs, and lays them out left to right by
+    dependency depth so the group reads like the formula."""
+
+    COLUMN_WIDTH = 220.0
+    ROW_HEIGHT = 170.0
+
+    def __init__(self, tree) -> None:
+        self.tree = tree
+        self._depth: dict[str, int] = {}
+        self._rows: dict[int, int] = {}
+
+    def add(self, bl_idname: str, label: str = "", inputs: Optional[dict] = None, **properties):
+        node = self.tree.nodes.new(bl_idname)
+        node.name = NODE_PREFIX + label if label else node.name
+        node.label = label
+        for key, value in properties.items():
+            setattr(node, key, value)
+        depth = 0
+        for key, value in (inputs or {}).items():
+            socket = node.inputs[key]
+            if isinstance(value, bpy.types.NodeSocket):
+                self.tree.links.new(value, socket)
+                depth = max(depth, self._depth.get(value.node.name, 0) + 1)
+            else:
+                socket.default_value = value
+        self._place(node, depth)
+        return node
+
+    def _place(self, node, depth: int) -> None:
+        row = self._rows.get(depth, 0)
+        self._rows[depth] = row + 1
+        self._depth[node.name] = depth
+        node.location = (depth * self.COLUMN_WIDTH, -row * self.ROW_HEIGHT)
+
+    def math(self, operation: str, a, b=0.0, c=0.0, label: str = ""):
+        node = self.add("ShaderNodeMath", label or operation.title(), {0: a, 1: b, 2: c}, operation=operation)
+        return node.outputs[0]
+
+    def vector_math(self, operation: str, a, b=(0.0, 0.0, 0.0), c=(0.0, 0.0, 0.0), label: str = ""):
+        node = self.add("ShaderNodeVectorMath", label or operation.title(), {0: a, 1: b, 2: c}, operation=operation)
+        return node.outputs["Value" if operation in ("DOT_PRODUCT", "LENGTH", "DISTANCE") else "Vector"]
+
+    def mix(self, data_type: str, factor, a, b, label: str):
+        # ShaderNodeMix keeps one socket set per data type; pick the ones of this type by name.
+        node = self.tree.nodes.new("ShaderNodeMix")
+        node.data_type = data_type
+        node.clamp_factor = True
+        node.name = NODE_PREFIX + label
+        node.label = label
+        kind = {"FLOAT": "NodeSocketFloat", "VECTOR": "NodeSocketVector"}[data_type]
+        sockets = [s for s in node.inputs if s.enabled]
+        factor_socket = sockets[0]
+        a_socket, b_socket = [s for s in sockets[1:] if s.bl_idname.startswith(kind)]
+        for socket, value in ((factor_socket, factor), (a_socket, a), (b_socket, b)):
+            self.tree.links.new(value, socket)
+        depth = 1 + max(self._depth.get(v.node.name, 0) for v in (factor, a, b))
+        self._place(node, depth)
+        return next(s for s in node.outputs if s.enabled)
+
+    def separate(self, vector, label: str):
+        return self.add("ShaderNodeSeparateXYZ", label, {0: vector}).outputs
+
+    def combine(self, x, y, z, label: str):
+        return self.add("ShaderNodeCombineXYZ", label, {0: x, 1: y, 2: z}).outputs[0]
+
+
+TEXEL_CORNERS = ((0, 0), (1, 0), (0, 1), (1, 1))
+
+
+def _tile_texel(build: _NodeBuilder, slice_index, texel_xy, layout: AtlasLayout, name: str):
+    """Atlas pixel (column, row) of texel texel_xy (integers (x, y, 0)) of slice `slice_index`."""
+    # (s + 0.5) / columns keeps floor() away from an exact integer, where a GPU's approximate
+    # division could round 2.0 down to 1.9999999 and pick the wrong tile row.
+    row = build.math("FLOOR", build.math("DIVIDE", build.math("ADD", slice_index, 0.5), float(layout.columns)), label=f"{name} Row")
+    column = build.math("MULTIPLY_ADD", row, -float(layout.columns), slice_index, label=f"{name} Column")
+    tile = build.combine(column, row, 0.0, f"{name} Tile")
+    # + 1 skips the gutter.
+    first_texel = build.vector_math(
+        "MULTIPLY_ADD", tile, (float(layout.tile_width), float(layout.tile_height), 0.0), (1.0, 1.0, 0.0), label=f"{name} Tile Corner"
+    )
+    return build.vector_math("ADD", first_texel, texel_xy, label=f"{name} Texel")
+
+
+def _corner_uvs(build: _NodeBuilder, texel, layout: AtlasLayout, name: str) -> list:
+    """UVs of the centres of the 2 x 2 texels from `texel` up (TEXEL_CORNERS order). The upper
+    ones lie in the gutter at the tile's last texel, where their weight is 0."""
+    uvs = []
+    for dx, dy in TEXEL_CORNERS:
+        centre = build.vector_math("ADD", texel, (dx + 0.5, dy + 0.5, 0.0), label=f"{name} Texel {dx}{dy}")
+        uvs.append(build.vector_math("MULTIPLY", centre, (1.0 / layout.width, 1.0 / layout.height, 0.0), label=f"{name} UV {dx}{dy}"))
+    return uvs
+
+
+def _bilinear(build: _NodeBuilder, textures: list, fraction_x, fraction_y, name: str):
+    """Band 1 (vector) and band 0 (float) of the texels in TEXEL_CORNERS order, bilinearly."""
+    result = []
+    for data_type, output in (("VECTOR", "Color"), ("FLOAT", "Alpha")):
+        bottom = build.mix(data_type, fraction_x, textures[0].outputs[output], textures[1].outputs[output], f"{name} {output} Bottom")
+        top = build.mix(data_type, fraction_x, textures[2].outputs[output], textures[3].outputs[output], f"{name} {output} Top")
+        result.append(build.mix(data_type, fraction_y, bottom, top, f"{name} {output}"))
+    return result
+
+
+def _build_node_group(name: str, grid: Grid, layout: AtlasLayout, images: dict, frames: SequenceFrames, intensity: float):
+    tree = bpy.data.node_groups.new(name, "ShaderNodeTree")
+    tree[MARKER] = True
+    normal_socket = tree.interface.new_socket("Normal", in_out="INPUT", socket_type="NodeSocketVector")
+    normal_socket.hide_value = True
+    normal_socket.default_value = (0.0, 0.0, 0.0)
+    normal_socket.description = "Shading normal (world space); the geometry normal when not connected"
+    tree.interface.new_socket("Irradiance", in_out="OUTPUT", socket_type="NodeSocketColor").description = (
+        "Baked indirect irradiance in W/m^2 (albedo * Irradiance / pi is the diffuse radiance)"
+    )
+    build = _NodeBuilder(tree)
+    group_input = build.add("NodeGroupInput", "Group Input")
+    geometry = build.add("ShaderNodeNewGeometry", "Geometry")
+
+    # An unconnected group input reads its default (0, 0, 0): use the geometry normal then.
+    given = group_input.outputs["Normal"]
+    is_given = build.math("GREATER_THAN", build.vector_math("LENGTH", given, label="Normal Length"), 1e-6, label="Normal Given")
+    normal = build.mix("VECTOR", is_given, geometry.outputs["Normal"], build.vector_math("NORMALIZE", given, label="Normalize"), "Normal")
+
+    # Cell coordinates with cell centres on integers, clamped to the edge cells like the engine.
+    h = grid.cell_size
+    lookup_point = build.vector_math("MULTIPLY_ADD", normal, (0.5 * h,) * 3, geometry.outputs["Position"], label="Half Cell Along Normal")
+    cell = build.vector_math(
+        "MULTIPLY_ADD", lookup_point, (1.0 / h,) * 3, tuple(-o / h - 0.5 for o in grid.origin), label="Grid Origin"
+    )
+    cell = build.vector_math("MAXIMUM", cell, (0.0, 0.0, 0.0), label="Clamp Low")
+    cell = build.vector_math("MINIMUM", cell, tuple(float(n - 1) for n in grid.dims), label="Grid Dims")
+    cell_x, cell_y, cell_z = build.separate(cell, "Cell")[:3]
+
+    # Bilinear filtering inside a slice is done here, from four 'Closest' texels, rather than by
+    # 'Linear' image sampling: EEVEE samples 'Linear' images with mipmaps chosen from screen-space
+    # UV derivatives, and the UV jumps by a tile where the lower slice changes, so pixels along
+    # every slice boundary would read a blurred mip level (seams of tens of percent, measured).
+    cell_xy = build.combine(cell_x, cell_y, 0.0, "Cell XY")
+    texel_xy = build.vector_math("FLOOR", cell_xy, label="Texel XY")
+    fraction_x, fraction_y = build.separate(build.vector_math("SUBTRACT", cell_xy, texel_xy, label="Texel Fraction"), "Fraction")[:2]
+
+    # The two nearest slices and the fraction between them (lookup.interpolate's i0, i1, f).
+    nz = grid.dims[2]
+    lower = build.math("MINIMUM", build.math("FLOOR", cell_z, label="Floor Z"), float(max(nz - 2, 0)), label="Lower Slice")
+    upper = build.math("MINIMUM", build.math("ADD", lower, 1.0, label="Next Slice"), float(nz - 1), label="Upper Slice")
+    fraction = build.math("SUBTRACT", cell_z, lower, label="Slice Fraction")
+    slice_uvs = {
+        which: _corner_uvs(build, _tile_texel(build, index, texel_xy, layout, which), layout, which)
+        for which, index in (("Lower", lower), ("Upper", upper))
+    }
+
+    intensity_node = build.add("ShaderNodeValue", "Intensity")
+    intensity_node.outputs[0].default_value = intensity
+    irradiance = []
+    for colour in COLOURS:
+        per_slice = []
+        for which, uvs in slice_uvs.items():
+            textures = []
+            for (dx, dy), uv in zip(TEXEL_CORNERS, uvs):
+                texture = build.add(
+                    "ShaderNodeTexImage", f"{which} {colour.upper()} {dx}{dy}", {"Vector": uv}, interpolation="Closest", extension="EXTEND"
+                )
+                texture.image = images[colour]
+                _apply_to_image_user(texture.image_user, frames)
+                textures.append(texture)
+            per_slice.append(_bilinear(build, textures, fraction_x, fraction_y, f"{which} {colour.upper()}"))
+        (band1_lower, band0_lower), (band1_upper, band0_upper) = per_slice
+        band1 = build.mix("VECTOR", fraction, band1_lower, band1_upper, f"Band 1 {colour.upper()}")
+        band0 = build.mix("FLOAT", fraction, band0_lower, band0_upper, f"Band 0 {colour.upper()}")
+        # E = 0.886227 L00 - 1.023327 (L1 . n), clamped at 0 (sh.py derives both constants).
+        band1_term = build.vector_math("DOT_PRODUCT", band1, normal, label=f"Band 1 . N {colour.upper()}")
+        band0_term = build.math("MULTIPLY", band0, sh.COSINE_LOBE_BAND0, label=f"Band 0 Lobe {colour.upper()}")
+        value = build.math("MULTIPLY_ADD", band1_term, -sh.COSINE_LOBE_BAND1, band0_term, label=f"Irradiance {colour.upper()}")
+        value = build.math("MAXIMUM", value, 0.0, label=f"Clamp {colour.upper()}")
+        irradiance.append(build.math("MULTIPLY", value, intensity_node.outputs[0], label=f"Intensity {colour.upper()}"))
+    group_output = build.add("NodeGroupOutput", "Group Output", {"Irradiance": build.combine(*irradiance, "Irradiance")})
+    group_output.is_active_output = True
+
+    tree["lpv_grid_origin"] = list(grid.origin)
+    tree["lpv_cell_size"] = grid.cell_size
+    tree["lpv_dims"] = list(grid.dims)
+    tree["lpv_atlas"] = json.dumps({**asdict(layout), "width": layout.width, "height": layout.height, "gutter": 1})
+    tree["lpv_channels"] = "RGB = band 1 (Y11 x, Y1-1 y, Y10 z), A = band 0 (Y00)"
+    tree["lpv_radiance_scale"] = lookup.irradiance_scale(grid)  # file value = intensity SH * this
+    return tree
+
+
+def _group_frames(group) -> list[int]:
+    return [int(f) for f in group.get("lpv_frames", [])] if group is not None else []
+
+
+def _same_grid(group, grid: Grid) -> bool:
+    return (
+        group is not None
+        and list(group.get("lpv_dims", [])) == list(grid.dims)
+        and np.allclose(list(group.get("lpv_grid_origin", [])), grid.origin)
+        and math.isclose(group.get("lpv_cell_size", 0.0), grid.cell_size)
+    )
+
+
+# --- material insertion ------------------------------------------------------------------------
+
+
+def _is_ours(item) -> bool:
+    return bool(item.get(MARKER, False))
+
+
+def _active_outputs(tree) -> list:
+    outputs = []
+    for target in ("ALL", "EEVEE", "CYCLES"):
+        node = tree.get_output_node(target)
+        if node is not None and node not in outputs and not _is_ours(node):
+            outputs.append(node)
+    return outputs
+
+
+def _find_diffuse_bsdf(tree, outputs):
+    """The Principled or Diffuse BSDF upstream of the output's Surface (nearest first), or None."""
+    queue = [link.from_node for out in outputs for link in out.inputs["Surface"].links]
+    seen = set()
+    while queue:
+        node = queue.pop(0)
+        if node.name in seen:
+            continue
+        seen.add(node.name)
+        if node.bl_idname in ("ShaderNodeBsdfPrincipled", "ShaderNodeBsdfDiffuse"):
+            return node
+        queue.extend(link.from_node for socket in node.inputs for link in socket.links)
+    return None
+
+
+def _socket_by_identifier(sockets, identifier: str):
+    return next((s for s in sockets if s.identifier == identifier), None)
+
+
+def _insert_into_material(material, group) -> Optional[str]:
+    """Add albedo * Irradiance / pi as emission to the material's surface. Returns None when done,
+    else why the material was left alone."""
+    tree = material.node_tree
+    if tree is None:
+        return "no node tree"
+    outputs = _active_outputs(tree)
+    if not outputs:
+        return "no material output"
+    bsdf = _find_diffuse_bsdf(tree, outputs)
+    if bsdf is None:
+        return "no Principled or Diffuse BSDF feeds the surface"
+
+    # Written before any change, so a failure part way leaves a record that removal can follow.
+    record = {
+        "active_node": tree.nodes.active.name if tree.nodes.active is not None else "",
+        "outputs": [
+            {
+                "node": out.name,
+                "from_node": link.from_node.name if link else "",
+                "from_socket": link.from_socket.identifier if link else "",
+            }
+            for out in outputs
+            for link in [out.inputs["Surface"].links[0] if out.inputs["Surface"].links else None]
+        ],
+    }
+    cycles = getattr(material, "cycles", None)
+    if cycles is not None:
+        # Cycles treats emissive surfaces as lights and would light other surfaces with the baked
+        # indirect light (counting it twice); the emission must only be seen, never sampled.
+        record["emission_sampling"] = cycles.emission_sampling
+    material[MARKER] = json.dumps(record)
+    if cycles is not None:
+        cycles.emission_sampling = "NONE"
+
+    def add(bl_idname: str, label: str, location):
+        node = tree.nodes.new(bl_idname)
+        node[MARKER] = True
+        node.name = node.label = NODE_PREFIX + label
+        node.location = location
+        node.parent = frame
+        return node
+
+    x, y = outputs[0].location.x, outputs[0].location.y - 350.0
+    frame = tree.nodes.new("NodeFrame")
+    frame[MARKER] = True
+    frame.name = NODE_PREFIX + "Indirect Light"
+    frame.label = "LPV Indirect Light (baked, removed by Clear)"
+    group_node = add("ShaderNodeGroup", "Indirect", (x - 700.0, y))
+    group_node.node_tree = group
+    normal_input = bsdf.inputs["Normal"]
+    if normal_input.is_linked:
+        tree.links.new(normal_input.links[0].from_socket, group_node.inputs["Normal"])
+
+    albedo_input = bsdf.inputs["Base Color" if bsdf.bl_idname == "ShaderNodeBsdfPrincipled" else "Color"]
+    if albedo_input.is_linked:
+        albedo = albedo_input.links[0].from_socket
+    else:
+        albedo_node = add("ShaderNodeRGB", "Albedo", (x - 700.0, y - 200.0))
+        albedo_node.outputs[0].default_value = albedo_input.default_value
+        albedo = albedo_node.outputs[0]
+
+    multiply = add("ShaderNodeMix", "Albedo x Irradiance", (x - 450.0, y))
+    multiply.data_type = "RGBA"
+    multiply.blend_type = "MULTIPLY"
+    multiply.inputs["Factor"].default_value = 1.0
+    colour_inputs = [s for s in multiply.inputs if s.enabled and s.bl_idname.startswith("NodeSocketColor")]
+    tree.links.new(albedo, colour_inputs[0])
+    tree.links.new(group_node.outputs["Irradiance"], colour_inputs[1])
+    emission = add("ShaderNodeEmission", "Emission", (x - 250.0, y))
+    tree.links.new(next(s for s in multiply.outputs if s.enabled), emission.inputs["Color"])
+    # Diffuse radiance of irradiance E is albedo * E / pi.
+    emission.inputs["Strength"].default_value = 1.0 / math.pi
+
+    for out in outputs:
+        surface = out.inputs["Surface"]
+        original = surface.links[0].from_socket if surface.links else None
+        add_shader = add("ShaderNodeAddShader", f"Add Indirect ({out.name})", (x, y + 150.0))
+        if original is not None:
+            tree.links.new(original, add_shader.inputs[0])
+        tree.links.new(emission.outputs[0], add_shader.inputs[1])
+        tree.links.new(add_shader.outputs[0], surface)
+    _restore_active_node(tree, record["active_node"])
+    return None
+
+
+def _restore_active_node(tree, name: str) -> None:
+    # New nodes become active; the user's active node is part of the state clear() restores.
+    if name in tree.nodes:
+        tree.nodes.active = tree.nodes[name]
+
+
+def _remove_from_material(material) -> bool:
+    """Remove every inserted node and restore the Surface links and active node. Returns whether
+    the material had an insertion."""
+    record_text = material.get(MARKER)
+    tree = material.node_tree
+    if record_text is None and (tree is None or not any(_is_ours(n) for n in tree.nodes)):
+        return False
+    if tree is not None:
+        for node in [n for n in tree.nodes if _is_ours(n)]:
+            tree.nodes.remove(node)
+        record = json.loads(record_text) if record_text else {"outputs": [], "active_node": ""}
+        for entry in record["outputs"]:
+            out, source = tree.nodes.get(entry["node"]), tree.nodes.get(entry["from_node"])
+            socket = _socket_by_identifier(source.outputs, entry["from_socket"]) if source is not None else None
+            if out is not None and socket is not None:
+                tree.links.new(socket, out.inputs["Surface"])
+        _restore_active_node(tree, record["active_node"])
+        if "emission_sampling" in record and getattr(material, "cycles", None) is not None:
+            material.cycles.emission_sampling = record["emission_sampling"]
+    if record_text is not None:
+        del material[MARKER]
+    return True
+
+
+def _materials_of(object_names) -> list:
+    """Unique materials of the named objects, in first-seen order (a shared material once)."""
+    materials = []
+    for name in object_names:
+        obj = bpy.data.objects.get(name)
+        if obj is None:
+            continue
+        for slot in obj.material_slots:
+            if slot.material is not None and slot.material not in materials:
+                materials.append(slot.material)
+    return materials
+
+
+# --- datablocks --------------------------------------------------------------------------------
+
+
+def _load_image(name: str, path: str):
+    image = bpy.data.images.load(path, check_existing=False)
+    image.name = name
+    image[MARKER] = True
+    image.source = "SEQUENCE"
+    image.colorspace_settings.name = "Non-Color"
+    image.alpha_mode = "CHANNEL_PACKED"
+    image.use_half_precision = False  # band-1 differences need float precision, not half's 11 bits
+    image.filepath = bpy.path.relpath(path) if bpy.data.filepath else path
+    return image
+
+
+def _load_volume_data(name: str, path: str, frames: SequenceFrames):
+    data = bpy.data.volumes.new(name)
+    data[MARKER] = True
+    data.filepath = bpy.path.relpath(path) if bpy.data.filepath else path
+    # Load (and so check) this frame's file before making it a sequence: an original datablock's
+    # sequence frame is only set during depsgraph evaluation, so load() would look for frame 0.
+    if not data.grids.load():
+        message = data.grids.error_message
+        bpy.data.volumes.remove(data)
+        raise RuntimeError(f"Blender could not load {path}: {message}")
+    data.is_sequence = True
+    data.frame_start = frames.start
+    data.frame_duration = frames.duration
+    data.frame_offset = frames.offset
+    data.sequence_mode = "EXTEND"
+    return data
+
+
+def _replace(old, new, final_name: str, collection) -> None:
+    """Point every user of `old` at `new`, remove `old`, and give `new` the final name."""
+    if old is not None:
+        old.user_remap(new)
+        collection.remove(old)
+    new.name = final_name
+
+
+def _existing(collection, name: str):
+    item = collection.get(name)
+    return item if item is not None and _is_ours(item) else None
+
+
+def write_back(scene, volume, frame: int, object_names: list[str]) -> dict:
+    """Write the frame's files and (re)create the datablocks that show the volume; see the module
+    docstring. Returns a report: files, image names, node group, volume object, materials."""
+    started = time.perf_counter()
+    grid = volume.grid
+    layout = AtlasLayout.for_grid(grid)
+    radiance = radiance_sh(volume)
+    if not np.all(np.isfinite(radiance)):
+        raise ValueError("the light volume holds NaN or infinite values")
+    settings = getattr(scene, "lpv", None)
+    intensity = float(settings.intensity) if settings is not None else 1.0
+
+    old_group = _existing(bpy.data.node_groups, NODE_GROUP_NAME)
+    # A sequence shares one grid: the node group decodes every frame's atlas the same way.
+    frames_baked = sorted(set((_group_frames(old_group) if _same_grid(old_group, grid) else []) + [int(frame)]))
+    frames = SequenceFrames.for_frames(frames_baked)
+
+    directory = output_directory(scene)
+    old_volume_data = _existing(bpy.data.volumes, VOLUME_OBJECT_NAME)
+    old_generation = int(old_volume_data.get("lpv_generation", 0)) if old_volume_data is not None else 0
+    generation = old_generation + 1
+    paths = {key: os.path.join(directory, name) for key, name in frame_file_names(frame, generation).items()}
+
+    files = _StagedFiles()
+    undo = _UndoLog()
+    try:
+        files.make_directory(directory)
+        for colour, atlas in zip(COLOURS, atlas_from_volume(radiance, layout)):
+            files.stage(paths[colour], lambda tmp, atlas=atlas: write_exr(tmp, atlas))
+        grid_names: list[str] = []
+        files.stage(paths["volume"], lambda tmp: grid_names.extend(write_vdb(tmp, radiance, grid)))
+        files.place()
+        # The other frames of the sequence move to this generation's names; this frame's old file
+        # goes once the new one is in use.
+        for other in frames_baked:
+            old_path = os.path.join(directory, vdb_file_name(other, old_generation))
+            if other != frame and os.path.exists(old_path):
+                files.move(old_path, os.path.join(directory, vdb_file_name(other, generation)))
+        files.delete_on_commit(os.path.join(directory, vdb_file_name(frame, old_generation)))
+
+        images = {}
+        for colour in COLOURS:
+            images[colour] = _load_image(IMAGE_NAMES[colour] + PENDING_SUFFIX, paths[colour])
+            undo.push(lambda image=images[colour]: bpy.data.images.remove(image))
+        group = _build_node_group(NODE_GROUP_NAME + PENDING_SUFFIX, grid, layout, images, frames, intensity)
+        undo.push(lambda: bpy.data.node_groups.remove(group))
+        group["lpv_frames"] = frames_baked
+
+        volume_data = _load_volume_data(VOLUME_OBJECT_NAME + PENDING_SUFFIX, paths["volume"], frames)
+        undo.push(lambda: bpy.data.volumes.remove(volume_data))
+        volume_data["lpv_generation"] = generation
+        volume_object = _existing(bpy.data.objects, VOLUME_OBJECT_NAME)
+        if volume_object is None:
+            volume_object = bpy.data.objects.new(VOLUME_OBJECT_NAME, volume_data)
+            volume_object[MARKER] = True
+            undo.push(lambda: bpy.data.objects.remove(volume_object))
+            # A display aid: it would fog F12 renders, and the indirect light is in the materials.
+            volume_object.hide_render = True
+            volume_object.display_type = "WIRE"
+            scene.collection.objects.link(volume_object)
+
+        touched, skipped = [], {}
+        for material in _materials_of(object_names):
+            # A re-bake rebuilds the insertion from scratch, so it can never be inserted twice; the
+            # insertion is a function of the untouched material, so undo rebuilds it as it was.
+            had_insertion = _remove_from_material(material)
+
+            def undo_material(material=material, had_insertion=had_insertion):
+                _remove_from_material(material)
+                if had_insertion and old_group is not None:
+                    _insert_into_material(material, old_group)
+
+            undo.push(undo_material)
+            reason = _insert_into_material(material, group)
+            if reason is None:
+                touched.append(material.name)
+            else:
+                skipped[material.name] = reason
+
+        # The swap: nothing above touched the old datablocks' users, and nothing here can fail
+        # short of Blender itself failing.
+        displaced_data = volume_object.data if volume_object.data is not volume_data else None
+        _replace(displaced_data, volume_data, VOLUME_OBJECT_NAME, bpy.data.volumes)
+        _replace(old_group, group, NODE_GROUP_NAME, bpy.data.node_groups)
+        for colour in COLOURS:
+            _replace(_existing(bpy.data.images, IMAGE_NAMES[colour]), images[colour], IMAGE_NAMES[colour], bpy.data.images)
+    except BaseException:
+        undo.rollback()
+        files.rollback()
+        raise
+    files.commit()
+
+    return {
+        "frame": int(frame),
+        "frames_in_sequence": frames_baked,
+        "output_dir": directory,
+        "files": {"exr": [paths[c] for c in COLOURS], "vdb": paths["volume"]},
+        "images": [IMAGE_NAMES[c] for c in COLOURS],
+        "node_group": NODE_GROUP_NAME,
+        "volume_object": VOLUME_OBJECT_NAME,
+        "vdb_grids": grid_names,
+        "atlas": {**asdict(layout), "width": layout.width, "height": layout.height},
+        "materials": touched,
+        "materials_skipped": skipped,
+        "seconds": time.perf_counter() - started,
+    }
+
+
+def clear(scene) -> dict:
+    """Undo every write_back: remove the inserted nodes (restoring the Surface links), the node
+    group, the images, the Volume object and its data. Files on disk are kept."""
+    started = time.perf_counter()
+    materials = [m.name for m in bpy.data.materials if _remove_from_material(m)]
+    removed = {"materials": materials}
+    for key, collection in (("objects", bpy.data.objects), ("node_groups", bpy.data.node_groups), ("images", bpy.data.images), ("volumes", bpy.data.volumes)):
+        ours = [item for item in collection if _is_ours(item)]
+        removed[key] = [item.name for item in ours]
+        for item in ours:
+            collection.remove(item)
+    removed["files_kept"] = output_directory(scene)
+    removed["note"] = "files on disk are not deleted"
+    removed["seconds"] = time.perf_counter() - started
+    return removed

@@ -1,0 +1,107 @@
+"""The artist's path end to end on a sample .blend: Bake LPV and Clear LPV through bpy.ops, the
+scripting API, renders in EEVEE and Cycles that gain light only bounce light can bring, and
+errors that reach the user as one line and change nothing."""
+
+from __future__ import annotations
+
+import json
+
+import bpy
+import numpy as np
+import pytest
+
+import addon
+from addon import api
+from addon.blender import writeback
+from blender_testing import render_to_array
+from lpv_testing import ROOT
+
+SAMPLE = ROOT / "sample_scenes" / "cornell_open.blend"
+
+
+@pytest.fixture
+def sample(tmp_path):
+    bpy.ops.wm.open_mainfile(filepath=str(SAMPLE))
+    addon.register()
+    scene = bpy.context.scene
+    scene.lpv.output_dir = str(tmp_path / "lpv") + "/"
+    scene.lpv.resolution = 16
+    scene.lpv.iterations = 12
+    scene.lpv.rsm_size = 256
+    scene.lpv.bounds_mode = "OBJECT"
+    scene.lpv.bounds_object = bpy.data.objects["LPV Bounds"]
+    yield scene
+    addon.unregister()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+
+
+def small_render_settings(scene) -> None:
+    scene.render.resolution_x, scene.render.resolution_y = 64, 48
+    scene.render.resolution_percentage = 100
+    scene.render.image_settings.file_format = "OPEN_EXR"
+    scene.render.image_settings.color_depth = "32"
+    scene.view_settings.view_transform = "Standard"
+
+
+def test_bake_then_clear_through_the_operators(sample):
+    scene = sample
+    assert bpy.ops.lpv.bake() == {"FINISHED"}
+    report = json.loads(scene.lpv.last_report)
+    assert report["backend"] in ("gpu", "cpu") and report["cells"] == 16 * 16 * 12
+    assert report["objects"] > 0 and report["triangles"] > 0
+    assert writeback.NODE_GROUP_NAME in bpy.data.node_groups
+    assert writeback.VOLUME_OBJECT_NAME in bpy.data.objects
+    assert all(name in bpy.data.images for name in writeback.IMAGE_NAMES.values())
+    assert bpy.data.images[writeback.IMAGE_NAMES["r"]].source == "SEQUENCE"
+    assert bpy.ops.lpv.clear() == {"FINISHED"}
+    assert writeback.NODE_GROUP_NAME not in bpy.data.node_groups
+    assert writeback.VOLUME_OBJECT_NAME not in bpy.data.objects
+    assert scene.lpv.last_report == ""
+
+
+def test_scripting_api_runs_the_same_bake_with_overrides(sample):
+    scene = sample
+    volume = api.bake(scene, resolution=8, iterations=4, backend="cpu")
+    assert volume.stats["backend"] == "cpu" and volume.stats["iterations"] == 4
+    assert scene.lpv.resolution == 16  # overrides apply to that bake only
+    assert json.loads(scene.lpv.last_report)["iterations"] == 4
+    assert writeback.NODE_GROUP_NAME in bpy.data.node_groups
+    with pytest.raises(ValueError, match="unknown bake settings"):
+        api.bake(scene, resolutoin=8)
+
+
+def test_errors_are_one_line_and_change_nothing(sample):
+    scene = sample
+    for light in [o for o in bpy.data.objects if o.type == "LIGHT"]:
+        bpy.data.objects.remove(light)
+    materials_before = {m.name: len(m.node_tree.nodes) for m in bpy.data.materials if m.node_tree}
+    with pytest.raises(RuntimeError, match="no sun lamp"):
+        bpy.ops.lpv.bake()
+    assert writeback.NODE_GROUP_NAME not in bpy.data.node_groups
+    assert {m.name: len(m.node_tree.nodes) for m in bpy.data.materials if m.node_tree} == materials_before
+
+
+@pytest.mark.parametrize("engine", ["CYCLES", "BLENDER_EEVEE"])
+def test_renders_gain_bounce_light_and_clear_gives_them_back(sample, tmp_path, engine):
+    scene = sample
+    small_render_settings(scene)
+    if engine == "CYCLES":
+        # Cycles would add its own bounce light: with no bounces the LPV is the only indirect light.
+        scene.cycles.max_bounces = 0
+        scene.cycles.samples = 4
+        scene.cycles.use_denoising = False
+    else:
+        scene.eevee.taa_render_samples = 4
+    before, _ = render_to_array(scene, engine, str(tmp_path / "before.exr"), configure=False)
+    assert bpy.ops.lpv.bake() == {"FINISHED"}
+    after, _ = render_to_array(scene, engine, str(tmp_path / "after.exr"), configure=False)
+    bpy.ops.lpv.clear()
+    cleared, _ = render_to_array(scene, engine, str(tmp_path / "cleared.exr"), configure=False)
+
+    shadow = before.sum(axis=-1) < 1e-4  # what the sun does not reach (walls in shadow, corners)
+    assert shadow.mean() > 0.05
+    gained = after.sum(axis=-1)[shadow].mean()
+    print(f"\n{engine}: {shadow.sum()} shadowed pixels, mean RGB sum {gained:.4f} after the bake")
+    assert gained > 1e-3
+    assert np.all(after.sum(axis=-1) >= before.sum(axis=-1) - 1e-3)  # bounce light only adds
+    np.testing.assert_allclose(cleared, before, atol=1e-6)
