@@ -1,19 +1,28 @@
-"""The main job: bake every sample scene with the engine and render it before and after the bake.
+"""The main job: bake every sample scene headless and render it before and after the bake.
 
-    .venv/bin/python scripts/main_job.py [--scene NAME] [--backend auto|gpu|cpu] [--output out/]
+    .venv/bin/python scripts/main_job.py [--scene NAME] [--renderer eevee|cycles|raycast]
+                                         [--backend auto|gpu|cpu] [--output out/]
+
+With the default renderer (eevee; cycles likewise) each sample_scenes/<scene>.blend is opened in
+Blender (the bpy module), the add-on is registered, "Bake LPV" runs exactly as the button would
+(bounds = the scene's "LPV Bounds" empty), and Blender renders the camera before the bake and
+after it. Cycles renders with no light bounces of its own, so the LPV is its only indirect light.
+The raycast renderer skips Blender: it bakes sample_scenes/procedural.py with the engine and
+renders with the numpy ray caster (sample_scenes/raycast.py), adding an indirect-only image.
 
 For each scene it writes, into the output folder:
     <scene>_before.png    direct sun only
     <scene>_after.png     direct sun + the light volume's indirect light, same exposure as before
-    <scene>_indirect.png  the indirect irradiance alone, in false colour with a scale in W/m^2
+    <scene>_indirect.png  (raycast only) the indirect irradiance in false colour, W/m^2
     <scene>.npz           the baked LightVolume (LightVolume.load reads it back)
-and prints one line per scene: backend, seconds per bake stage, flux injected, and the ratio of
-mean indirect to mean direct irradiance over the pixels that see a surface.
+    <scene>_lpv/          (eevee, cycles) the baked EXR and VDB files the renders read
+and prints one line per scene: renderer, backend, seconds per bake stage, flux injected.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -34,16 +43,19 @@ BAKE_ITERATIONS = 32
 RSM_SIZE = 512
 
 
-def run_scene(sample: SampleScene, backend: str, output: Path) -> str:
-    """Bake, render and save one scene; returns its summary line."""
-    settings = Settings(
-        resolution=BAKE_RESOLUTION,
-        iterations=BAKE_ITERATIONS,
-        rsm_size=RSM_SIZE,
-        bounds=sample.bounds,
-        backend=backend,
-    )
-    volume = bake(sample.scene, settings)
+def bake_settings(bounds, backend: str) -> Settings:
+    return Settings(resolution=BAKE_RESOLUTION, iterations=BAKE_ITERATIONS, rsm_size=RSM_SIZE, bounds=bounds, backend=backend)
+
+
+def stage_summary(stats: dict) -> str:
+    stage_seconds = " ".join(f"{stage}={stats['seconds'][stage]:.2f}s" for stage in STAGES)
+    injected = " ".join(f"{watts:.3f}" for watts in stats["flux"]["injected"])
+    return f"backend={stats['backend']} {stage_seconds} bake={stats['seconds']['total']:.2f}s flux_injected_rgb=({injected}) W"
+
+
+def run_scene_raycast(sample: SampleScene, backend: str, output: Path) -> str:
+    """Bake procedural.py's geometry with the engine and render it with the numpy ray caster."""
+    volume = bake(sample.scene, bake_settings(sample.bounds, backend))
     volume.save(output / f"{sample.name}.npz")
 
     render_start = time.perf_counter()
@@ -65,22 +77,53 @@ def run_scene(sample: SampleScene, backend: str, output: Path) -> str:
         title=f"{sample.name}: light volume only",
     )
     render_seconds = time.perf_counter() - render_start
-
-    stats = volume.stats
-    stage_seconds = " ".join(f"{stage}={stats['seconds'][stage]:.2f}s" for stage in STAGES)
-    injected = " ".join(f"{watts:.3f}" for watts in stats["flux"]["injected"])
     mean_direct = raycast.luminance(direct[hits.hit]).mean() if hits.hit.any() else 0.0
     mean_indirect = raycast.luminance(indirect[hits.hit]).mean() if hits.hit.any() else 0.0
     ratio = mean_indirect / mean_direct if mean_direct > 0.0 else float("nan")
+    return f"{sample.name}: renderer=raycast {stage_summary(volume.stats)} indirect/direct={ratio:.3f} render={render_seconds:.2f}s"
+
+
+def run_scene_blender(name: str, renderer: str, backend: str, output: Path) -> str:
+    """Open the sample .blend, bake it with the add-on's operator, render before and after."""
+    import bpy  # only this path needs Blender
+
+    import addon
+    from addon.blender import pipeline
+
+    bpy.ops.wm.open_mainfile(filepath=str(REPO_ROOT / "sample_scenes" / f"{name}.blend"))
+    addon.register()
+    try:
+        scene = bpy.context.scene
+        lpv = scene.lpv
+        lpv.resolution, lpv.iterations, lpv.rsm_size, lpv.backend = BAKE_RESOLUTION, BAKE_ITERATIONS, RSM_SIZE, backend
+        lpv.bounds_mode, lpv.bounds_object = "OBJECT", bpy.data.objects["LPV Bounds"]
+        lpv.output_dir = str(output / f"{name}_lpv") + os.sep
+        scene.render.engine = "CYCLES" if renderer == "cycles" else "BLENDER_EEVEE"
+        if renderer == "cycles":
+            scene.cycles.max_bounces = 0  # the LPV is the only indirect light
+            scene.cycles.samples = 32
+        scene.render.image_settings.file_format = "PNG"
+        seconds = {}
+        for label in ("before", "after"):
+            if label == "after":
+                volume = pipeline.bake_scene(scene, bpy.context.evaluated_depsgraph_get())
+                volume.save(output / f"{name}.npz")
+            scene.render.filepath = str(output / f"{name}_{label}.png")
+            start = time.perf_counter()
+            bpy.ops.render.render(write_still=True)
+            seconds[label] = time.perf_counter() - start
+    finally:
+        addon.unregister()
     return (
-        f"{sample.name}: backend={stats['backend']} {stage_seconds} bake={stats['seconds']['total']:.2f}s "
-        f"flux_injected_rgb=({injected}) W indirect/direct={ratio:.3f} render={render_seconds:.2f}s"
+        f"{name}: renderer={renderer} {stage_summary(volume.stats)} "
+        f"render_before={seconds['before']:.1f}s render_after={seconds['after']:.1f}s"
     )
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scene", choices=sorted(SCENES), help="bake only this scene (default: all)")
+    parser.add_argument("--renderer", choices=("eevee", "cycles", "raycast"), default="eevee")
     parser.add_argument("--backend", choices=BACKENDS, default="auto")
     parser.add_argument("--output", type=Path, default=REPO_ROOT / "out")
     args = parser.parse_args(argv)
@@ -90,7 +133,11 @@ def main(argv=None) -> int:
     try:
         args.output.mkdir(parents=True, exist_ok=True)
         for current in names:
-            print(run_scene(load(current), args.backend, args.output), flush=True)
+            if args.renderer == "raycast":
+                line = run_scene_raycast(load(current), args.backend, args.output)
+            else:
+                line = run_scene_blender(current, args.renderer, args.backend, args.output)
+            print(line, flush=True)
     except Exception as exc:  # the job's contract: one line, non-zero exit status
         where = f" ({current})" if current else ""
         message = " ".join(str(exc).split())  # keep it to one line

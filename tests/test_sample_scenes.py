@@ -33,15 +33,26 @@ def test_scene_bakes_and_bounce_light_only_adds(name):
     assert (raycast.luminance(indirect)[shadowed] > 0.0).any()
 
 
-def test_main_job_writes_its_files_and_fails_with_one_line(tmp_path):
-    job = [sys.executable, str(ROOT / "scripts" / "main_job.py"), "--scene", "cornell_open", "--backend", "cpu"]
-    done = subprocess.run(job + ["--output", str(tmp_path)], capture_output=True, text=True, timeout=600)
+def run_main_job(*args):
+    job = [sys.executable, str(ROOT / "scripts" / "main_job.py"), "--scene", "cornell_open", "--backend", "cpu", *args]
+    return subprocess.run(job, capture_output=True, text=True, timeout=900)
+
+
+@pytest.mark.parametrize("renderer", ["raycast", "cycles"])
+def test_main_job_writes_its_files(tmp_path, renderer):
+    done = run_main_job("--renderer", renderer, "--output", str(tmp_path))
     assert done.returncode == 0, done.stderr
-    for suffix in ("_before.png", "_after.png", "_indirect.png", ".npz"):
+    suffixes = ("_before.png", "_after.png", ".npz") + (("_indirect.png",) if renderer == "raycast" else ())
+    for suffix in suffixes:
         assert (tmp_path / f"cornell_open{suffix}").stat().st_size > 0
-    assert "cornell_open: backend=cpu" in done.stdout
+    assert f"cornell_open: renderer={renderer} backend=cpu" in done.stdout
+    if renderer == "cycles":  # the renders read the files the bake wrote
+        assert list((tmp_path / "cornell_open_lpv").glob("*.exr"))
+
+
+def test_main_job_fails_with_one_line(tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("not a folder")
-    failed = subprocess.run(job + ["--output", str(blocker)], capture_output=True, text=True, timeout=600)
+    failed = run_main_job("--renderer", "raycast", "--output", str(blocker))
     assert failed.returncode != 0
     assert len(failed.stderr.strip().splitlines()) == 1 and "main_job failed" in failed.stderr
