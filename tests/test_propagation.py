@@ -108,20 +108,24 @@ def random_state(seed: int, dims=(6, 7, 8)) -> np.ndarray:
     return (lobes[None] * flux[:, None] / math.pi).astype(np.float32)
 
 
+def random_transmittance(seed: int, dims, lowest: float) -> list[np.ndarray]:
+    """Transmittances of the interior faces normal to x, y, z of a (nz, ny, nx) grid."""
+    rng = np.random.default_rng(seed)
+    shapes = []
+    for array_axis in (2, 1, 0):  # x, y, z faces: that array axis is one shorter
+        shape = list(dims)
+        shape[array_axis] -= 1
+        shapes.append(shape)
+    return [rng.uniform(lowest, 1.0, [5] + shape).astype(np.float32) for shape in shapes]
+
+
 @pytest.mark.parametrize("reemission", ["beam", "cosine"])
 @pytest.mark.parametrize("occlusion", [False, True])
 def test_gpu_propagation_matches_cpu(cpu, gpu, occlusion, reemission):
     injected = random_state(7)
     nz, ny, nx = injected.shape[2:]
     grid = make_grid((0, 0, 0), (nx, ny, nz), (nx, ny, nz))
-    rng = np.random.default_rng(3)
-    transmittance = None
-    if occlusion:
-        transmittance = [
-            rng.uniform(0.3, 1.0, (5, nz, ny, nx - 1)).astype(np.float32),
-            rng.uniform(0.3, 1.0, (5, nz, ny - 1, nx)).astype(np.float32),
-            rng.uniform(0.3, 1.0, (5, nz - 1, ny, nx)).astype(np.float32),
-        ]
+    transmittance = random_transmittance(3, (nz, ny, nx), lowest=0.3) if occlusion else None
     expected = cpu.propagate(injected, transmittance, grid, 6, reemission)
     buffers = [gpu.upload_grid(t) for t in transmittance] if occlusion else None
     got = gpu.propagate(gpu.upload_grid(injected), buffers, grid, 6, reemission)
@@ -145,15 +149,7 @@ def test_conservation_holds_for_any_grid_and_state(seed, dims, occlusion, reemis
     # Any non-negative state in any grid shape (one-cell and flat grids included), with or
     # without occlusion: in = out + occluded + left, and nothing becomes negative flux or NaN.
     state = random_state(seed, dims)
-    rng = np.random.default_rng(seed)
-    nz, ny, nx = dims
-    transmittance = None
-    if occlusion:
-        transmittance = [
-            rng.uniform(0.0, 1.0, (5, nz, ny, nx - 1)).astype(np.float32),
-            rng.uniform(0.0, 1.0, (5, nz, ny - 1, nx)).astype(np.float32),
-            rng.uniform(0.0, 1.0, (5, nz - 1, ny, nx)).astype(np.float32),
-        ]
+    transmittance = random_transmittance(seed, dims, lowest=0.0) if occlusion else None
     before = total_flux(state)
     new, occluded, left, _ = step_cpu(state, transmittance, reemission)
     assert np.all(np.isfinite(new))
