@@ -22,6 +22,12 @@ BOUNDS_ITEMS = [
     ("MANUAL", "Manual", "Explicit minimum and maximum corners in world space"),
 ]
 
+FRAME_MODE_ITEMS = [
+    ("CURRENT", "Current Frame", "Bake the current frame only"),
+    ("SCENE", "Scene Range", "Bake every frame of the scene's frame range"),
+    ("CUSTOM", "Custom Range", "Bake the frames from Start to End"),
+]
+
 REEMISSION_ITEMS = [
     ("beam", "Beam", "Light that crossed a cell face keeps the directions of that face (less diffusive)"),
     ("cosine", "Cosine", "Kaplanyan's cosine lobe along the face normal (the classic scheme)"),
@@ -79,6 +85,33 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
         description="Where the baked EXR and VDB files go (// is the folder of the .blend file)",
         default="//lpv/",
         subtype="DIR_PATH",
+    )
+    frame_mode: EnumProperty(
+        name="Frames",
+        description="Which frames Bake LPV bakes",
+        items=FRAME_MODE_ITEMS,
+        default="CURRENT",
+    )
+    frame_start: IntProperty(name="Start", description="First frame of a custom range", default=1, min=0)
+    frame_end: IntProperty(name="End", description="Last frame of a custom range", default=250, min=0)
+    bake_on_render: BoolProperty(
+        name="Bake on Render",
+        description="Before each rendered frame (F12, Ctrl F12, command line), bake it if its bake is missing or stale",
+        default=False,
+    )
+    auto_update: BoolProperty(
+        name="Auto Update",
+        description="Re-bake at the preview settings when the sun or an object changes, then refine in idle moments",
+        default=False,
+    )
+    preview_resolution: IntProperty(
+        name="Preview Resolution", description="Cells along the longest side for the quick auto-update bake", default=16, min=1, max=512
+    )
+    preview_iterations: IntProperty(
+        name="Preview Iterations", description="Propagation steps of the quick auto-update bake", default=8, min=0, max=10000
+    )
+    preview_rsm_size: IntProperty(
+        name="Preview Shadow Map Size", description="Shadow map side of the quick auto-update bake", default=256, min=16, max=8192
     )
     last_report: StringProperty(
         name="Last Bake", description="What the last bake did (JSON, shown in the panel)", default="", options={"HIDDEN"}
