@@ -18,13 +18,23 @@ def register() -> None:
     properties.register()
     for cls in operators.CLASSES + panels.CLASSES:
         bpy.utils.register_class(cls)
+    from . import preview
+
+    preview.register()
+    from . import frames
+
+    frames.register()
 
 
 def unregister() -> None:
     import bpy
 
-    from . import pipeline
+    from . import frames, pipeline
 
+    frames.unregister()
+    from . import preview
+
+    preview.unregister()
     properties, operators, panels = _modules()
     for cls in reversed(operators.CLASSES + panels.CLASSES):
         bpy.utils.unregister_class(cls)

@@ -31,6 +31,7 @@ import bpy
 import numpy as np
 
 from ..engine import SceneData, SceneError, Sun
+from . import writeback
 
 DEFAULT_ALBEDO = (0.8, 0.8, 0.8)
 
@@ -40,6 +41,8 @@ SHADER_COLOUR_INPUTS = {"ShaderNodeBsdfPrincipled": "Base Color", "ShaderNodeBsd
 # Colour spaces whose pixel values are already linear (Blender 4.2 to 5.0 names).
 LINEAR_COLOURSPACES = {"Non-Color", "Linear Rec.709", "Linear", "Linear CIE-XYZ D65", "Linear CIE-XYZ E",
                        "Linear DCI-P3 D65", "Linear FilmLight E-Gamut", "Linear Rec.2020", "ACEScg", "ACES2065-1"}
+
+# The custom property writeback.MARKER that marks the nodes the write-back inserts into materials.
 
 # Many instances of one small mesh are transformed together, this many vertices per numpy call:
 # large enough to amortise the per-call overhead, small enough to keep the float64 copy modest.
@@ -342,15 +345,14 @@ class _MaterialAlbedo:
         viewport_colour = tuple(material.diffuse_color)[:3]
         if material.node_tree is None or (bpy.app.version < (5, 0, 0) and not material.use_nodes):
             return viewport_colour  # what Cycles and EEVEE shade such a material with
-        output = material.node_tree.get_output_node("CYCLES")  # Cycles is the reference renderer
-        shader = _upstream_node(output.inputs["Surface"]) if output is not None else None
+        shader = surface_shader(material.node_tree)
         colour_input = SHADER_COLOUR_INPUTS.get(shader.bl_idname) if shader is not None else None
         if colour_input is None:
             self._warnings.add(UNSUPPORTED_SURFACE, material.name)
             return viewport_colour
         socket = shader.inputs[colour_input]
         unlinked_colour = tuple(socket.default_value)[:3]
-        source = _upstream_node(socket)
+        source = upstream_node(socket)
         if source is None:
             return unlinked_colour
         if source.bl_idname != "ShaderNodeTexImage":
@@ -386,7 +388,18 @@ class _MaterialAlbedo:
         return rgb.mean(axis=0, dtype=np.float64)
 
 
-def _upstream_node(socket: bpy.types.NodeSocket) -> Optional[bpy.types.Node]:
+def surface_shader(tree: bpy.types.NodeTree) -> Optional[bpy.types.Node]:
+    """The shader node on the Material Output's Surface (Cycles' output: the reference renderer).
+    A baked material's Surface comes from the write-back's Add Shader (original shader + LPV
+    emission): read through it, or every re-bake would find no BSDF and use grey."""
+    output = tree.get_output_node("CYCLES")
+    shader = upstream_node(output.inputs["Surface"]) if output is not None else None
+    while shader is not None and shader.bl_idname == "ShaderNodeAddShader" and shader.get(writeback.MARKER):
+        shader = upstream_node(shader.inputs[0])
+    return shader
+
+
+def upstream_node(socket: bpy.types.NodeSocket) -> Optional[bpy.types.Node]:
     """The node feeding an input socket, through reroutes; None if unlinked or the link is muted."""
     while socket.is_linked:
         link = socket.links[0]

@@ -1,9 +1,13 @@
 """Bake LPV and Clear LPV.
 
-From the UI, Bake runs modally: the scene is read at once, the engine works on its own thread,
-and a timer moves Blender's progress bar and status text; Esc cancels between stages or
-propagation steps and leaves the file untouched. From scripts and headless runs
-(`bpy.ops.lpv.bake()`, EXEC_DEFAULT) the same pipeline runs synchronously."""
+Bake bakes the frames scene.lpv.frame_mode names (frames.frame_list) into one sequence. From the
+UI it runs modally: frame after frame, the scene is read on the main thread, the engine works on
+its own thread, and a timer moves Blender's progress bar (over all frames) and status text. Esc
+cancels between frames, stages or propagation steps: the frame in progress is not written, and
+frames already written are kept (each frame's write-back is transactional, so the sequence holds
+whole frames only, and the node group lists exactly those); with one frame the file is left as it
+was. From scripts and headless runs (`bpy.ops.lpv.bake()`, EXEC_DEFAULT) the same run goes
+synchronously through frames.bake_frames."""
 
 from __future__ import annotations
 
@@ -12,19 +16,12 @@ import threading
 
 import bpy
 
-from ..engine import BakeCancelled, SceneError
-from . import pipeline, writeback
+from ..engine import BakeCancelled
+from . import frames, pipeline, writeback
 
 log = logging.getLogger(__name__)
 
 STAGE_LABELS = {"rsm": "shadow map", "inject": "injection", "geometry": "geometry volume", "propagate": "propagation"}
-
-
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    if isinstance(exc, (SceneError, ValueError)):
-        return text
-    return f"{type(exc).__name__}: {text}"
 
 
 class LPV_OT_bake(bpy.types.Operator):
@@ -43,25 +40,29 @@ class LPV_OT_bake(bpy.types.Operator):
     def execute(self, context):
         scene = context.scene
         try:
-            volume = pipeline.bake_scene(scene, context.evaluated_depsgraph_get(), progress=self._print_progress)
+            report = frames.bake_frames(scene, frames.frame_list(scene), progress=self._print_progress)
         except Exception as exc:  # every failure reaches the user as one line, the log has the rest
             return self._fail(exc)
-        self.report({"INFO"}, "Baked LPV: " + pipeline.summary_line(volume.stats))
+        self.report({"INFO"}, _done_message(report))
         return {"FINISHED"}
 
     def invoke(self, context, event):
         scene = context.scene
-        try:
-            self._job = pipeline.prepare(scene, context.evaluated_depsgraph_get())
-        except Exception as exc:
-            return self._fail(exc)
-        self._progress = ("rsm", 0.0)
+        self._progress = ("frame", 0.0)
         self._cancel = threading.Event()
 
-        def progress(stage, fraction):
-            self._progress = (stage, fraction)
+        def progress(label, fraction):
+            self._progress = (label, fraction)
 
-        self._future = pipeline.run_engine(self._job, progress, self._cancel.is_set)
+        try:
+            self._run = frames.BakeRun(scene, frames.frame_list(scene), progress=progress, should_cancel=self._cancel.is_set)
+            # The first step reads the scene (all frames' boxes, then the first frame) at once, so
+            # a scene that cannot bake fails here, before any modal state exists.
+            if self._run.step(wait=False):
+                self.report({"INFO"}, _done_message(self._run.report))
+                return {"FINISHED"}
+        except Exception as exc:
+            return self._fail(exc)
         LPV_OT_bake._running = True
         wm = context.window_manager
         wm.progress_begin(0, 100)
@@ -76,27 +77,28 @@ class LPV_OT_bake(bpy.types.Operator):
             self._status(context, "Cancelling LPV bake...")
         if event.type != "TIMER":
             return {"RUNNING_MODAL"}
-        stage, fraction = self._progress
+        label, fraction = self._progress
         context.window_manager.progress_update(int(100 * fraction))
-        if not self._future.done():
+        try:
+            # One step per timer tick: a frame read and started, or a finished frame written.
+            done = self._run.step(wait=False)
+        except Exception as exc:
+            self._end(context)
+            return self._fail(exc)
+        if not done:
             if not self._cancel.is_set():
-                self._status(context, f"Baking LPV: {STAGE_LABELS.get(stage, stage)} ({100 * fraction:.0f}%), Esc to cancel")
+                count = len(self._run.frames)
+                where = f"{label} ({self._run.index + 1}/{count}), " if count > 1 else ""
+                self._status(context, f"Baking LPV: {where}{100 * fraction:.0f}%, Esc to cancel")
             return {"RUNNING_MODAL"}
         self._end(context)
-        try:
-            volume = self._future.result()
-            pipeline.finish(context.scene, self._job, volume)
-        except BakeCancelled:
-            self.report({"WARNING"}, "LPV bake cancelled: nothing was changed")
-            return {"CANCELLED"}
-        except Exception as exc:
-            return self._fail(exc)
-        self.report({"INFO"}, "Baked LPV: " + pipeline.summary_line(volume.stats))
+        self.report({"INFO"}, _done_message(self._run.report))
         return {"FINISHED"}
 
     def cancel(self, context):
         # Blender ends the modal operator (e.g. the file is closed): stop the engine too.
         self._cancel.set()
+        self._run.abort()
         self._end(context)
 
     def _end(self, context) -> None:
@@ -118,11 +120,23 @@ class LPV_OT_bake(bpy.types.Operator):
 
     def _fail(self, exc: BaseException):
         if isinstance(exc, BakeCancelled):
-            self.report({"WARNING"}, "LPV bake cancelled: nothing was changed")
+            run = getattr(self, "_run", None)
+            written = sum(1 for e in run.entries if e["action"] != "kept") if run is not None else 0
+            if written:
+                self.report({"WARNING"}, f"LPV bake cancelled: the {written} frame(s) already written are kept, the rest is unchanged")
+            else:
+                self.report({"WARNING"}, "LPV bake cancelled: nothing was changed")
             return {"CANCELLED"}
         log.error("LPV bake failed", exc_info=exc)
-        self.report({"ERROR"}, "LPV bake failed: " + _one_line(exc))
+        self.report({"ERROR"}, "LPV bake failed: " + pipeline.one_line(exc))
         return {"CANCELLED"}
+
+
+def _done_message(report: dict) -> str:
+    line = "Baked LPV: " + pipeline.summary_line(report)
+    if len(report.get("frames_requested", [])) > 1:
+        line = f"Baked LPV, {report['summary']}; {pipeline.summary_line(report)}"
+    return line
 
 
 class LPV_OT_clear(bpy.types.Operator):
@@ -141,9 +155,10 @@ class LPV_OT_clear(bpy.types.Operator):
             writeback.clear(context.scene)
         except Exception as exc:
             log.error("Clear LPV failed", exc_info=exc)
-            self.report({"ERROR"}, "Clear LPV failed: " + _one_line(exc))
+            self.report({"ERROR"}, "Clear LPV failed: " + pipeline.one_line(exc))
             return {"CANCELLED"}
         context.scene.lpv.last_report = ""
+        frames.forget(context.scene)
         self.report({"INFO"}, "LPV cleared (baked files stay on disk)")
         return {"FINISHED"}
 

@@ -32,7 +32,40 @@ def draw_lpv_settings(layout, context) -> None:
         col.prop(settings, "bounds_min")
         col.prop(settings, "bounds_max")
     col.prop(settings, "output_dir")
+    draw_frames(layout, settings)
+    draw_auto_update(layout, context.scene)
     draw_last_report(layout, settings.last_report)
+
+
+def draw_frames(layout, settings) -> None:
+    col = layout.column(heading="Frames")
+    col.use_property_split = True
+    col.use_property_decorate = False
+    col.prop(settings, "frame_mode")
+    if settings.frame_mode == "CUSTOM":
+        sub = col.column(align=True)
+        sub.prop(settings, "frame_start")
+        sub.prop(settings, "frame_end")
+    col.prop(settings, "bake_on_render")
+
+
+def draw_auto_update(layout, scene) -> None:
+    settings = scene.lpv
+    col = layout.column()
+    col.use_property_split = True
+    col.use_property_decorate = False
+    col.prop(settings, "auto_update")
+    sub = col.column(align=True)
+    sub.active = settings.auto_update
+    sub.prop(settings, "preview_resolution", text="Preview Resolution")
+    sub.prop(settings, "preview_iterations", text="Iterations")
+    sub.prop(settings, "preview_rsm_size", text="Shadow Map Size")
+    if settings.auto_update:
+        from . import preview
+
+        state = preview.state_of(scene)
+        text = state.describe() if state is not None else "waiting for a change"
+        col.label(text=f"Auto update: {text}", icon="ERROR" if state is not None and state.state == "error" else "TIME")
 
 
 def draw_last_report(layout, report_json: str) -> None:
@@ -43,7 +76,12 @@ def draw_last_report(layout, report_json: str) -> None:
     except ValueError:
         return
     box = layout.box()
-    box.label(text="Last bake", icon="INFO")
+    if "error" in report:
+        box.label(text="Last auto-update bake failed", icon="ERROR")
+        box.label(text=str(report["error"]))
+        return
+    step = report.get("auto_update_step")
+    box.label(text=f"Last bake (auto-update step {step})" if step else "Last bake", icon="INFO")
     dims = report.get("grid", {}).get("dims", [])
     box.label(text=f"Backend: {report.get('backend', '?')} ({report.get('device', '')})")
     box.label(text=f"Cells: {' x '.join(map(str, dims))} = {report.get('cells', 0):,}")

@@ -100,6 +100,13 @@ def bake_scene(scene, depsgraph, overrides: Optional[dict] = None, progress=None
     return volume
 
 
+def one_line(exc: BaseException) -> str:
+    """An error as the one line the artist sees (the log keeps the traceback): input errors
+    (SceneError is a ValueError) say what is wrong; anything else also names its type."""
+    text = " ".join(str(exc).split())
+    return text if isinstance(exc, ValueError) else f"{type(exc).__name__}: {text}"
+
+
 def summary_line(report: dict) -> str:
     seconds = report.get("seconds", {})
     dims = report.get("grid", {}).get("dims", [])
