@@ -32,8 +32,8 @@ it builds the render's depsgraph, so what the handler writes is what the frame r
 with the bpy module: bpy.ops.render.render(write_still=True) and animation=True). frame_change_pre
 is not used: the render calls it after render_pre while it evaluates that frame, too late to add
 datablocks safely and needless since render_pre already runs per frame. From the UI Blender runs
-render_pre on the render job's thread: enable Render > Lock Interface when using Bake on Render
-from F12 (the usual rule for handlers that change data during renders)."""
+render_pre on the render job's thread: there the handler bakes only with Render > Lock Interface
+on (the usual rule for handlers that change data during renders) and otherwise logs a warning."""
 
 from __future__ import annotations
 
@@ -43,6 +43,7 @@ import hashlib
 import json
 import logging
 import os
+import threading
 import time
 from pathlib import Path
 from typing import Callable, Optional
@@ -495,11 +496,21 @@ def ensure_frame(scene, frame: int, force_frame_set: bool = False) -> bool:
 _in_handler = False
 
 
+def _safe_to_change_data(scene) -> bool:
+    """Writing datablocks from the render job's thread while the interface is live can crash
+    Blender; headless renders, main-thread renders and a locked interface are safe."""
+    return bpy.app.background or threading.current_thread() is threading.main_thread() or scene.render.use_lock_interface
+
+
 @persistent
 def _render_pre(scene, *args) -> None:
     global _in_handler
     settings = getattr(scene, "lpv", None)
     if _in_handler or settings is None or not settings.bake_on_render:
+        return
+    if not _safe_to_change_data(scene):
+        log.warning("LPV bake on render skipped for frame %d: enable Render > Lock Interface "
+                    "(the render runs this handler on its own thread)", scene.frame_current)
         return
     _in_handler = True
     try:
