@@ -135,6 +135,7 @@ def frame_key(extraction: extract.Extraction, settings: Settings) -> str:
     for sun in scene.suns:
         digest.update(np.asarray(sun.direction + sun.irradiance, dtype=np.float64).tobytes())
     fields = dataclasses.asdict(settings)
+    fields.pop("memory_budget_bytes", None)  # decides whether a bake may run, not what it computes
     digest.update(json.dumps(fields, sort_keys=True, default=list).encode())
     return digest.hexdigest()
 
@@ -163,6 +164,14 @@ def _stored_json(scene, name: str, default):
         return json.loads(scene.get(name, "")) if scene.get(name) else default
     except (TypeError, ValueError):
         return default
+
+
+def _stored_json_text(text: str) -> dict:
+    try:
+        value = json.loads(text) if text else {}
+    except ValueError:
+        return {}
+    return value if isinstance(value, dict) and "error" not in value else {}
 
 
 def stored_keys(scene) -> dict[int, str]:
@@ -244,6 +253,9 @@ class BakeRun:
         self.keys = stored_keys(scene)
         self.bounds: Optional[tuple] = None  # the sequence's explicit bounds when bounds come from the scene
         self.last_report: Optional[dict] = None
+        # What the last-bake box shows while no frame of this run has been written (every frame
+        # up to date): the report of the bake that is in the file.
+        self.previous_report: dict = _stored_json_text(scene.lpv.last_report)
         self.started = time.perf_counter()
         self.index = 0
         self.pending: Optional[_Pending] = None
@@ -427,7 +439,7 @@ class BakeRun:
         summary = f"{total} frame{'s' if total != 1 else ''}: " + ", ".join(parts)
         if len(self.entries) < total:
             summary += f" ({total - len(self.entries)} not done)"
-        base = dict(self.last_report or {})
+        base = dict(self.last_report or self.previous_report or {})
         base.update({
             "frames": self.entries,
             "frames_requested": self.frames,

@@ -133,6 +133,9 @@ class LPV_OT_bake(bpy.types.Operator):
 
 
 def _done_message(report: dict) -> str:
+    totals = report.get("totals", {})
+    if totals and not totals.get("baked") and not totals.get("reused"):
+        return f"LPV is up to date, nothing baked ({report.get('summary', '')})"
     line = "Baked LPV: " + pipeline.summary_line(report)
     if len(report.get("frames_requested", [])) > 1:
         line = f"Baked LPV, {report['summary']}; {pipeline.summary_line(report)}"

@@ -69,36 +69,47 @@ def draw_auto_update(layout, scene) -> None:
 
 
 def draw_last_report(layout, report_json: str) -> None:
-    if not report_json:
+    lines = last_report_lines(report_json)
+    if not lines:
         return
+    box = layout.box()
+    for text, icon in lines:
+        box.label(text=text, icon=icon)
+
+
+def last_report_lines(report_json: str) -> list[tuple[str, str]]:
+    """The last-bake box as (text, icon) lines; empty when there is no report."""
+    if not report_json:
+        return []
     try:
         report = json.loads(report_json)
     except ValueError:
-        return
-    box = layout.box()
+        return []
     if "error" in report:
-        box.label(text="Last auto-update bake failed", icon="ERROR")
-        box.label(text=str(report["error"]))
-        return
+        return [("Last auto-update bake failed", "ERROR"), (str(report["error"]), "NONE")]
     step = report.get("auto_update_step")
-    box.label(text=f"Last bake (auto-update step {step})" if step else "Last bake", icon="INFO")
+    lines = [("Last bake (auto-update step {})".format(step) if step else "Last bake", "INFO")]
     dims = report.get("grid", {}).get("dims", [])
-    box.label(text=f"Backend: {report.get('backend', '?')} ({report.get('device', '')})")
-    box.label(text=f"Cells: {' x '.join(map(str, dims))} = {report.get('cells', 0):,}")
-    box.label(text=f"Objects: {report.get('objects', 0)}, triangles: {report.get('triangles', 0):,}")
+    lines.append((f"Backend: {report.get('backend', '?')} ({report.get('device', '')})", "NONE"))
+    reason = str(report.get("backend_reason") or "")
+    if "fell back" in reason:  # the user may expect the GPU: say why it did not run there
+        lines.append((f"GPU not used: {reason}", "ERROR"))
+    lines.append((f"Cells: {' x '.join(map(str, dims))} = {report.get('cells', 0):,}", "NONE"))
+    lines.append((f"Objects: {report.get('objects', 0)}, triangles: {report.get('triangles', 0):,}", "NONE"))
     seconds = report.get("seconds", {})
     stages = ", ".join(f"{name} {seconds[name]:.2f}" for name in ("rsm", "inject", "geometry", "propagate") if name in seconds)
-    box.label(text=f"Seconds: {stages}; total {seconds.get('total', 0.0):.2f}")
+    lines.append((f"Seconds: {stages}; total {seconds.get('total', 0.0):.2f}", "NONE"))
     flux = report.get("flux", {})
 
     def watts(key):
         values = flux.get(key, [0.0, 0.0, 0.0])
         return sum(values) / max(len(values), 1)
 
-    box.label(text=f"Flux injected {watts('injected'):.3g} W")
-    box.label(text=f"Occluded {watts('occluded'):.3g} W, left the volume {watts('left_grid'):.3g} W")
+    lines.append((f"Flux injected {watts('injected'):.3g} W", "NONE"))
+    lines.append((f"Occluded {watts('occluded'):.3g} W, left the volume {watts('left_grid'):.3g} W", "NONE"))
     for warning in report.get("warnings", []):
-        box.label(text=warning, icon="ERROR")
+        lines.append((warning, "ERROR"))
+    return lines
 
 
 class LPV_PT_render(bpy.types.Panel):

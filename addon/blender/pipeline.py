@@ -77,15 +77,17 @@ def finish(scene, job: BakeJob, volume: LightVolume) -> dict:
     """Write the volume back and record the report; returns the report."""
     start = time.perf_counter()
     files = writeback.write_back(scene, volume, job.frame, job.extraction.object_names)
+    # The engine's stats first: its "suns" is a count, the report's is the suns' names.
     report = {
+        **volume.stats,
         "frame": job.frame,
         "objects": len(job.extraction.object_names),
         "triangles": job.extraction.triangle_count,
         "suns": job.extraction.sun_names,
+        "sun_count": len(job.extraction.sun_names),
         "warnings": job.extraction.warnings,
         "write_back_seconds": time.perf_counter() - start,
         "write_back": _jsonable(files),
-        **volume.stats,
     }
     scene.lpv.last_report = json.dumps(report)
     log.info("LPV bake of %s frame %d: %s", scene.name, job.frame, summary_line(report))
@@ -104,7 +106,7 @@ def one_line(exc: BaseException) -> str:
     """An error as the one line the artist sees (the log keeps the traceback): input errors
     (SceneError is a ValueError) say what is wrong; anything else also names its type."""
     text = " ".join(str(exc).split())
-    return text if isinstance(exc, ValueError) else f"{type(exc).__name__}: {text}"
+    return text if isinstance(exc, (ValueError, writeback.OutputError)) else f"{type(exc).__name__}: {text}"
 
 
 def summary_line(report: dict) -> str:

@@ -38,6 +38,7 @@ every datablock change is undone, the old files are put back, and the exception 
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import time
@@ -49,6 +50,8 @@ import numpy as np
 
 from ..engine import lookup, sh
 from ..engine.grid import Grid
+
+log = logging.getLogger(__name__)
 
 NODE_GROUP_NAME = "LPV Indirect"
 VOLUME_OBJECT_NAME = "LPV Volume"
@@ -175,7 +178,25 @@ def write_exr(path: str, rgba_bottom_up: np.ndarray) -> None:
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     # EXR scanlines run top to bottom; Blender's pixel rows run bottom to top.
     pixels = np.ascontiguousarray(rgba_bottom_up[::-1], dtype=np.float32)
-    OpenEXR.File(header, {"RGBA": pixels}).write(path)
+    try:
+        OpenEXR.File(header, {"RGBA": pixels}).write(path)
+    except RuntimeError as exc:  # OpenEXR reports I/O failures (no folder, disk full) this way
+        raise OSError(f"could not write {path}: {' '.join(str(exc).split())}") from exc
+
+
+class OutputError(RuntimeError):
+    """The output folder cannot take the bake's files. Its message is the one line the artist
+    sees: it names the folder and says why (the log keeps the underlying error)."""
+
+
+def _output_error(directory: str, exc: OSError) -> OutputError:
+    if isinstance(exc, (FileExistsError, NotADirectoryError)) and exc.filename and os.path.exists(exc.filename):
+        reason = f"{exc.filename} is a file, not a folder"
+    elif exc.strerror:
+        reason = exc.strerror
+    else:
+        reason = " ".join(str(exc).split())
+    return OutputError(f"cannot write the bake's files to the output folder {directory}: {reason}")
 
 
 def read_exr(path: str) -> np.ndarray:
@@ -276,24 +297,31 @@ class _StagedFiles:
         self._obsolete.clear()
 
     def rollback(self) -> None:
+        # Every step is tried even when one fails (a folder that refuses writes may refuse the
+        # clean-up too): the error being rolled back is the one that gets raised.
         for temporary, _ in self._pending:
-            if os.path.exists(temporary):
-                os.unlink(temporary)
+            _quietly(lambda: os.path.exists(temporary) and os.unlink(temporary))
         for final_path, backup in reversed(self._placed):
             if backup is not None:
-                os.replace(backup, final_path)
-            elif os.path.exists(final_path):
-                os.unlink(final_path)
+                _quietly(lambda: os.replace(backup, final_path))
+            else:
+                _quietly(lambda: os.path.exists(final_path) and os.unlink(final_path))
         for source, destination in reversed(self._moved):
-            os.replace(destination, source)
+            _quietly(lambda: os.replace(destination, source))
         for path in reversed(self._created_directories):
-            if not os.listdir(path):
-                os.rmdir(path)
+            _quietly(lambda: os.listdir(path) or os.rmdir(path))
         self._pending.clear()
         self._placed.clear()
         self._moved.clear()
         self._obsolete.clear()
         self._created_directories.clear()
+
+
+def _quietly(step: Callable[[], object]) -> None:
+    try:
+        step()
+    except OSError as exc:
+        log.warning("LPV: could not undo a file change: %s", exc)
 
 
 class _UndoLog:
@@ -786,18 +814,21 @@ def write_back(scene, volume, frame: int, object_names: list[str]) -> dict:
     files = _StagedFiles()
     undo = _UndoLog()
     try:
-        files.make_directory(directory)
-        for colour, atlas in zip(COLOURS, atlas_from_volume(radiance, layout)):
-            files.stage(paths[colour], lambda tmp, atlas=atlas: write_exr(tmp, atlas))
         grid_names: list[str] = []
-        files.stage(paths["volume"], lambda tmp: grid_names.extend(write_vdb(tmp, radiance, grid)))
-        files.place()
-        # The other frames of the sequence move to this generation's names; this frame's old file
-        # goes once the new one is in use.
-        for other in frames_baked:
-            old_path = os.path.join(directory, vdb_file_name(other, old_generation))
-            if other != frame and os.path.exists(old_path):
-                files.move(old_path, os.path.join(directory, vdb_file_name(other, generation)))
+        try:
+            files.make_directory(directory)
+            for colour, atlas in zip(COLOURS, atlas_from_volume(radiance, layout)):
+                files.stage(paths[colour], lambda tmp, atlas=atlas: write_exr(tmp, atlas))
+            files.stage(paths["volume"], lambda tmp: grid_names.extend(write_vdb(tmp, radiance, grid)))
+            files.place()
+            # The other frames of the sequence move to this generation's names; this frame's old
+            # file goes once the new one is in use.
+            for other in frames_baked:
+                old_path = os.path.join(directory, vdb_file_name(other, old_generation))
+                if other != frame and os.path.exists(old_path):
+                    files.move(old_path, os.path.join(directory, vdb_file_name(other, generation)))
+        except OSError as exc:  # missing, read-only or full: say which folder, in one line
+            raise _output_error(directory, exc) from exc
         files.delete_on_commit(os.path.join(directory, vdb_file_name(frame, old_generation)))
 
         images = {}

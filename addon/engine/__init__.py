@@ -7,8 +7,9 @@
 """
 
 from .bake import BakeCancelled, bake
+from .memory import BakeTooLarge, estimate_bake_bytes
 from .scene import SceneData, SceneError, Sun
 from .settings import Settings
 from .volume import LightVolume
 
-__all__ = ["SceneData", "Sun", "Settings", "bake", "LightVolume", "BakeCancelled", "SceneError"]
+__all__ = ["SceneData", "Sun", "Settings", "bake", "LightVolume", "BakeCancelled", "SceneError", "BakeTooLarge", "estimate_bake_bytes"]

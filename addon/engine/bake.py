@@ -8,10 +8,10 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from . import occlusion, propagate, rsm
+from . import memory, occlusion, propagate, rsm
 from .backends import CpuBackend, select_backend
 from .grid import grid_for
-from .scene import SceneData
+from .scene import SceneData, SceneError
 from .settings import Settings
 from .volume import LightVolume
 
@@ -35,6 +35,8 @@ def bake(
     work proceeds; should_cancel() is polled between stages and steps. With backend 'auto', a GPU
     failure mid-bake falls back to numpy, and the reason is kept in stats."""
     settings = settings or Settings()
+    if len(scene.triangles) == 0:
+        raise SceneError("the scene has no triangles: there is nothing for the sun to light (add a mesh)")
     backend, reason = select_backend(settings.backend)
     try:
         return _bake_on(backend, reason, scene, settings, progress, should_cancel)
@@ -48,11 +50,14 @@ def bake(
 
 
 def _is_gl_error(exc: Exception) -> bool:
-    return type(exc).__module__.startswith(("moderngl", "glcontext")) or "GL" in type(exc).__name__
+    # moderngl.Error is defined in its C module `_moderngl`: strip the underscore before comparing.
+    return type(exc).__module__.lstrip("_").startswith(("moderngl", "glcontext")) or "GL" in type(exc).__name__
 
 
 def _bake_on(backend, reason, scene, settings, progress, should_cancel) -> LightVolume:
     grid = grid_for(scene.bounds(), settings.bounds, settings.resolution)
+    # Before anything is allocated: refuse a bake that cannot fit (memory.BakeTooLarge).
+    estimate = memory.check_budget(grid, settings, scene, backend.name)
     seconds: dict[str, float] = {}
     # Progress weights: propagation dominates; the rest share the first fifth.
     weights = {"rsm": 0.05, "inject": 0.05, "geometry": 0.1, "propagate": 0.8}
@@ -122,6 +127,8 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel) -> Light
         "suns": len(scene.suns),
         "triangles": int(len(scene.triangles)),
         "seconds": seconds,
+        "memory_estimate_bytes": estimate["peak"],
+        "warnings": list(getattr(scene, "warnings", [])),
         "flux": {
             "reflected_in_rsm": _rgb(injected_flux + flux_outside),
             "injected": _rgb(injected_flux),

@@ -8,6 +8,7 @@ the outcome of a failed attempt."""
 from __future__ import annotations
 
 import os
+import struct
 import sys
 import threading
 from pathlib import Path
@@ -126,7 +127,14 @@ class FixedPointSum:
         self.coefficients = coefficients
         self.slots = slots
         bound = float(bound) if bound > 0.0 else 1.0
-        self.quantum = max(int(contributions), 1 << 10) * bound / float(1 << 62)
+        quantum = max(int(contributions), 1 << 10) * bound / float(1 << 62)
+        # The shaders hold the quantum as a float32 uniform: keep it a normal float32 (a dim sun on
+        # tiny cells would otherwise flush it to zero and divide by it), and use the float32 value
+        # here too so that read_slots agrees with the shader. Raising it only coarsens the sums
+        # (fewer quanta, no overflow); at the floor a contribution of 1e-30 is still 1e8 quanta.
+        # Rounding to float32 moves it by 6e-8 relative, well inside the 2^62 headroom.
+        tiny = 1.1754943508222875e-38  # smallest normal float32
+        self.quantum = float(struct.unpack("f", struct.pack("f", max(quantum, tiny)))[0])
         self.counters = gpu.ctx.buffer(reserve=8 * coefficients * slots)
         self.counters.clear()
 

@@ -12,6 +12,33 @@ from typing import Optional, Sequence, Union
 import numpy as np
 
 
+# Points are binned into cells as floor(u + BOUNDARY_NUDGE), u the position in cells from the
+# origin: VPLs in injection (cells), surface samples in the geometry volume (corner cells), on both
+# backends. Points exactly on a boundary are common, not rare: auto bounds put the scene's lowest
+# surface on a cell-centre plane, which is a corner-cell boundary, and its VPLs (half a cell above)
+# lie on a cell boundary; float64 on the CPU and float32 on the GPU round such points to different
+# sides (measured: 136% cell difference on a floor-and-tower scene before this). With the nudge
+# both send them to the upper cell while their rounding errors stay below 2^-14 cell (float32
+# holds u to ~3e-5 cell up to |u| ~ 250). Costs: a point moves by at most 6e-5 of a cell; a point
+# within that distance below a boundary goes up while its mirror image goes down (no floor()
+# binning is mirror-symmetric at a tie; this only moves the asymmetric window from exactly on the
+# boundary to a sliver below it); an upward-facing surface on the grid's top cell-centre plane puts
+# its VPLs on the grid's top face, and the nudge sends them out (outside_grid_at_injection): the
+# cell in front of that surface is outside. Pushing VPL ties along the normal ("the cell in
+# front", mirror-symmetric) would be better; it needs a change to shaders/inject.comp, and the
+# origin shift (nudged_origin) is what the shaders allow as they are.
+# Surface samples are many and randomly placed, so their asymmetric sliver matters more: the
+# geometry volume uses a nudge of 2^-20 cell, which still resolves exact ties a few cells from the
+# origin in float32 (a floor on the first corner-cell boundary is 2^-20 / 2^-24 = 16 ulps away).
+BOUNDARY_NUDGE = 1.0 / 16384.0
+GEOMETRY_NUDGE = 1.0 / 1048576.0
+
+
+def nudged_origin(origin, cell_size: float, nudge: float = BOUNDARY_NUDGE) -> tuple[float, float, float]:
+    """The origin a shader computing floor((p - origin) / h) should use to get floor(u + nudge)."""
+    return tuple(float(o) - nudge * cell_size for o in origin)
+
+
 @dataclass(frozen=True)
 class Grid:
     origin: tuple[float, float, float]

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import sh
-from .grid import Grid
+from .grid import BOUNDARY_NUDGE, Grid, nudged_origin
 from .gl import FixedPointSum
 from .rsm import Rsm
 
@@ -37,7 +37,7 @@ def vpl_cells(positions: np.ndarray, normals: np.ndarray, grid: Grid) -> tuple[n
     """Flat cell index of each VPL and whether it lies inside the grid."""
     h = grid.cell_size
     p = positions.astype(np.float64) + 0.5 * h * normals.astype(np.float64)
-    cell = np.floor((p - np.asarray(grid.origin)) / h)
+    cell = np.floor((p - np.asarray(grid.origin)) / h + BOUNDARY_NUDGE)  # ties: grid.BOUNDARY_NUDGE
     dims = np.asarray(grid.dims)
     inside = np.all((cell >= 0) & (cell < dims), axis=1)
     c = cell[inside].astype(np.int64)
@@ -75,7 +75,7 @@ def inject_gpu(gpu, rsms_gpu: list, grid: Grid):
     vpls = sum(r.size * r.size for r in rsms_gpu)
     sums = FixedPointSum(gpu, coefficients=12, slots=cells + 1, bound=bound, contributions=vpls)
     prog = gpu.compute("inject.comp")
-    prog["grid_origin"].value = tuple(grid.origin)
+    prog["grid_origin"].value = nudged_origin(grid.origin, grid.cell_size)
     prog["cell_size"].value = grid.cell_size
     prog["grid_dims"].value = grid.dims
     prog["lobe"].value = (sh.COSINE_LOBE_BAND0 / math.pi, sh.COSINE_LOBE_BAND1 / math.pi)

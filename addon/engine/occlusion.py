@@ -25,7 +25,7 @@ import numpy as np
 
 from . import sh
 from .gl import FixedPointSum, dispatch_size
-from .grid import Grid
+from .grid import GEOMETRY_NUDGE, Grid, nudged_origin
 from .propagate import DIRECTIONS, FACES
 
 SUBDIVISION_EDGE = 0.25  # longest sub-triangle edge, in cells: area lands in its corner cell to 1/8 cell
@@ -140,7 +140,7 @@ def geometry_volume_cpu(prepared: SampledTriangles, grid: Grid) -> np.ndarray:
         u, v = sub_triangle_barycentrics(q, prepared.subdivisions[tri])
         verts = prepared.vertices[tri]
         p = verts[:, 0] + u[:, None] * (verts[:, 1] - verts[:, 0]) + v[:, None] * (verts[:, 2] - verts[:, 0])
-        corner = np.floor((p - origin) / h + 0.5).astype(np.int64)
+        corner = np.floor((p - origin) / h + 0.5 + GEOMETRY_NUDGE).astype(np.int64)  # ties: grid.BOUNDARY_NUDGE
         ok = np.all((corner >= 0) & (corner < corner_dims), axis=1)
         flat = corner[ok, 0] + corner_dims[0] * (corner[ok, 1] + corner_dims[1] * corner[ok, 2])
         w = lobe[tri[ok]]
@@ -201,7 +201,7 @@ def geometry_volume_gpu(gpu, prepared: SampledTriangles, grid: Grid):
         prog = gpu.compute("geometry_volume.comp")
         prog["triangle_count"].value = len(counts)
         prog["sample_count"].value = total
-        prog["grid_origin"].value = tuple(grid.origin)
+        prog["grid_origin"].value = nudged_origin(grid.origin, h, GEOMETRY_NUDGE)
         prog["cell_size"].value = h
         prog["corner_dims"].value = cdims
         sums.bind(prog)

@@ -38,12 +38,17 @@ class Sun:
 @dataclass
 class SceneData:
     """Triangles (T, 3, 3) float32 in world metres, albedo (T, 3) float32 linear RGB, and one sun
-    or a sequence of suns (every sun contributes)."""
+    or a sequence of suns (every sun contributes).
+
+    `warnings` lists what was corrected on the way in (one line each, for the artist; a bake copies
+    them into stats["warnings"]): an albedo above 1 would reflect more than it receives, so it is
+    clamped to 1. Callers may append their own."""
 
     triangles: np.ndarray
     albedo: np.ndarray
     sun: Sun | Sequence[Sun]
     suns: tuple[Sun, ...] = field(init=False, repr=False)
+    warnings: list[str] = field(init=False, repr=False, default_factory=list)
 
     def __post_init__(self) -> None:
         tris = np.ascontiguousarray(np.asarray(self.triangles, dtype=np.float32))
@@ -60,6 +65,14 @@ class SceneData:
             raise SceneError(f"triangle {bad} has a NaN or infinite vertex position")
         if not np.all(np.isfinite(albedo)) or np.any(albedo < 0.0):
             raise SceneError("albedo must be finite and non-negative")
+        bright = albedo > 1.0
+        if bright.any():
+            rows = np.flatnonzero(bright.any(axis=1))
+            self.warnings.append(
+                f"{len(rows)} triangle(s) have an albedo above 1 (up to {float(albedo.max()):.3g}, first: triangle "
+                f"{int(rows[0])}); clamped to 1 (a surface cannot reflect more light than it receives)"
+            )
+            albedo = np.minimum(albedo, np.float32(1.0))
         suns = (self.sun,) if isinstance(self.sun, Sun) else tuple(self.sun)
         if not suns or not all(isinstance(s, Sun) for s in suns):
             raise SceneError("the scene needs at least one Sun")

@@ -24,7 +24,10 @@ class Settings:
     backend: 'gpu' (moderngl compute), 'cpu' (numpy), or 'auto' (gpu where an OpenGL 4.3 context
     can be created, else cpu, with the reason in the bake's stats).
     reemission: how light that crossed a cell face travels on: 'beam' (over the face's solid angle,
-    the default) or 'cosine' (Kaplanyan's cosine lobe along the face normal); see propagate.py."""
+    the default) or 'cosine' (Kaplanyan's cosine lobe along the face normal); see propagate.py.
+    memory_budget_bytes: the most memory the bake may need (memory.estimate_bake_bytes, checked
+    before anything is allocated; over it bake() raises memory.BakeTooLarge). None: the machine's
+    available memory (/proc/meminfo MemAvailable, else os.sysconf free pages; see memory.py)."""
 
     resolution: Union[int, Sequence[int]] = 32
     bounds: Optional[Bounds] = None
@@ -33,6 +36,7 @@ class Settings:
     occlusion: bool = True
     backend: str = "auto"
     reemission: str = "beam"
+    memory_budget_bytes: Optional[int] = None
 
     def __post_init__(self) -> None:
         res = np.asarray(self.resolution).reshape(-1)
@@ -46,6 +50,10 @@ class Settings:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.reemission not in REEMISSION_MODES:
             raise ValueError(f"reemission must be one of {REEMISSION_MODES}, got {self.reemission!r}")
+        if self.memory_budget_bytes is not None:
+            if int(self.memory_budget_bytes) != self.memory_budget_bytes or int(self.memory_budget_bytes) < 1:
+                raise ValueError("memory_budget_bytes must be a positive integer or None")
+            object.__setattr__(self, "memory_budget_bytes", int(self.memory_budget_bytes))
         if self.bounds is not None:
             lo, hi = (np.asarray(b, dtype=np.float64) for b in self.bounds)
             if lo.shape != (3,) or hi.shape != (3,) or not np.all(np.isfinite([lo, hi])):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import hashlib
+import os
 import time
 
 import bpy
@@ -41,3 +43,57 @@ def render_to_array(scene, engine: str, path: str, configure: bool = True) -> tu
         else:
             rgb = np.stack([channels[c].pixels for c in "RGB"], axis=-1)
     return np.asarray(rgb, dtype=np.float64), seconds
+
+
+# --- snapshots of everything the write-back may touch --------------------------------------------
+
+
+def _plain(value):
+    if hasattr(value, "to_dict"):
+        return value.to_dict()
+    if hasattr(value, "to_list"):
+        return value.to_list()
+    if hasattr(value, "__len__") and not isinstance(value, str):
+        return [round(float(v), 6) for v in value]
+    if isinstance(value, float):
+        return round(value, 6)
+    return value if isinstance(value, (int, str, bool)) or value is None else repr(value)
+
+
+def _tree_state(tree) -> dict:
+    nodes = {}
+    for node in tree.nodes:
+        nodes[node.name] = {
+            "type": node.bl_idname,
+            "parent": node.parent.name if node.parent else None,
+            "inputs": [(s.identifier, _plain(getattr(s, "default_value", None))) for s in node.inputs],
+            "props": {k: _plain(v) for k, v in node.items()},
+            "tree": node.node_tree.name if getattr(node, "node_tree", None) else None,
+            "image": node.image.name if getattr(node, "image", None) else None,
+        }
+    links = sorted((l.from_node.name, l.from_socket.identifier, l.to_node.name, l.to_socket.identifier) for l in tree.links)
+    return {"nodes": nodes, "links": links, "active": tree.nodes.active.name if tree.nodes.active else None}
+
+
+def snapshot(directory=None, scene=None) -> dict:
+    """Everything write_back may touch, as plain data (and the files under `directory`; with
+    `scene`, also the scene's custom properties and scene.lpv.last_report, which a bake writes)."""
+    state = {
+        "materials": {
+            m.name: {"props": {k: _plain(v) for k, v in m.items()}, "tree": _tree_state(m.node_tree), "emission_sampling": m.cycles.emission_sampling}
+            for m in bpy.data.materials
+        },
+        "node_groups": {g.name: _tree_state(g) for g in bpy.data.node_groups},
+        "images": {i.name: (i.filepath, i.source) for i in bpy.data.images},
+        "objects": {o.name: (o.data.name if o.data else None, [c.name for c in o.users_collection]) for o in bpy.data.objects},
+        "volumes": sorted(v.name for v in bpy.data.volumes),
+    }
+    if directory is not None and os.path.isdir(directory):
+        state["files"] = {
+            name: hashlib.sha256(open(os.path.join(directory, name), "rb").read()).hexdigest() for name in sorted(os.listdir(directory))
+        }
+    if scene is not None:
+        state["scene_props"] = {k: _plain(v) for k, v in scene.items() if k != "lpv"}
+        state["last_report"] = scene.lpv.last_report
+        state["frame"] = (scene.frame_current, scene.frame_subframe)
+    return state

@@ -4,7 +4,6 @@ Cycles and EEVEE and compares it with LightVolume.irradiance at the same points.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -17,7 +16,7 @@ from mathutils import Vector  # ships with bpy
 from addon.blender import properties, writeback
 from addon.engine import LightVolume, sh
 from addon.engine.grid import Grid
-from blender_testing import render_to_array
+from blender_testing import render_to_array, snapshot
 
 # nx != ny != nz, several z slices, an origin off the integers.
 GRID = Grid(origin=(-1.0, -0.8, -0.2), cell_size=0.25, dims=(10, 7, 5))
@@ -69,55 +68,6 @@ def principled_material(name: str, base_color=(0.2, 0.5, 0.7, 1.0)):
     material = bpy.data.materials.new(name)
     material.node_tree.nodes["Principled BSDF"].inputs["Base Color"].default_value = base_color
     return material
-
-
-# --- snapshots -------------------------------------------------------------------------------
-
-
-def _plain(value):
-    if hasattr(value, "to_dict"):
-        return value.to_dict()
-    if hasattr(value, "to_list"):
-        return value.to_list()
-    if hasattr(value, "__len__") and not isinstance(value, str):
-        return [round(float(v), 6) for v in value]
-    if isinstance(value, float):
-        return round(value, 6)
-    return value if isinstance(value, (int, str, bool)) or value is None else repr(value)
-
-
-def _tree_state(tree) -> dict:
-    nodes = {}
-    for node in tree.nodes:
-        nodes[node.name] = {
-            "type": node.bl_idname,
-            "parent": node.parent.name if node.parent else None,
-            "inputs": [(s.identifier, _plain(getattr(s, "default_value", None))) for s in node.inputs],
-            "props": {k: _plain(v) for k, v in node.items()},
-            "tree": node.node_tree.name if getattr(node, "node_tree", None) else None,
-            "image": node.image.name if getattr(node, "image", None) else None,
-        }
-    links = sorted((l.from_node.name, l.from_socket.identifier, l.to_node.name, l.to_socket.identifier) for l in tree.links)
-    return {"nodes": nodes, "links": links, "active": tree.nodes.active.name if tree.nodes.active else None}
-
-
-def snapshot(directory=None) -> dict:
-    """Everything write_back may touch, as plain data (and the files under `directory`)."""
-    state = {
-        "materials": {
-            m.name: {"props": {k: _plain(v) for k, v in m.items()}, "tree": _tree_state(m.node_tree), "emission_sampling": m.cycles.emission_sampling}
-            for m in bpy.data.materials
-        },
-        "node_groups": {g.name: _tree_state(g) for g in bpy.data.node_groups},
-        "images": {i.name: (i.filepath, i.source) for i in bpy.data.images},
-        "objects": {o.name: (o.data.name if o.data else None, [c.name for c in o.users_collection]) for o in bpy.data.objects},
-        "volumes": sorted(v.name for v in bpy.data.volumes),
-    }
-    if directory is not None and os.path.isdir(directory):
-        state["files"] = {
-            name: hashlib.sha256(open(os.path.join(directory, name), "rb").read()).hexdigest() for name in sorted(os.listdir(directory))
-        }
-    return state
 
 
 def insertion_scene():
