@@ -25,6 +25,7 @@ def draw_lpv_settings(layout, context) -> None:
     col.prop(settings, "intensity")
     col.prop(settings, "backend")
     col.prop(settings, "reemission")
+    col.prop(settings, "memory_budget_gb")
     col.prop(settings, "bounds_mode")
     if settings.bounds_mode == "OBJECT":
         col.prop(settings, "bounds_object")

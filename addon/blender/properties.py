@@ -86,6 +86,13 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
         default="//lpv/",
         subtype="DIR_PATH",
     )
+    memory_budget_gb: FloatProperty(
+        name="Memory Budget (GB)",
+        description="Refuse bakes whose estimated memory exceeds this; 0 uses the memory the machine has free",
+        default=0.0,
+        min=0.0,
+        soft_max=64.0,
+    )
     frame_mode: EnumProperty(
         name="Frames",
         description="Which frames Bake LPV bakes",
@@ -126,6 +133,7 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
             occlusion=self.occlusion,
             backend=self.backend,
             reemission=self.reemission,
+            memory_budget_bytes=int(self.memory_budget_gb * 1e9) if self.memory_budget_gb > 0.0 else None,
         )
 
 

@@ -105,3 +105,11 @@ def test_renders_gain_bounce_light_and_clear_gives_them_back(sample, tmp_path, e
     assert gained > 1e-3
     assert np.all(after.sum(axis=-1) >= before.sum(axis=-1) - 1e-3)  # bounce light only adds
     np.testing.assert_allclose(cleared, before, atol=1e-6)
+
+
+def test_a_bake_over_the_memory_budget_is_refused_with_the_estimate(sample):
+    scene = sample
+    scene.lpv.memory_budget_gb = 0.001  # 1 MB
+    with pytest.raises(RuntimeError, match=r"the bake needs ~.*the memory budget is"):
+        bpy.ops.lpv.bake()
+    assert writeback.NODE_GROUP_NAME not in bpy.data.node_groups

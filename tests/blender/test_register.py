@@ -50,3 +50,11 @@ def test_settings_reach_the_engine(clean):
     settings = lpv.to_engine_settings(((0, 0, 0), (1, 2, 3)))
     assert (settings.resolution, settings.iterations, settings.rsm_size, settings.occlusion, settings.backend) == (20, 7, 256, False, "cpu")
     assert settings.bounds == ((0.0, 0.0, 0.0), (1.0, 2.0, 3.0))
+
+
+def test_memory_budget_reaches_the_engine(clean):
+    addon.register()
+    lpv = bpy.context.scene.lpv
+    assert lpv.to_engine_settings().memory_budget_bytes is None  # 0 = the machine's free memory
+    lpv.memory_budget_gb = 1.5
+    assert lpv.to_engine_settings().memory_budget_bytes == 1_500_000_000
