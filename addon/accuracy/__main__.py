@@ -1,0 +1,220 @@
+"""`python -m addon.accuracy`: what accuracy costs in time, against Cycles, on the sample scenes.
+
+    python -m addon.accuracy                 # the full sweep -> docs/accuracy/ (about an hour here)
+    python -m addon.accuracy --quick --output /tmp/acc   # a few points on tiny references (CI)
+
+For each sample scene (sample_scenes/<name>.blend, its camera and its "LPV Bounds" empty): the
+Cycles reference (cached under --cache), Cycles at low sample counts and EEVEE's volume light probe
+as peers, then every sweep point baked through the engine API and sampled at the reference's
+positions and normals. Writes accuracy.csv (every row), accuracy.md (one table per scene and the
+presets), accuracy.png (error versus time, Pareto front marked) and <scene>_strip.png (reference |
+LPV at the "final" preset | relative error), and prints one progress line per step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Optional, Sequence
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+SCENES = ("cornell_open", "window_room", "courtyard")
+
+
+def parse(argv):
+    parser = argparse.ArgumentParser(prog="python -m addon.accuracy", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="a few points on tiny references (what CI runs)")
+    parser.add_argument("--scenes", default=",".join(SCENES), help="comma-separated sample scene names")
+    parser.add_argument("--output", type=Path, default=REPO_ROOT / "docs" / "accuracy")
+    parser.add_argument("--cache", type=Path, default=REPO_ROOT / "out" / "accuracy_cache",
+                        help="where references are cached (keyed by a hash of the .blend and the render settings)")
+    parser.add_argument("--width", type=int, help="reference width in pixels (default 240, quick 32)")
+    parser.add_argument("--height", type=int, help="reference height (default 180, quick 24)")
+    parser.add_argument("--samples", type=int, help="reference samples per render, two renders (default 1024, quick 16)")
+    parser.add_argument("--backend", choices=("gpu", "cpu"), default="gpu", help="backend of the sweep's main rows")
+    parser.add_argument("--repeats", type=int, default=3, help="bakes per point whose median time is reported")
+    parser.add_argument("--no-eevee", action="store_true", help="skip the EEVEE light probe peer")
+    parser.add_argument("--only-peers", action="store_true", help="measure the peers only (no LPV points)")
+    parser.add_argument("--merge", type=Path, nargs="+",
+                        help="no measuring: write the reports into --output from these rows.json files "
+                             "(e.g. a sweep and a peers-only run), later files replacing earlier rows of the same scene, method and label")
+    return parser.parse_args(argv)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = parse(argv)
+    width = args.width or (32 if args.quick else 240)
+    height = args.height or (24 if args.quick else 180)
+    samples = args.samples or (16 if args.quick else 1024)
+    try:
+        if args.merge:
+            merge(args.merge, args.output)
+        else:
+            run(args, width, height, samples)
+    except Exception as exc:  # one line for the user; the traceback is not what they need
+        print(f"accuracy failed: {type(exc).__name__}: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def run(args, width: int, height: int, samples: int) -> None:
+    import bpy
+
+    import addon
+    from addon.engine import backends
+
+    from . import reference as reference_module
+    from . import report, sweep
+
+    scenes = [s for s in args.scenes.split(",") if s]
+    unknown = [s for s in scenes if not (REPO_ROOT / "sample_scenes" / f"{s}.blend").exists()]
+    if unknown:
+        raise ValueError(f"no sample scene named {', '.join(unknown)}")
+    backend = args.backend
+    if backend == "gpu" and backends.gpu_backend() is None:
+        print("no OpenGL 4.3 context: the sweep's main rows run on numpy", flush=True)
+        backend = "cpu"
+    points = sweep.quick_points(backend) if args.quick else sweep.full_points(backend)
+    final = dataclasses.replace(sweep.PRESETS["final"], backend=backend)
+    peer_samples = (1, 4) if args.quick else (1, 2, 4, 8, 16, 32, 64, 128)
+    args.output.mkdir(parents=True, exist_ok=True)
+    rows: list[sweep.Row] = []
+    started = time.perf_counter()
+    for scene_index, name in enumerate(scenes):
+        blend = REPO_ROOT / "sample_scenes" / f"{name}.blend"
+        bpy.ops.wm.open_mainfile(filepath=str(blend))
+        addon.register()
+        try:
+            scene_data, bounds = _engine_input(bpy.context.scene)
+            ref = reference_module.cached_reference(blend, width, height, samples, args.cache, log=_log(name))
+            pixels = sweep.ScenePixels.from_reference(ref)
+            _log(name)(f"{pixels.position.shape[0]} surface pixels; reference noise "
+                       f"{100 * pixels.compare(pixels.indirect).reference_noise_rrmse:.2f}%")
+
+            def cycles_render(peer_samples_count, seed, scene=bpy.context.scene):
+                arrays, seconds = reference_module.render_passes(scene, width, height, peer_samples_count, seed)
+                return math.pi * arrays["diffuse_indirect"], seconds
+
+            rows += sweep.cycles_peer_rows(name, cycles_render, ref.surface, pixels, peer_samples)
+            if not args.no_eevee and not args.quick:
+                rows.append(_eevee_row(name, blend, width, height, ref, pixels))
+                bpy.ops.wm.open_mainfile(filepath=str(blend))  # the peer changed the scene
+        finally:
+            addon.unregister()
+        strip_volume = None
+        for index, point in enumerate([] if args.only_peers else points):
+            repeats = args.repeats if sweep.expected_seconds(point) < 10.0 else 1
+            row, volume = sweep.measure_point(name, scene_data, bounds, point, pixels, repeats,
+                                              keep_volume=point == final or (args.quick and index == 0))
+            strip_volume = volume or strip_volume
+            rows.append(row)
+            m = row.metrics
+            _log(name)(f"[{index + 1}/{len(points)}] {point.family}: {point.label}: {row.seconds:.3f} s, "
+                       f"rel. RMSE {100 * m.rrmse:.1f}%, bias {100 * m.bias:+.1f}%, image {100 * m.image_rrmse:.1f}% "
+                       f"(no indirect {100 * m.image_rrmse_no_indirect:.1f}%)  [{time.perf_counter() - started:.0f} s]")
+        if strip_volume is not None:
+            estimate = _image_of(strip_volume, ref)
+            report.image_strip(ref.indirect_irradiance, estimate, ref.surface,
+                               f"{name}: {strip_volume.stats['grid']['dims']} cells, {strip_volume.stats['iterations']} iterations",
+                               args.output / f"{name}_strip.png")
+        _log(name)(f"done ({scene_index + 1}/{len(scenes)} scenes)")
+    run_info = {"width": width, "height": height, "samples": samples, "points": len(points), "scenes": scenes,
+                "seconds": round(time.perf_counter() - started), "quick": args.quick, "only_peers": args.only_peers,
+                "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {_device(backend)}"}
+    (args.output / "rows.json").write_text(json.dumps({"run": run_info, "rows": [r.to_json() for r in rows]}, indent=0))
+    write_reports(rows, run_info, args.output)
+
+
+def write_reports(rows, run_info: dict, output: Path) -> None:
+    from . import report
+
+    report.write_csv(rows, output / "accuracy.csv")
+    scenes = list(dict.fromkeys(r.scene for r in rows))
+    header = (f"Sweep against Cycles ({run_info['width']}x{run_info['height']} px, 2 x {run_info['samples']} spp "
+              f"per reference) on {run_info['machine']}: `python -m addon.accuracy{' --quick' if run_info['quick'] else ''}`, "
+              f"{run_info['seconds']} s. Seconds are median bake times per stage; relative errors over the "
+              f"surface pixels (metrics in `addon/accuracy/metrics.py`).\n\n")
+    body = report.presets_table(rows) + "\n" + "\n".join(report.markdown_table(rows, name) for name in scenes)
+    (output / "accuracy.md").write_text(header + body)
+    report.plot(rows, output / "accuracy.png")
+    print(f"wrote {output / 'accuracy.csv'}, accuracy.md, accuracy.png, rows.json", flush=True)
+
+
+def merge(paths, output: Path) -> None:
+    from .sweep import Row
+
+    rows: dict = {}
+    run_info = None
+    for path in paths:
+        data = json.loads(Path(path).read_text())
+        if run_info is None or not data["run"].get("only_peers"):
+            run_info = data["run"]
+        for row in map(Row.from_json, data["rows"]):
+            rows[(row.scene, row.method, row.family, row.label)] = row
+    output.mkdir(parents=True, exist_ok=True)
+    write_reports(list(rows.values()), run_info, output)
+
+
+def _engine_input(scene):
+    """The engine input exactly as Bake LPV reads it, bounds from the scene's "LPV Bounds" empty."""
+    import bpy
+
+    from addon.blender import extract
+
+    lpv = scene.lpv
+    lpv.bounds_mode, lpv.bounds_object = "OBJECT", bpy.data.objects["LPV Bounds"]
+    extraction = extract.extract(bpy.context.evaluated_depsgraph_get())
+    return extraction.scene, extract.volume_bounds(lpv, extraction)
+
+
+def _image_of(volume, ref):
+    import numpy as np
+
+    image = np.zeros(ref.surface.shape + (3,), dtype=np.float64)
+    image[ref.surface] = volume.irradiance(ref.position[ref.surface], ref.normal[ref.surface])
+    return image
+
+
+def _eevee_row(name, blend, width, height, ref, pixels):
+    from .sweep import Row
+
+    try:
+        from .eevee_peer import eevee_probe_indirect
+
+        result = eevee_probe_indirect(str(blend), width, height)
+    except Exception as exc:  # the peer is measured where it runs; the table says why where not
+        _log(name)(f"EEVEE volume probe: not measured: {exc}")
+        return Row(name, "eevee", "EEVEE volume probe", "EEVEE volume probe", math.nan, note=f"not measured: {exc}")
+    estimate = result["irradiance"][ref.surface].astype("float64")
+    row = Row(name, "eevee", "EEVEE volume probe", f"EEVEE volume probe {result['resolution']}", result["bake_seconds"],
+              settings={"render_seconds": result["render_seconds"]}, metrics=pixels.compare(estimate),
+              note=result.get("notes", ""))
+    _log(name)(f"EEVEE volume probe: bake {result['bake_seconds']:.1f} s, rel. RMSE {100 * row.metrics.rrmse:.1f}%")
+    return row
+
+
+def _device(backend: str) -> str:
+    from addon.engine import backends
+
+    if backend == "cpu":
+        return "numpy backend"
+    gpu = backends.gpu_backend()
+    return getattr(gpu, "device", None) or "GPU backend"
+
+
+def _log(scene_name):
+    def log(message):
+        print(f"{scene_name}: {message}", flush=True)
+
+    return log
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,224 @@
+"""Ground truth: Cycles renders of a scene's camera with the passes the comparison needs.
+
+DESIGN.md, "Ground truth": with diffuse-only, single-bounce settings and a black world, Cycles'
+Diffuse Indirect pass is the one-bounce indirect irradiance divided by pi with the albedo divided
+out, so the reference indirect irradiance is E_ind = pi * DiffInd. Position and Normal give the
+shading points the light volume is sampled at; Diffuse Direct and Diffuse Color give the shaded
+image a user sees, albedo * (E_direct + E_ind) / pi.
+
+Each reference is two renders of the same sample count with different seeds. Their mean is the
+reference and half their difference estimates its Monte Carlo noise per pixel (for two independent
+estimates a and b of the same mean, (a - b) / 2 has the variance of (a + b) / 2), so a comparison
+can say when an error is below what the reference itself can resolve.
+
+Every sample goes through the pixel centre (box filter of width 0.01 px): the passes are then the
+values at one point per pixel, exactly where Position and Normal say, instead of averages over a
+pixel footprint that straddles edges.
+
+References are cached on disk, keyed by a hash of the .blend file's bytes, the render settings and
+Blender's version: re-running the sweep never re-renders a reference it already has.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+# Raise this when what a reference holds or how it is rendered changes: old cache files then miss.
+REFERENCE_FORMAT = 1
+
+# Render Layers outputs -> the name each array has here.
+PASSES = {
+    "Diffuse Indirect": "diffuse_indirect",
+    "Diffuse Direct": "diffuse_direct",
+    "Diffuse Color": "diffuse_color",
+    "Position": "position",
+    "Normal": "normal",
+}
+
+
+@dataclass
+class Reference:
+    """What one camera sees, as arrays (height, width, ...) with rows from the top of the image."""
+
+    position: np.ndarray  # world metres
+    normal: np.ndarray  # unit shading normal, on the camera's side of the surface
+    surface: np.ndarray  # bool: the pixel sees a surface (the black world elsewhere)
+    diffuse_indirect: np.ndarray  # Cycles DiffInd, mean of both seeds
+    diffuse_direct: np.ndarray
+    diffuse_color: np.ndarray
+    indirect_noise: np.ndarray  # standard error of diffuse_indirect per pixel, |a - b| / 2
+    samples: int  # per render; the reference averages 2 x samples
+    render_seconds: float  # both renders
+    key: str
+
+    @property
+    def indirect_irradiance(self) -> np.ndarray:
+        """E_ind in W/m^2 (DESIGN.md: pi x DiffInd)."""
+        return math.pi * self.diffuse_indirect
+
+    @property
+    def direct_irradiance(self) -> np.ndarray:
+        return math.pi * self.diffuse_direct
+
+    @property
+    def indirect_noise_irradiance(self) -> np.ndarray:
+        return math.pi * self.indirect_noise
+
+    def save(self, path: Path) -> None:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        partial = path.with_name(path.name + ".partial.npz")
+        np.savez_compressed(partial, **{f.name: np.asarray(getattr(self, f.name)) for f in fields(self)})
+        os.replace(partial, path)  # a killed run never leaves a truncated cache entry
+
+    @classmethod
+    def load(cls, path: Path) -> "Reference":
+        with np.load(path) as data:
+            values = {f.name: data[f.name] for f in fields(cls)}
+        values["samples"] = int(values["samples"])
+        values["render_seconds"] = float(values["render_seconds"])
+        values["key"] = str(values["key"])
+        return cls(**values)
+
+
+def reference_key(blend_path: Path, width: int, height: int, samples: int) -> str:
+    """Hash of everything the reference depends on."""
+    import bpy
+
+    digest = hashlib.sha256(Path(blend_path).read_bytes())
+    digest.update(f"{REFERENCE_FORMAT}|{width}x{height}|{samples}|{bpy.app.version_string}".encode())
+    return digest.hexdigest()[:24]
+
+
+def cached_reference(blend_path: Path, width: int, height: int, samples: int, cache_dir: Path, log=print) -> Reference:
+    """The reference for the open scene (which must be `blend_path`, freshly opened), from the
+    cache where it is there, else rendered and stored."""
+    import bpy
+
+    key = reference_key(blend_path, width, height, samples)
+    path = Path(cache_dir) / f"{Path(blend_path).stem}_{width}x{height}_{samples}spp_{key}.npz"
+    if path.exists():
+        log(f"reference {path.name}: from the cache")
+        return Reference.load(path)
+    log(f"reference {path.name}: rendering 2 x {samples} spp at {width}x{height} with Cycles")
+    reference = render_reference(bpy.context.scene, width, height, samples, key)
+    reference.save(path)
+    return reference
+
+
+def render_reference(scene, width: int, height: int, samples: int, key: str = "") -> Reference:
+    first, seconds_first = render_passes(scene, width, height, samples, seed=1)
+    second, seconds_second = render_passes(scene, width, height, samples, seed=2)
+    normal = first["normal"]
+    # The black world has zero normal; a surface pixel's shading normal has unit length.
+    surface = np.linalg.norm(normal, axis=-1) > 0.5
+    return Reference(
+        position=first["position"],
+        normal=normal,
+        surface=surface,
+        diffuse_indirect=0.5 * (first["diffuse_indirect"] + second["diffuse_indirect"]),
+        diffuse_direct=0.5 * (first["diffuse_direct"] + second["diffuse_direct"]),
+        diffuse_color=first["diffuse_color"],
+        indirect_noise=0.5 * np.abs(first["diffuse_indirect"] - second["diffuse_indirect"]),
+        samples=samples,
+        render_seconds=seconds_first + seconds_second,
+        key=key,
+    )
+
+
+def configure_cycles(scene, width: int, height: int, samples: int, seed: int) -> None:
+    """Diffuse-only single-bounce path tracing on the CPU, as DESIGN.md's ground truth asks."""
+    cycles = scene.cycles
+    cycles.device = "CPU"
+    cycles.samples = samples
+    cycles.seed = seed
+    cycles.use_animated_seed = False
+    cycles.use_adaptive_sampling = False  # a fixed sample count: the noise estimate assumes it
+    cycles.use_denoising = False
+    cycles.max_bounces = 1
+    cycles.diffuse_bounces = 1  # camera -> surface -> surface -> sun: what a one-bounce LPV holds
+    cycles.glossy_bounces = 0
+    cycles.transmission_bounces = 0
+    cycles.volume_bounces = 0
+    cycles.transparent_max_bounces = 0
+    cycles.caustics_reflective = False
+    cycles.caustics_refractive = False
+    cycles.sample_clamp_direct = 0.0  # clamping would bias the reference
+    cycles.sample_clamp_indirect = 0.0
+    cycles.pixel_filter_type = "BOX"
+    cycles.filter_width = 0.01  # every sample through the pixel centre (module docstring)
+    scene.render.engine = "CYCLES"
+    scene.render.resolution_x, scene.render.resolution_y = width, height
+    scene.render.resolution_percentage = 100
+    scene.render.use_border = False
+    _black_world(scene)
+
+
+def render_passes(scene, width: int, height: int, samples: int, seed: int) -> tuple[dict, float]:
+    """One Cycles render; returns {array name: float32 (height, width, 3)} and its seconds.
+
+    Blender 5.0 writes only the Combined pass through render.image_settings, even as a multilayer
+    EXR, so the passes go to disk through a compositor File Output node (one EXR per pass)."""
+    import bpy
+    import OpenEXR
+
+    configure_cycles(scene, width, height, samples, seed)
+    layer = scene.view_layers[0]
+    for option in ("diffuse_indirect", "diffuse_direct", "diffuse_color", "position", "normal"):
+        setattr(layer, f"use_pass_{option}", True)
+    saved_tree, saved_compositing = scene.compositing_node_group, scene.render.use_compositing
+    tree = bpy.data.node_groups.new("LPV Reference Passes", "CompositorNodeTree")
+    with tempfile.TemporaryDirectory(prefix="lpv_reference_") as folder:
+        try:
+            layers = tree.nodes.new("CompositorNodeRLayers")
+            layers.scene, layers.layer = scene, layer.name
+            output = tree.nodes.new("CompositorNodeOutputFile")
+            output.format.media_type = "IMAGE"
+            output.format.file_format = "OPEN_EXR"
+            output.format.color_depth = "32"
+            output.format.color_mode = "RGB"
+            output.directory = folder + os.sep
+            output.file_name = "pass_"
+            for socket_name in PASSES:
+                output.file_output_items.new("VECTOR" if socket_name in ("Position", "Normal") else "RGBA", socket_name)
+                tree.links.new(layers.outputs[socket_name], output.inputs[socket_name])
+            scene.compositing_node_group = tree
+            scene.render.use_compositing = True
+            started = time.perf_counter()
+            bpy.ops.render.render(write_still=False)
+            seconds = time.perf_counter() - started
+            arrays = {}
+            for socket_name, name in PASSES.items():
+                with OpenEXR.File(os.path.join(folder, f"pass_{socket_name}.exr"), separate_channels=True) as exr:
+                    channels = exr.channels()
+                    keys = ("X", "Y", "Z") if "X" in channels else ("R", "G", "B")
+                    arrays[name] = np.stack([np.asarray(channels[k].pixels, dtype=np.float32) for k in keys], axis=-1)
+        finally:
+            scene.compositing_node_group, scene.render.use_compositing = saved_tree, saved_compositing
+            bpy.data.node_groups.remove(tree)
+    # OpenEXR's first row is the top of the image, as everywhere in this package.
+    return arrays, seconds
+
+
+def _black_world(scene) -> None:
+    """DESIGN.md's trap: a new world's background is 0.05 grey and lights the scene."""
+    import bpy
+
+    if scene.world is None:
+        scene.world = bpy.data.worlds.new("LPV Reference World")
+    world = scene.world
+    world.color = (0.0, 0.0, 0.0)
+    tree: Optional[object] = getattr(world, "node_tree", None)
+    if tree is not None:
+        for node in tree.nodes:
+            if node.type == "BACKGROUND":
+                node.inputs["Strength"].default_value = 0.0

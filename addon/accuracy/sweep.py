@@ -1,0 +1,225 @@
+"""The sweep: bake each sample scene at many settings, time every stage, and measure each bake's
+error against the Cycles reference; the peers (Cycles at low sample counts, EEVEE's volume light
+probe) are measured in the same run on the same pixels.
+
+Points are a resolution x iterations grid at the default transport plus one-knob-at-a-time
+variations around it (shadow map size, occlusion, re-emission, backend): a full factorial of six
+knobs would be hundreds of bakes per scene, most of them answering no question. The "classic" rows
+bake with Kaplanyan's cosine re-emission, the textbook 6 x 5 scheme, with the flux-conservation
+fixes of the engine issue (it has no first-step gain to turn back on).
+
+Bake time is the engine's own per-stage timing (RSM, injection, geometry volume, propagation),
+the median over `repeats` bakes; the lookup at the reference's pixels is not part of a bake
+(the viewport and renders do it through the node group) and is not counted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import statistics
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+
+from ..engine import SceneData, Settings, bake
+from . import metrics
+
+STAGES = ("rsm", "inject", "geometry", "propagate")
+
+
+@dataclass(frozen=True)
+class Point:
+    """One bake configuration; `family` groups the rows of the table and plot."""
+
+    family: str
+    resolution: int
+    iterations: int
+    rsm_size: int = 1024
+    occlusion: bool = True
+    reemission: str = "beam"
+    backend: str = "gpu"
+
+    def settings(self, bounds) -> Settings:
+        return Settings(resolution=self.resolution, bounds=bounds, iterations=self.iterations, rsm_size=self.rsm_size,
+                        occlusion=self.occlusion, backend=self.backend, reemission=self.reemission)
+
+    @property
+    def label(self) -> str:
+        parts = [f"{self.resolution}³", f"{self.iterations} it", f"RSM {self.rsm_size}²"]
+        if not self.occlusion:
+            parts.append("no occlusion")
+        if self.reemission != "beam":
+            parts.append(f"{self.reemission} re-emission")
+        parts.append("numpy" if self.backend == "cpu" else "GPU")
+        return ", ".join(parts)
+
+
+# What a user picks (README). Iterations scale with resolution: light moves one cell per step, so
+# crossing the same room takes twice the steps at twice the resolution.
+# The presets are points of the resolution x iterations grid, picked from its measured Pareto front
+# (README, docs/accuracy/accuracy.md).
+PRESETS = {
+    "preview": Point("resolution x iterations", 16, 8),
+    "balanced": Point("resolution x iterations", 16, 16),
+    "final": Point("resolution x iterations", 32, 32),
+}
+
+
+def full_points(backend: str = "gpu") -> list[Point]:
+    points = [Point("resolution x iterations", r, i, backend=backend) for r in (16, 32, 64, 128) for i in (4, 8, 16, 32, 64)]
+    points += [Point("shadow map size", 32, 32, s, backend=backend) for s in (256, 512, 2048)]
+    points += [Point("shadow map size", 64, 64, s, backend=backend) for s in (256, 512, 2048)]
+    points += [Point("no occlusion", r, i, occlusion=False, backend=backend) for r, i in ((16, 16), (32, 32), (64, 64))]
+    points += [Point("classic (cosine re-emission)", r, i, reemission="cosine", backend=backend)
+               for r in (16, 32, 64) for i in (8, 16, 32, 64)]
+    if backend != "cpu":
+        points += [Point("numpy backend", r, i, backend="cpu") for r, i in ((16, 16), (32, 32), (64, 64))]
+    return _unique(points)
+
+
+def quick_points(backend: str = "gpu") -> list[Point]:
+    """The few points CI runs so the tool cannot rot."""
+    return [Point("resolution x iterations", 8, 8, 128, backend=backend),
+            Point("classic (cosine re-emission)", 8, 8, 128, reemission="cosine", backend=backend),
+            Point("numpy backend", 8, 8, 128, backend="cpu")]
+
+
+def _unique(points: list[Point]) -> list[Point]:
+    """Drop a point that repeats another's settings (the first family named keeps it)."""
+    seen, kept = set(), []
+    for point in points:
+        key = dataclasses.replace(point, family="")
+        if key in seen:
+            continue
+        seen.add(key)
+        kept.append(point)
+    return kept
+
+
+@dataclass
+class ScenePixels:
+    """The reference's surface pixels, flattened, and what the comparison needs of them."""
+
+    position: np.ndarray
+    normal: np.ndarray
+    indirect: np.ndarray
+    direct: np.ndarray
+    albedo: np.ndarray
+    noise: np.ndarray
+
+    @classmethod
+    def from_reference(cls, reference) -> "ScenePixels":
+        s = reference.surface
+        return cls(reference.position[s].astype(np.float32), reference.normal[s].astype(np.float32),
+                   reference.indirect_irradiance[s], reference.direct_irradiance[s], reference.diffuse_color[s],
+                   reference.indirect_noise_irradiance[s])
+
+    def compare(self, estimate: np.ndarray) -> metrics.Metrics:
+        return metrics.compare(estimate, self.indirect, self.direct, self.albedo, self.noise)
+
+
+@dataclass
+class Row:
+    scene: str
+    method: str  # "lpv", "cycles", "eevee"
+    family: str
+    label: str
+    seconds: float
+    stage_seconds: dict = field(default_factory=dict)
+    settings: dict = field(default_factory=dict)
+    metrics: Optional[metrics.Metrics] = None
+    note: str = ""
+
+    def to_json(self) -> dict:
+        data = dataclasses.asdict(self)
+        data["metrics"] = self.metrics.as_dict() if self.metrics is not None else None
+        return data
+
+    @classmethod
+    def from_json(cls, data: dict) -> "Row":
+        data = dict(data)
+        data["metrics"] = metrics.Metrics(**data["metrics"]) if data.get("metrics") else None
+        return cls(**data)
+
+    def matches(self, point: "Point") -> bool:
+        """This row is a bake of `point`'s settings (whatever family it was measured under)."""
+        s = self.settings
+        return (self.method == "lpv" and s.get("resolution") == point.resolution and s.get("iterations") == point.iterations
+                and s.get("rsm_size") == point.rsm_size and s.get("occlusion") == point.occlusion
+                and s.get("reemission") == point.reemission and (s.get("backend") == "cpu") == (point.backend == "cpu"))
+
+    def flat(self) -> dict:
+        out = {"scene": self.scene, "method": self.method, "family": self.family, "label": self.label,
+               "seconds": self.seconds, "note": self.note}
+        out.update({f"{k}_seconds": v for k, v in self.stage_seconds.items()})
+        out.update(self.settings)
+        if self.metrics is not None:
+            out.update(self.metrics.as_dict())
+        return out
+
+
+def expected_seconds(point: Point) -> float:
+    """A rough cost model (llvmpipe on this project's 2-core machine, README benchmark): decides
+    how many repeats a point can afford, nothing else."""
+    per_step = 2.1 if point.backend != "cpu" else 8.8  # seconds per step at 128^3
+    return 0.05 + per_step * (point.resolution / 128.0) ** 3 * point.iterations
+
+
+def measure_point(scene_name: str, scene: SceneData, bounds, point: Point, pixels: ScenePixels, repeats: int,
+                  keep_volume: bool = False):
+    """Bake `repeats` times; the row holds the median seconds per stage and the error of the bake."""
+    runs = []
+    volume = None
+    for _ in range(max(1, repeats)):
+        volume = bake(scene, point.settings(bounds))
+        runs.append(volume.stats["seconds"])
+    estimate = volume.irradiance(pixels.position, pixels.normal).astype(np.float64)
+    stage_seconds = {stage: statistics.median(run.get(stage, 0.0) for run in runs) for stage in STAGES}
+    total = statistics.median(run["total"] for run in runs)
+    settings = {"resolution": point.resolution, "iterations": point.iterations, "rsm_size": point.rsm_size,
+                "occlusion": point.occlusion, "reemission": point.reemission, "backend": volume.stats["backend"],
+                "cells": volume.stats["cells"], "repeats": len(runs)}
+    row = Row(scene_name, "lpv", point.family, point.label, total, stage_seconds, settings, pixels.compare(estimate))
+    return (row, volume) if keep_volume else (row, None)
+
+
+def cycles_peer_rows(scene_name: str, render: Callable[[int, int], tuple[np.ndarray, float]], pixels_mask,
+                     pixels: ScenePixels, sample_counts) -> list[Row]:
+    """Cycles itself at low sample counts: `render(samples, seed)` gives (pi x DiffInd image,
+    seconds). A seed the reference did not use keeps the errors independent of its noise."""
+    rows = []
+    for samples in sample_counts:
+        image, seconds = render(samples, 1000 + samples)
+        estimate = image[pixels_mask].astype(np.float64)
+        rows.append(Row(scene_name, "cycles", "Cycles path tracing", f"Cycles {samples} spp", seconds,
+                        settings={"samples": samples}, metrics=pixels.compare(estimate)))
+    return rows
+
+
+def cycles_seconds_to_reach(rows: list[Row], target_rrmse: float) -> float:
+    """Seconds Cycles needs for a relative RMSE of `target_rrmse`, interpolated log-log between
+    measured sample counts; below the error of the most samples measured, extrapolated from there
+    with error ~ 1/sqrt(samples) (Monte Carlo), time ~ samples. inf if there are no Cycles rows."""
+    cycles_rows = sorted((r for r in rows if r.method == "cycles" and r.metrics is not None),
+                         key=lambda r: r.settings["samples"])
+    measured = [(max(r.seconds, 1e-6), r.metrics.rrmse) for r in cycles_rows]
+    if not measured or not math.isfinite(target_rrmse) or target_rrmse <= 0.0:
+        return math.inf
+    if target_rrmse >= measured[0][1]:
+        return measured[0][0]  # even the cheapest render is this good: its time is the floor
+    for (t0, e0), (t1, e1) in zip(measured, measured[1:]):
+        if e1 <= target_rrmse <= e0 and e0 > e1:
+            w = math.log(e0 / target_rrmse) / math.log(e0 / e1)
+            return math.exp(math.log(t0) + w * math.log(t1 / t0))
+    # Below the most samples measured: error ~ samples^-1/2 ~ time^-1/2 from the last point.
+    t, e = measured[-1]
+    return t * (e / target_rrmse) ** 2
+
+
+def timed(function, *args, **kwargs):
+    started = time.perf_counter()
+    result = function(*args, **kwargs)
+    return result, time.perf_counter() - started
