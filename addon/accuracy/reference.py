@@ -11,9 +11,10 @@ reference and half their difference estimates its Monte Carlo noise per pixel (f
 estimates a and b of the same mean, (a - b) / 2 has the variance of (a + b) / 2), so a comparison
 can say when an error is below what the reference itself can resolve.
 
-Every sample goes through the pixel centre (box filter of width 0.01 px): the passes are then the
-values at one point per pixel, exactly where Position and Normal say, instead of averages over a
-pixel footprint that straddles edges.
+Every sample goes through the pixel centre (a Gaussian pixel filter of width 0.01 px; Cycles'
+box filter ignores its width and always spans the whole pixel, checked on 5.0.1): the passes are
+then the values at one point per pixel, exactly where Position and Normal say, instead of averages
+over a pixel footprint that straddles edges.
 
 References are cached on disk, keyed by a hash of the .blend file's bytes, the render settings and
 Blender's version: re-running the sweep never re-renders a reference it already has.
@@ -33,7 +34,7 @@ from typing import Optional
 import numpy as np
 
 # Raise this when what a reference holds or how it is rendered changes: old cache files then miss.
-REFERENCE_FORMAT = 1
+REFERENCE_FORMAT = 2  # 2: Gaussian 0.01 px filter (Cycles' box filter is always 1 px wide)
 
 # Render Layers outputs -> the name each array has here.
 PASSES = {
@@ -119,8 +120,10 @@ def render_reference(scene, width: int, height: int, samples: int, key: str = ""
     first, seconds_first = render_passes(scene, width, height, samples, seed=1)
     second, seconds_second = render_passes(scene, width, height, samples, seed=2)
     normal = first["normal"]
-    # The black world has zero normal; a surface pixel's shading normal has unit length.
-    surface = np.linalg.norm(normal, axis=-1) > 0.5
+    # The Normal pass averages the samples: the black world gives zero, a surface unit length, and
+    # the few pixels whose samples (within 0.005 px of the centre) straddle a silhouette something
+    # between; those mix two surfaces in every pass and are left out of the comparison.
+    surface = np.abs(np.linalg.norm(normal, axis=-1) - 1.0) < 1e-3
     return Reference(
         position=first["position"],
         normal=normal,
@@ -154,8 +157,8 @@ def configure_cycles(scene, width: int, height: int, samples: int, seed: int) ->
     cycles.caustics_refractive = False
     cycles.sample_clamp_direct = 0.0  # clamping would bias the reference
     cycles.sample_clamp_indirect = 0.0
-    cycles.pixel_filter_type = "BOX"
-    cycles.filter_width = 0.01  # every sample through the pixel centre (module docstring)
+    cycles.pixel_filter_type = "GAUSSIAN"  # not BOX: see the module docstring
+    cycles.filter_width = 0.01  # every sample within 0.005 px of the pixel centre
     scene.render.engine = "CYCLES"
     scene.render.resolution_x, scene.render.resolution_y = width, height
     scene.render.resolution_percentage = 100
