@@ -42,6 +42,9 @@ def parse(argv):
     parser.add_argument("--repeats", type=int, default=3, help="bakes per point whose median time is reported")
     parser.add_argument("--no-eevee", action="store_true", help="skip the EEVEE light probe peer")
     parser.add_argument("--only-peers", action="store_true", help="measure the peers only (no LPV points)")
+    parser.add_argument("--only-sources", action="store_true",
+                        help="only the error-source measurements (sources.md): the floor's self-illumination and each "
+                             "preset's error split by surface orientation")
     parser.add_argument("--merge", type=Path, nargs="+",
                         help="no measuring: write the reports into --output from these rows.json files "
                              "(e.g. a sweep and a peers-only run), later files replacing earlier rows of the same scene, method and label")
@@ -56,6 +59,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         if args.merge:
             merge(args.merge, args.output)
+        elif args.only_sources:
+            error_sources(args, width, height, samples)
         else:
             run(args, width, height, samples)
     except Exception as exc:  # one line for the user; the traceback is not what they need
@@ -130,6 +135,63 @@ def run(args, width: int, height: int, samples: int) -> None:
                 "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {_device(backend)}"}
     (args.output / "rows.json").write_text(json.dumps({"run": run_info, "rows": [r.to_json() for r in rows]}, indent=0))
     write_reports(rows, run_info, args.output)
+    if not args.only_peers:
+        error_sources(args, width, height, samples)
+
+
+def error_sources(args, width: int, height: int, samples: int) -> None:
+    """sources.md: the measurements that say which error source dominates (sources.py)."""
+    import bpy
+    import numpy as np
+
+    import addon
+
+    from . import reference as reference_module
+    from . import sources, sweep
+
+    lines = ["### Near-field self-illumination (lattice diffusion)", "",
+             "An 8 m sunlit floor, an upward-facing receiver on it (exact indirect irradiance: 0), "
+             "iterations = resolution, `addon/accuracy/sources.py`. E_up / (ρS):", "",
+             "| resolution | floor centre | halfway to the edge |", "|---|---|---|"]
+    resolutions = (8,) if args.quick else (16, 32, 64)
+    for resolution, (centre, halfway) in sources.floor_self_illumination(resolutions, backend=args.backend).items():
+        lines.append(f"| {resolution}³ | {centre:.3f} | {halfway:.3f} |")
+    lines += ["", "### Where each preset's error sits", "",
+              "Share of the squared error of indirect irradiance, share of the pixels, and bias, by the way the "
+              "surface faces:", "",
+              "| scene | preset | facing up | vertical | facing down |", "|---|---|---|---|---|"]
+    for name in [s for s in args.scenes.split(",") if s]:
+        blend = REPO_ROOT / "sample_scenes" / f"{name}.blend"
+        bpy.ops.wm.open_mainfile(filepath=str(blend))
+        addon.register()
+        try:
+            scene_data, bounds = _engine_input(bpy.context.scene)
+            ref = reference_module.cached_reference(blend, width, height, samples, args.cache, log=_log(name))
+        finally:
+            addon.unregister()
+        pixels = sweep.ScenePixels.from_reference(ref)
+        variants = dict(sweep.PRESETS)
+        variants["final, no occlusion"] = dataclasses.replace(sweep.PRESETS["final"], occlusion=False)
+        variants["final, cosine (classic)"] = dataclasses.replace(sweep.PRESETS["final"], reemission="cosine")
+        for preset, point in variants.items():
+            volume = _bake(scene_data, dataclasses.replace(point, backend=args.backend).settings(bounds))
+            estimate = volume.irradiance(pixels.position, pixels.normal).astype(np.float64)
+            split = sources.error_by_orientation(estimate, pixels.indirect, pixels.normal)
+            cells = [f"{100 * split[k][0]:.0f}% of error, {100 * split[k][1]:.0f}% of pixels, bias {_signed_pct(split[k][2])}"
+                     if k in split else "no pixels" for k in sources.ORIENTATIONS]
+            lines.append(f"| {name} | {preset} | {' | '.join(cells)} |")
+    (args.output / "sources.md").write_text("\n".join(lines) + "\n")
+    print(f"wrote {args.output / 'sources.md'}", flush=True)
+
+
+def _signed_pct(value: float) -> str:
+    return f"{100 * value:+.0f}%" if math.isfinite(value) else "— (no reference light)"
+
+
+def _bake(scene_data, settings):
+    from addon.engine import bake
+
+    return bake(scene_data, settings)
 
 
 def write_reports(rows, run_info: dict, output: Path) -> None:
