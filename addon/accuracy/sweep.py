@@ -25,6 +25,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from ..engine import SceneData, Settings, bake
+from ..engine.settings import PRESETS as ENGINE_PRESETS
 from . import metrics
 
 STAGES = ("rsm", "inject", "geometry", "propagate")
@@ -59,13 +60,8 @@ class Point:
 
 # What a user picks (README). Iterations scale with resolution: light moves one cell per step, so
 # crossing the same room takes twice the steps at twice the resolution.
-# The presets are points of the resolution x iterations grid, picked from its measured Pareto front
-# (README, docs/accuracy/accuracy.md).
-PRESETS = {
-    "preview": Point("resolution x iterations", 16, 8),
-    "balanced": Point("resolution x iterations", 16, 16),
-    "final": Point("resolution x iterations", 32, 32),
-}
+# The engine's presets (settings.PRESETS) as sweep points: each is a point of the grid below.
+PRESETS = {name: Point("resolution x iterations", **values) for name, values in ENGINE_PRESETS.items()}
 
 
 def full_points(backend: str = "gpu") -> list[Point]:

@@ -166,4 +166,32 @@ class LPV_OT_clear(bpy.types.Operator):
         return {"FINISHED"}
 
 
-CLASSES = (LPV_OT_bake, LPV_OT_clear)
+class LPV_OT_apply_preset(bpy.types.Operator):
+    """Set resolution, iterations and shadow map size to a measured quality preset"""
+
+    bl_idname = "lpv.apply_preset"
+    bl_label = "LPV Quality Preset"
+    bl_options = {"REGISTER", "UNDO"}
+
+    preset: bpy.props.EnumProperty(
+        name="Preset",
+        items=[
+            ("preview", "Preview", "Fastest: for blocking out light"),
+            ("balanced", "Balanced", "The measured error of Final at a fraction of its time on most scenes"),
+            ("final", "Final", "The lowest measured error against Cycles on the sample scenes"),
+        ],
+        default="balanced",
+    )
+
+    def execute(self, context):
+        from ..engine.settings import PRESETS
+
+        values = PRESETS[self.preset]
+        settings = context.scene.lpv
+        for name, value in values.items():
+            setattr(settings, name, value)
+        self.report({"INFO"}, f"LPV preset {self.preset}: " + ", ".join(f"{k} {v}" for k, v in values.items()))
+        return {"FINISHED"}
+
+
+CLASSES = (LPV_OT_bake, LPV_OT_clear, LPV_OT_apply_preset)

@@ -15,6 +15,9 @@ def draw_lpv_settings(layout, context) -> None:
     row.operator("lpv.bake", icon="LIGHT_SUN")
     row.operator("lpv.clear", icon="X", text="Clear")
 
+    presets = layout.row(align=True)
+    for preset, label in (("preview", "Preview"), ("balanced", "Balanced"), ("final", "Final")):
+        presets.operator("lpv.apply_preset", text=label).preset = preset
     col = layout.column()
     col.use_property_split = True
     col.use_property_decorate = False

@@ -2,6 +2,7 @@
 
     python -m addon.engine.bench [--quick] [--backends cpu,gpu] [--grids 16,32,64,128]
                                  [--repeats 5] [--stage-budget 90] [--json PATH]
+    python -m addon.engine.bench --scaling [--quick] [--backends cpu,gpu] [--repeats 3] [--json PATH]
 
 Every stage is timed by calling the backend's stage method directly, the way bake.py strings them
 together, so that no full cartesian product has to be baked: geometry is timed once per grid, RSM
@@ -14,28 +15,41 @@ one run), and a propagation whose single run would not fit in the budget is not 
 extrapolated from the shortest iteration count as t(short) + (extra steps) x (median step time).
 Both cases are marked in the table, so that the numpy backend at 128^3, which costs about ten
 seconds per step on a 2-core machine, does not turn a benchmark into an afternoon.
+
+--scaling prints how a whole bake grows along three axes, one at a time: grid size (16^3 to 256^3,
+the room scene, 8 iterations, RSM 512^2), RSM size (256^2 to 4096^2, grid 32^3) and triangle count
+(1e3 to 1e7, a tessellated heightfield, grid 32^3, RSM 512^2), with the fitted growth exponent of
+every stage. Each point runs in a fresh subprocess (see scaling_point) that reports seconds per
+stage and its peak memory growth, measured as resident set size: the peak (VmHWM, reset before each
+bake) minus the resident size before the bake. On Mesa llvmpipe the GPU buffers are process memory,
+so they are in that figure; on a discrete GPU they would not be (memory.estimate_bake_bytes, printed
+beside it, counts them).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import resource
 import statistics
+import subprocess
 import sys
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Callable, Optional
 
 import numpy as np
 
-from . import occlusion, rsm
+from . import memory, occlusion, rsm
 from .backends import CpuBackend, GpuBackend
 from .gl import get_gpu
 from .grid import Grid, make_grid
 from .scene import SceneData, Sun
+from .settings import Settings
 
 DEFAULT_GRIDS = (16, 32, 64, 128)
 QUICK_GRIDS = (16, 32)
@@ -545,6 +559,322 @@ def print_ratios(results: list[Measurement], resolutions) -> dict:
     return ratios
 
 
+# --- scaling: one whole bake per point, in a fresh subprocess ---------------------------------
+
+SCALING_ITERATIONS = 8
+SCALING_REPEATS = 3
+SCALING_RSM = 512  # the RSM side of the grid and triangle axes
+SCALING_GRID = 32  # the grid of the RSM and triangle axes
+SCALING_GRIDS = (16, 32, 64, 128, 256)
+SCALING_RSM_SIZES = (256, 512, 1024, 2048, 4096)
+SCALING_TRIANGLES = (1_000, 10_000, 100_000, 1_000_000, 10_000_000)
+# --quick: tiny sizes, two points per axis (a slope still comes out), 2 iterations, one run each.
+QUICK_SCALING = {"grids": (8, 16), "rsm_sizes": (64, 128), "triangles": (1_000, 4_000), "grid": 8, "rsm": 64, "iterations": 2}
+GPU_ONLY_GRID = 256  # the largest grid runs on the GPU backend only ...
+GPU_ONLY_GRID_LIMIT_BYTES = 8 * 2**30  # ... and only if its memory estimate fits in 8 GiB
+FIT_POINTS = 3  # growth exponents are fitted over this many of the largest points
+SCALING_STAGES = ("rsm", "inject", "geometry", "propagate", "total")
+POINT_PREFIX = "SCALING_POINT "  # the line a point's subprocess reports its result on
+AXES = {  # axis -> (what the size counts, the size's unit in the fit)
+    "grid": ("grid cells", "cells"),
+    "rsm": ("RSM texels", "texels"),
+    "triangles": ("triangles", "triangles"),
+}
+HEIGHTFIELD_ALBEDO = (0.6, 0.6, 0.6)
+
+
+def heightfield_scene(triangle_count: int) -> tuple[SceneData, tuple]:
+    """A rolling heightfield of about `triangle_count` triangles (nx x ny quads, two triangles
+    each) spanning the room's floor, 0.6 to 1.4 m high; bounds = the room's cube. Built straight
+    into one float32 array: 10 million triangles are 360 MB, plus as much again while building."""
+    s = ROOM_SIDE
+    nx = max(1, round(math.sqrt(triangle_count / 2.0)))
+    ny = max(1, round(triangle_count / (2.0 * nx)))
+    x = np.linspace(0.05 * s, 0.95 * s, nx + 1, dtype=np.float32)
+    y = np.linspace(0.05 * s, 0.95 * s, ny + 1, dtype=np.float32)
+    points = np.empty((ny + 1, nx + 1, 3), dtype=np.float32)
+    points[..., 0] = x[None, :]
+    points[..., 1] = y[:, None]
+    points[..., 2] = 1.0 + 0.4 * np.sin(3.0 * np.pi * x / s)[None, :] * np.cos(2.0 * np.pi * y / s)[:, None]
+    triangles = np.empty((2, ny, nx, 3, 3), dtype=np.float32)
+    p00, p10, p01, p11 = points[:-1, :-1], points[:-1, 1:], points[1:, :-1], points[1:, 1:]
+    for corner, (a, b, c) in enumerate(((p00, p10, p11), (p00, p11, p01))):
+        triangles[corner, :, :, 0], triangles[corner, :, :, 1], triangles[corner, :, :, 2] = a, b, c
+    sun = Sun(direction=SUN_DIRECTION, irradiance=SUN_IRRADIANCE)
+    scene = SceneData(triangles.reshape(-1, 3, 3), np.asarray(HEIGHTFIELD_ALBEDO, dtype=np.float32), sun=sun)
+    return scene, ((0.0, 0.0, 0.0), (s, s, s))
+
+
+def point_scene(spec: dict) -> tuple[SceneData, tuple]:
+    return heightfield_scene(spec["triangles"]) if spec["axis"] == "triangles" else bench_scene()
+
+
+def peak_rss_since_reset() -> Optional[int]:
+    """VmHWM, the resident set's high-water mark (reset by reset_peak_rss), in bytes."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def timed_bake(backend, scene: SceneData, grid: Grid, rsm_size: int, iterations: int, sync) -> dict:
+    """One bake as bake.py strings the stages together (same order, same releases), with the GPU
+    finished at every stage boundary so that each stage's time is its own: seconds per stage."""
+    seconds = {}
+    live = []
+    try:
+        sync()
+        start = time.perf_counter()
+        rsm_map = run_rsm(backend, scene, grid, rsm_size)
+        live.append(rsm_map)
+        sync()
+        seconds["rsm"] = time.perf_counter() - start
+        start = time.perf_counter()
+        injected, _ = backend.inject([rsm_map], grid)
+        live.append(injected)
+        backend.release(rsm_map)
+        sync()
+        seconds["inject"] = time.perf_counter() - start
+        start = time.perf_counter()
+        transmittance = run_geometry(backend, scene, grid)
+        live.append(transmittance)
+        sync()
+        seconds["geometry"] = time.perf_counter() - start
+        start = time.perf_counter()
+        backend.propagate(injected, transmittance, grid, iterations, REEMISSION, lambda k, n: None)
+        sync()
+        seconds["propagate"] = time.perf_counter() - start
+    finally:
+        backend.release(*live)
+    seconds["total"] = sum(seconds[s] for s in SCALING_STAGES[:-1])
+    return seconds
+
+
+def scaling_point(spec: dict) -> dict:
+    """Run in the point's own subprocess: build the scene, make the backend, bake once untimed at a
+    tiny size (shader compilation, first-touch costs), then bake the point up to spec['repeats']
+    times (fewer once the next would take the point past spec['budget_s']). Peak memory of each
+    run = VmHWM after it minus VmRSS before it, the high-water mark reset just before the run."""
+    if spec["backend"] == "gpu":
+        gpu, failure = get_gpu()
+        if gpu is None:
+            return {"skipped": f"no OpenGL 4.3 context: {failure}"}
+        backend = GpuBackend(gpu)
+        sync = gpu.ctx.finish
+    else:
+        backend, sync = CpuBackend(), (lambda: None)
+    scene, bounds = point_scene(spec)
+    estimate = estimate_bytes(spec, scene, bounds)
+    reason = skip_reason(spec, estimate)
+    if reason:
+        return {"skipped": reason, "estimate_bytes": estimate}
+    room, room_bounds = bench_scene()
+    timed_bake(backend, room, make_grid(*room_bounds, 8), 64, 2, sync)
+    grid = make_grid(*bounds, spec["resolution"])
+    runs = []
+    while len(runs) < spec["repeats"]:
+        totals = [r["seconds"]["total"] for r in runs]
+        if runs and sum(totals) + statistics.median(totals) > spec["budget_s"]:
+            break
+        peak_was_reset = reset_peak_rss()
+        before = current_rss()
+        seconds = timed_bake(backend, scene, grid, spec["rsm_size"], spec["iterations"], sync)
+        peak = peak_rss_since_reset()
+        growth = peak - before if peak_was_reset and peak is not None and before is not None else None
+        runs.append({"seconds": seconds, "peak_rss_growth_bytes": growth})
+    return {
+        "device": backend.device,
+        "estimate_bytes": estimate,
+        "triangles": int(len(scene.triangles)),
+        "cells": grid.cell_count,
+        "dims": list(grid.dims),
+        "runs": runs,
+    }
+
+
+def scaling_plan(args) -> list[dict]:
+    """Every point of every axis and backend, in order: dicts of the point's settings."""
+    if args.quick:
+        q = QUICK_SCALING
+        grids, rsm_sizes, triangles = args.grids or q["grids"], q["rsm_sizes"], q["triangles"]
+        fixed_grid, fixed_rsm, iterations = q["grid"], q["rsm"], q["iterations"]
+    else:
+        grids, rsm_sizes, triangles = args.grids or SCALING_GRIDS, SCALING_RSM_SIZES, SCALING_TRIANGLES
+        fixed_grid, fixed_rsm, iterations = SCALING_GRID, SCALING_RSM, SCALING_ITERATIONS
+    room_triangles = int(len(bench_scene()[0].triangles))
+    points = []
+    for axis, sizes in (("grid", grids), ("rsm", rsm_sizes), ("triangles", triangles)):
+        for backend in args.backends:
+            for size in sizes:
+                point = {"axis": axis, "backend": backend, "iterations": iterations, "repeats": args.repeats,
+                         "budget_s": args.stage_budget, "resolution": fixed_grid, "rsm_size": fixed_rsm,
+                         "triangles": room_triangles}
+                point[{"grid": "resolution", "rsm": "rsm_size", "triangles": "triangles"}[axis]] = int(size)
+                point["size_label"] = {"grid": f"{size}^3", "rsm": f"{size}^2", "triangles": f"{size:.0e}".replace("+0", "")}[axis]
+                points.append(point)
+    return points
+
+
+def estimate_bytes(spec: dict, scene: SceneData, bounds) -> int:
+    """memory.estimate_bake_bytes' peak for the point: what the bake would be checked against."""
+    settings = Settings(resolution=spec["resolution"], bounds=bounds, iterations=spec["iterations"], rsm_size=spec["rsm_size"])
+    return memory.estimate_bake_bytes(make_grid(*bounds, spec["resolution"]), settings, scene, spec["backend"])["peak"]
+
+
+def skip_reason(spec: dict, estimate: int) -> Optional[str]:
+    """Why a point is not run, or None. The largest grid runs on the GPU backend only, and only
+    if its estimate fits in GPU_ONLY_GRID_LIMIT_BYTES; no point runs whose estimate is over 80% of
+    the memory available now."""
+    if spec["axis"] == "grid" and spec["resolution"] >= GPU_ONLY_GRID:
+        if spec["backend"] == "cpu":
+            return (f"numpy skipped at {spec['resolution']}^3: this grid runs on gpu only (numpy's 128^3 step already "
+                    f"costs ~9 s and this grid has 8x the cells: ~10 min per bake; estimate {estimate / 1e9:.1f} GB)")
+        if estimate > GPU_ONLY_GRID_LIMIT_BYTES:
+            return f"skipped: memory estimate {estimate / 2**30:.1f} GiB is over the {GPU_ONLY_GRID_LIMIT_BYTES / 2**30:.0f} GiB limit"
+    available = memory.available_memory_bytes()
+    if available is not None and estimate > 0.8 * available:
+        return f"skipped: memory estimate {estimate / 1e9:.1f} GB is over 80% of the available {available / 1e9:.1f} GB"
+    return None
+
+
+def run_point(spec: dict) -> dict:
+    """The point in a fresh `python -m addon.engine.bench --scaling-point SPEC` process."""
+    root = Path(__file__).resolve().parents[2]
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(root)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+    cmd = [sys.executable, "-m", "addon.engine.bench", "--scaling-point", json.dumps(spec)]
+    done = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True)
+    lines = [line for line in done.stdout.splitlines() if line.startswith(POINT_PREFIX)]
+    if done.returncode != 0 or not lines:
+        tail = " | ".join((done.stderr or done.stdout).strip().splitlines()[-3:])
+        return {"failed": f"exit {done.returncode}: {tail}"}
+    return json.loads(lines[-1][len(POINT_PREFIX):])
+
+
+def summarise_point(spec: dict, result: dict) -> dict:
+    point = {key: spec[key] for key in ("axis", "backend", "size_label", "resolution", "rsm_size", "iterations")}
+    point["estimate_bytes"] = result.get("estimate_bytes")
+    for key in ("skipped", "failed"):
+        if key in result:
+            point[key] = result[key]
+            return point
+    runs = result["runs"]
+    point["triangles"] = result["triangles"]
+    point["cells"] = result["cells"]
+    point["dims"] = result["dims"]
+    point["device"] = result["device"]
+    point["size"] = {"grid": result["cells"], "rsm": spec["rsm_size"] ** 2, "triangles": result["triangles"]}[spec["axis"]]
+    point["runs"] = len(runs)
+    point["samples_s"] = {stage: [r["seconds"][stage] for r in runs] for stage in SCALING_STAGES}
+    point["median_s"] = {stage: statistics.median(v) for stage, v in point["samples_s"].items()}
+    growth = [r["peak_rss_growth_bytes"] for r in runs if r["peak_rss_growth_bytes"] is not None]
+    point["peak_rss_growth_bytes"] = max(growth) if growth else None
+    return point
+
+
+def _mb(value: Optional[int]) -> str:
+    return "?" if value is None else f"{value / MB:.0f}"
+
+
+def point_line(point: dict) -> str:
+    head = f"{point['axis']:<9} {point['size_label']:>7} {point['backend']:<4}"
+    if "skipped" in point or "failed" in point:
+        return f"{head} {point.get('skipped') or 'FAILED ' + point['failed']}"
+    m = point["median_s"]
+    stages = "  ".join(f"{stage} {m[stage]:.4g}" for stage in SCALING_STAGES[:-1])
+    return (f"{head} {stages}  total {m['total']:.4g} s  ({point['runs']} run{'s' if point['runs'] != 1 else ''}, "
+            f"{point['triangles']:,} triangles, {point['cells']:,} cells)  peak RSS +{_mb(point['peak_rss_growth_bytes'])} MB "
+            f"(estimate {_mb(point['estimate_bytes'])} MB)")
+
+
+def growth_exponent(sizes, values) -> Optional[float]:
+    """Slope of log(value) against log(size) (least squares) over the largest FIT_POINTS points."""
+    pairs = sorted((s, v) for s, v in zip(sizes, values) if v is not None and v > 0 and s > 0)[-FIT_POINTS:]
+    if len(pairs) < 2 or len({s for s, _ in pairs}) < 2:
+        return None
+    logs = np.log(np.asarray(pairs, dtype=np.float64))
+    return float(np.polyfit(logs[:, 0], logs[:, 1], 1)[0])
+
+
+def print_scaling_tables(points: list[dict], backends) -> dict:
+    exponents = {}
+    headers = ("size", "backend", "runs") + tuple(f"{s} s" for s in SCALING_STAGES) + ("peak RSS MB", "estimate MB")
+    widths = (9, 8, 5, 10, 10, 10, 11, 10, 12, 11)
+    row = lambda values: "".join(str(v).ljust(w) for v, w in zip(values, widths)).rstrip()
+    for axis, (counted, unit) in AXES.items():
+        on_axis = [p for p in points if p["axis"] == axis]
+        if not on_axis:
+            continue
+        first = on_axis[0]
+        fixed = {"grid": f"room scene, {first.get('iterations')} iterations, RSM {first['rsm_size']}^2",
+                 "rsm": f"room scene, grid {first['resolution']}^3, {first['iterations']} iterations",
+                 "triangles": f"heightfield, grid {first['resolution']}^3, {first['iterations']} iterations, RSM {first['rsm_size']}^2"}[axis]
+        print(f"\nscaling along {counted} ({fixed}); median seconds per stage:")
+        print(row(headers))
+        print(row(["-" * (w - 1) for w in widths]))
+        for p in on_axis:
+            if "median_s" not in p:
+                print(row([p["size_label"], p["backend"], "-", p.get("skipped") or "FAILED"]))
+                continue
+            print(row([p["size_label"], p["backend"], p["runs"]] + [f"{p['median_s'][s]:.4g}" for s in SCALING_STAGES]
+                      + [_mb(p["peak_rss_growth_bytes"]), _mb(p["estimate_bytes"])]))
+        exponents[axis] = {}
+        for backend in backends:
+            measured = [p for p in on_axis if p["backend"] == backend and "median_s" in p]
+            if not measured:
+                continue
+            sizes = [p["size"] for p in measured]
+            fit = {stage: growth_exponent(sizes, [p["median_s"][stage] for p in measured]) for stage in SCALING_STAGES}
+            fit["peak_rss"] = growth_exponent(sizes, [p["peak_rss_growth_bytes"] for p in measured])
+            fit["fitted_over"] = [p["size_label"] for p in sorted(measured, key=lambda p: p["size"])[-FIT_POINTS:]]
+            exponents[axis][backend] = fit
+            text = ", ".join(f"{k} {v:.2f}" if v is not None else f"{k} -" for k, v in fit.items() if k != "fitted_over")
+            print(f"growth exponent vs {unit}, {backend} (slope of log t vs log {unit} over {', '.join(fit['fitted_over'])}): {text}")
+    return exponents
+
+
+def run_scaling(args) -> int:
+    started = time.perf_counter()
+    renderer = "not queried (gpu backend not selected)"
+    if "gpu" in args.backends:
+        gpu, failure = get_gpu()
+        renderer = gpu.renderer if gpu is not None else f"unavailable ({failure})"
+    info = {"cpu": f"{cpu_model()} ({os.cpu_count()} logical cores)", "load_average_at_start": load_average(),
+            "gl_renderer": renderer, "python": platform.python_version(), "numpy": np.__version__,
+            "repeats": args.repeats, "stage_budget_s": args.stage_budget, "occlusion": OCCLUSION, "reemission": REEMISSION,
+            "memory": "peak RSS growth per point: VmHWM after the bake - VmRSS before it, fresh subprocess, high-water mark reset "
+                      "before each run (llvmpipe's GPU buffers are process memory and count); estimate = memory.estimate_bake_bytes peak"}
+    print("LPV engine scaling benchmark (python -m addon.engine.bench --scaling)")
+    print(f"CPU: {info['cpu']}; python {info['python']}, numpy {info['numpy']}; GL renderer: {renderer}")
+    print(f"load average at start: {info['load_average_at_start']}")
+    print("each point: a fresh subprocess, one untimed warm-up bake (8^3, RSM 64^2), then up to "
+          f"{args.repeats} whole bakes (fewer once the next would pass {args.stage_budget:g} s); median seconds per stage, "
+          "GPU finished at every stage boundary; occlusion on, beam re-emission")
+    print(f"memory: {info['memory']}")
+    points = []
+    room, room_bounds = bench_scene()
+    for spec in scaling_plan(args):
+        # The grid axis's rules are checked here too, so a skipped point costs no subprocess.
+        reason = skip_reason(spec, estimate_bytes(spec, room, room_bounds)) if spec["axis"] == "grid" else None
+        result = {"skipped": reason, "estimate_bytes": estimate_bytes(spec, room, room_bounds)} if reason else run_point(spec)
+        point = summarise_point(spec, result)
+        points.append(point)
+        print(point_line(point), flush=True)
+    exponents = print_scaling_tables(points, args.backends)
+    wall = time.perf_counter() - started
+    print(f"\nscaling benchmark wall time: {wall:.0f} s; load average at the end: {load_average()}")
+    if args.json:
+        report = {"info": info, "points": points, "exponents": exponents, "wall_s": wall, "load_average_at_end": load_average()}
+        with open(args.json, "w", encoding="utf-8") as f:
+            json.dump(report, f, indent=2)
+        print(f"numbers written to {args.json}")
+    return 0
+
+
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(prog="python -m addon.engine.bench", description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help=f"grids {list(QUICK_GRIDS)}, {QUICK_REPEATS} repeats (a smoke run)")
@@ -554,6 +884,10 @@ def parse_args(argv=None):
     parser.add_argument("--stage-budget", type=float, default=DEFAULT_STAGE_BUDGET_S,
                         help=f"seconds one measurement may take before it stops adding runs (default {DEFAULT_STAGE_BUDGET_S:g})")
     parser.add_argument("--json", metavar="PATH", help="also write every number to PATH as JSON")
+    parser.add_argument("--scaling", action="store_true",
+                        help="whole bakes along grid size, RSM size and triangle count, one subprocess per point, with "
+                             f"growth exponents (default {SCALING_REPEATS} repeats; --grids replaces the grid axis)")
+    parser.add_argument("--scaling-point", metavar="SPEC", help=argparse.SUPPRESS)  # one point, in its subprocess
     args = parser.parse_args(argv)
     args.backends = [b.strip() for b in args.backends.split(",") if b.strip()]
     unknown = set(args.backends) - {"cpu", "gpu"}
@@ -561,17 +895,22 @@ def parse_args(argv=None):
         parser.error(f"unknown backend(s): {', '.join(sorted(unknown))}")
     if args.grids is not None:
         args.grids = [int(g) for g in args.grids.split(",") if g.strip()]
-    else:
+    elif not args.scaling:
         args.grids = list(QUICK_GRIDS if args.quick else DEFAULT_GRIDS)
     if args.repeats is None:
-        args.repeats = QUICK_REPEATS if args.quick else DEFAULT_REPEATS
-    if args.repeats < 1 or any(g < 2 for g in args.grids):
+        args.repeats = 1 if args.quick and args.scaling else QUICK_REPEATS if args.quick else SCALING_REPEATS if args.scaling else DEFAULT_REPEATS
+    if args.repeats < 1 or any(g < 2 for g in args.grids or ()):
         parser.error("--repeats must be >= 1 and every grid >= 2 cells per side")
     return args
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if args.scaling_point:
+        print(POINT_PREFIX + json.dumps(scaling_point(json.loads(args.scaling_point))), flush=True)
+        return 0
+    if args.scaling:
+        return run_scaling(args)
     started = time.perf_counter()
     scene, bounds = bench_scene()
     backends = []

@@ -13,6 +13,15 @@ REEMISSION_MODES = ("beam", "cosine")  # how propagated light is re-emitted (pro
 
 Bounds = tuple[tuple[float, float, float], tuple[float, float, float]]
 
+# The quality presets a user picks from (panel buttons, README): points of the accuracy sweep's
+# resolution x iterations grid chosen from its measured Pareto front against Cycles
+# (docs/accuracy/accuracy.md). Iterations grow with resolution: light moves one cell per step.
+PRESETS = {
+    "preview": {"resolution": 16, "iterations": 8, "rsm_size": 1024},
+    "balanced": {"resolution": 16, "iterations": 16, "rsm_size": 1024},
+    "final": {"resolution": 32, "iterations": 32, "rsm_size": 1024},
+}
+
 
 @dataclass(frozen=True)
 class Settings:

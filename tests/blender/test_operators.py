@@ -113,3 +113,14 @@ def test_a_bake_over_the_memory_budget_is_refused_with_the_estimate(sample):
     with pytest.raises(RuntimeError, match=r"the bake needs ~.*the memory budget is"):
         bpy.ops.lpv.bake()
     assert writeback.NODE_GROUP_NAME not in bpy.data.node_groups
+
+
+def test_quality_presets_set_the_measured_settings(sample):
+    from addon.engine.settings import PRESETS
+
+    scene = sample
+    for name, values in PRESETS.items():
+        assert bpy.ops.lpv.apply_preset(preset=name) == {"FINISHED"}
+        assert {k: getattr(scene.lpv, k) for k in values} == values
+    engine = scene.lpv.to_engine_settings(None)
+    assert (engine.resolution, engine.iterations, engine.rsm_size) == tuple(PRESETS["final"].values())
