@@ -1,7 +1,8 @@
 #version 430
 // Propagation, pass 2 of 2 (engine/propagate.py): every destination cell gathers the clamped,
-// normalised, occluded flux from its 6 neighbours through its 5 faces each, re-emits it as cosine
-// lobes, writes the new state, adds it to the accumulated volume and records what occlusion removed.
+// normalised, occluded flux from its 6 neighbours through its 5 faces each, re-emits it (directional:
+// the source's SH restricted to the face, face_product * a; beam / cosine: a fixed lobe per face),
+// writes the new state, adds it to the accumulated volume and records what occlusion removed.
 layout(local_size_x = 4, local_size_y = 4, local_size_z = 4) in;
 layout(std430, binding = 0) readonly buffer Source { float source[]; };
 layout(std430, binding = 1) writeonly buffer Destination { float destination[]; };
@@ -15,6 +16,8 @@ uniform ivec3 grid_dims;
 uniform int use_occlusion;
 uniform vec4 basis_integral[30];
 uniform vec4 reemission[30];
+uniform mat4 face_product[30];  // T_f[j][k] = integral over face f of Y_j Y_k (symmetric)
+uniform int directional;
 uniform int transmittance_index[30];
 
 float transmittance(int axis, ivec3 lower_cell, int which) {
@@ -25,6 +28,14 @@ float transmittance(int axis, ivec3 lower_cell, int which) {
     if (axis == 0) return transmittance_x[index];
     if (axis == 1) return transmittance_y[index];
     return transmittance_z[index];
+}
+
+// propagate.bound_directionality: band 1 at most sqrt(3) x band 0 (a single ray), band 0 >= 0.
+vec4 bound_directionality(vec4 lobe) {
+    float band0 = max(lobe.x, 0.0);
+    float len = length(lobe.yzw);
+    float limit = 1.7320508075688772 * band0;
+    return vec4(band0, (len > limit) ? lobe.yzw * (limit / len) : lobe.yzw);
 }
 
 void main() {
@@ -52,8 +63,13 @@ void main() {
             int k = d * 5 + f;
             float t = (use_occlusion != 0) ? transmittance(axis, lower, transmittance_index[k]) : 1.0;
             for (int ch = 0; ch < 3; ++ch) {
-                float phi = max(0.0, dot(a[ch], basis_integral[k])) * scale[ch];
-                gathered[ch] += (phi * t) * reemission[k];
+                float raw = dot(a[ch], basis_integral[k]);
+                float phi = max(0.0, raw) * scale[ch];
+                if (directional != 0) {
+                    if (raw > 0.0) gathered[ch] += (scale[ch] * t) * bound_directionality(face_product[k] * a[ch]);
+                } else {
+                    gathered[ch] += (phi * t) * reemission[k];
+                }
                 lost[ch] += phi * (1.0 - t);
             }
         }

@@ -90,7 +90,7 @@ def test_sweep_points_cover_the_issue_grid_once_each():
     grid = {(p.resolution, p.iterations) for p in points if p.family == "resolution x iterations"}
     assert grid == {(r, i) for r in (16, 32, 64, 128) for i in (4, 8, 16, 32, 64)}
     assert {p.rsm_size for p in points} == {256, 512, 1024, 2048}
-    assert {p.occlusion for p in points} == {True, False} and {p.reemission for p in points} == {"beam", "cosine"}
+    assert {p.occlusion for p in points} == {True, False} and {p.reemission for p in points} == {"directional", "beam", "cosine"}
     assert {p.backend for p in points} == {"gpu", "cpu"}
     keys = [(p.resolution, p.iterations, p.rsm_size, p.occlusion, p.reemission, p.backend) for p in points]
     assert len(keys) == len(set(keys))

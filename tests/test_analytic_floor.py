@@ -37,7 +37,7 @@ def test_form_factor_limits():
     assert exact_irradiance(1e3) == pytest.approx(ALBEDO * SUN * SIDE**2 / (math.pi * 1e6), rel=1e-4)
 
 
-def floor_ratios(backend: str, occlusion: bool, reemission: str = "beam", iterations: int = 32) -> np.ndarray:
+def floor_ratios(backend: str, occlusion: bool, reemission: str = "directional", iterations: int = 32) -> np.ndarray:
     settings = Settings(
         resolution=32,
         bounds=((-SIDE / 2, -SIDE / 2, 0.0), (SIDE / 2, SIDE / 2, SIDE)),
@@ -66,14 +66,14 @@ def test_floor_within_factor_two_at_one_to_four_cells(backend, request):
     if backend == "gpu":
         request.getfixturevalue("gpu")
     ratios = floor_ratios(backend, occlusion=False)
-    print_ratios(f"{backend}, beam re-emission, no occlusion", ratios)
+    print_ratios(f"{backend}, directional re-emission, no occlusion", ratios)
     assert np.all(ratios[:4] > 0.5) and np.all(ratios[:4] < 2.0)
 
 
 def test_floor_report_other_variants(capsys):
-    # Reported, not asserted: the classic cosine re-emission and the floor's own geometry volume.
+    # Reported, not asserted: the other re-emissions and the floor's own geometry volume.
     with capsys.disabled():
-        for occlusion, reemission in ((True, "beam"), (False, "cosine"), (True, "cosine")):
+        for occlusion, reemission in ((True, "directional"), (False, "beam"), (True, "beam"), (False, "cosine"), (True, "cosine")):
             print_ratios(f"cpu, {reemission} re-emission, occlusion {'on' if occlusion else 'off'}", floor_ratios("cpu", occlusion, reemission))
 
 

@@ -37,7 +37,7 @@ SOURCES = {
 }
 
 
-@pytest.mark.parametrize("reemission", ["beam", "cosine"])
+@pytest.mark.parametrize("reemission", ["directional", "beam", "cosine"])
 @pytest.mark.parametrize("source", sorted(SOURCES))
 def test_each_step_conserves_flux_counting_what_leaves(source, reemission):
     state = state_with((4, 4, 4), SOURCES[source])
@@ -119,7 +119,7 @@ def random_transmittance(seed: int, dims, lowest: float) -> list[np.ndarray]:
     return [rng.uniform(lowest, 1.0, [5] + shape).astype(np.float32) for shape in shapes]
 
 
-@pytest.mark.parametrize("reemission", ["beam", "cosine"])
+@pytest.mark.parametrize("reemission", ["directional", "beam", "cosine"])
 @pytest.mark.parametrize("occlusion", [False, True])
 def test_gpu_propagation_matches_cpu(cpu, gpu, occlusion, reemission):
     injected = random_state(7)
@@ -143,7 +143,7 @@ from hypothesis import given, settings as hypothesis_settings, strategies as st 
     seed=st.integers(0, 2**31 - 1),
     dims=st.tuples(st.integers(1, 5), st.integers(1, 5), st.integers(1, 5)),
     occlusion=st.booleans(),
-    reemission=st.sampled_from(["beam", "cosine"]),
+    reemission=st.sampled_from(["directional", "beam", "cosine"]),
 )
 def test_conservation_holds_for_any_grid_and_state(seed, dims, occlusion, reemission):
     # Any non-negative state in any grid shape (one-cell and flat grids included), with or

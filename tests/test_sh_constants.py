@@ -138,3 +138,21 @@ def test_transmittance_index_uses_even_symmetry():
             mirrored = FACES.central_direction[positive, FACES.transmittance_index[d, f]]
             w = FACES.central_direction[d, f]
             assert np.allclose(w, mirrored) or np.allclose(w, -mirrored)
+
+
+def test_face_products_by_quadrature():
+    """T_f = integral of Y_j Y_k over the face: the same sphere quadrature as the basis integrals,
+    and exact identities: row 0 is Y00 times the closed-form B_f (so the directional lobe carries
+    exactly the face's flux), trace of the band-1 block is Y1^2 Omega_f (w.w = 1), and over the 30
+    faces the table sums to the identity (orthonormal basis)."""
+    dirs, weights = sphere_quadrature(1200)
+    basis = sh.eval_band01(dirs)
+    for d in (0, 3, 5):
+        for f in range(5):
+            mask = face_mask(d, f, dirs)
+            integral = np.einsum("n,nj,nk->jk", weights[mask], basis[mask], basis[mask])
+            np.testing.assert_allclose(integral, FACES.product[d, f], atol=2e-3)
+    np.testing.assert_allclose(FACES.product[..., 0, :], sh.Y00 * FACES.basis_integral, atol=1e-14)
+    np.testing.assert_allclose(np.trace(FACES.product[..., 1:, 1:], axis1=-2, axis2=-1), sh.Y1**2 * FACES.solid_angle, rtol=1e-13)
+    np.testing.assert_allclose(FACES.product.sum(axis=(0, 1)), np.eye(4), atol=1e-13)
+    np.testing.assert_allclose(FACES.product, np.swapaxes(FACES.product, -1, -2), atol=0)

@@ -110,7 +110,6 @@ def run(args, width: int, height: int, samples: int) -> None:
             rows += sweep.cycles_peer_rows(name, cycles_render, ref.surface, pixels, peer_samples)
             if not args.no_eevee and not args.quick:
                 rows.append(_eevee_row(name, blend, width, height, ref, pixels))
-                bpy.ops.wm.open_mainfile(filepath=str(blend))  # the peer changed the scene
         finally:
             addon.unregister()
         strip_volume = None
@@ -130,10 +129,13 @@ def run(args, width: int, height: int, samples: int) -> None:
                                f"{name}: {strip_volume.stats['grid']['dims']} cells, {strip_volume.stats['iterations']} iterations",
                                args.output / f"{name}_strip.png")
         _log(name)(f"done ({scene_index + 1}/{len(scenes)} scenes)")
+        # Rows so far, after every scene: a crash later costs only the scenes not yet done.
+        (args.output / "rows.partial.json").write_text(json.dumps({"rows": [r.to_json() for r in rows]}))
     run_info = {"width": width, "height": height, "samples": samples, "points": len(points), "scenes": scenes,
                 "seconds": round(time.perf_counter() - started), "quick": args.quick, "only_peers": args.only_peers,
                 "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {_device(backend)}"}
     (args.output / "rows.json").write_text(json.dumps({"run": run_info, "rows": [r.to_json() for r in rows]}, indent=0))
+    (args.output / "rows.partial.json").unlink(missing_ok=True)
     write_reports(rows, run_info, args.output)
     if not args.only_peers:
         error_sources(args, width, height, samples)
@@ -245,20 +247,30 @@ def _image_of(volume, ref):
 
 
 def _eevee_row(name, blend, width, height, ref, pixels):
+    """EEVEE's volume probe, measured in a subprocess (eevee_peer.main says why)."""
+    import subprocess
+    import tempfile
+
+    import numpy as np
+
     from .sweep import Row
 
-    try:
-        from .eevee_peer import eevee_probe_indirect
-
-        result = eevee_probe_indirect(str(blend), width, height)
-    except Exception as exc:  # the peer is measured where it runs; the table says why where not
-        _log(name)(f"EEVEE volume probe: not measured: {exc}")
-        return Row(name, "eevee", "EEVEE volume probe", "EEVEE volume probe", math.nan, note=f"not measured: {exc}")
+    with tempfile.TemporaryDirectory(prefix="lpv_eevee_") as folder:
+        out = Path(folder) / "eevee.npz"
+        done = subprocess.run([sys.executable, "-m", "addon.accuracy.eevee_peer", str(blend), str(width), str(height), str(out)],
+                              cwd=REPO_ROOT, capture_output=True, text=True, timeout=1800)
+        if done.returncode != 0 or not out.exists():
+            tail = (done.stderr.strip().splitlines() or [f"exit status {done.returncode}"])[-1]
+            _log(name)(f"EEVEE volume probe: not measured: {tail}")
+            return Row(name, "eevee", "EEVEE volume probe", "EEVEE volume probe", math.nan, note=f"not measured: {tail}")
+        with np.load(out) as data:
+            result = {k: data[k] for k in data.files}
     estimate = result["irradiance"][ref.surface].astype("float64")
-    row = Row(name, "eevee", "EEVEE volume probe", f"EEVEE volume probe {result['resolution']}", result["bake_seconds"],
-              settings={"render_seconds": result["render_seconds"]}, metrics=pixels.compare(estimate),
-              note=result.get("notes", ""))
-    _log(name)(f"EEVEE volume probe: bake {result['bake_seconds']:.1f} s, rel. RMSE {100 * row.metrics.rrmse:.1f}%")
+    resolution = "x".join(str(int(v)) for v in result["resolution"])
+    row = Row(name, "eevee", "EEVEE volume probe", f"EEVEE volume probe {resolution} (several bounces)",
+              float(result["bake_seconds"]), settings={"render_seconds": float(result["render_seconds"])},
+              metrics=pixels.compare(estimate), note=str(result["notes"]))
+    _log(name)(f"EEVEE volume probe: bake {row.seconds:.1f} s, rel. RMSE {100 * row.metrics.rrmse:.1f}%")
     return row
 
 

@@ -234,3 +234,23 @@ def _render_passes(scene, view_layer) -> tuple[dict, float]:
             bpy.data.node_groups.remove(tree)
     # OpenEXR's first row is the top of the image, as everywhere in this package.
     return arrays, seconds
+
+
+def main(argv=None) -> int:
+    """`python -m addon.accuracy.eevee_peer BLEND WIDTH HEIGHT OUT.npz`: the peer in a process of
+    its own. The sweep runs it so: a segfault seen after EEVEE's probe bake in the sweep's
+    process (bpy 5.0.1, llvmpipe, the engine's own EGL context beside EEVEE's) then costs one
+    row, not the run."""
+    import sys
+
+    import numpy as np
+
+    blend, width, height, out = (argv if argv is not None else sys.argv[1:])
+    result = eevee_probe_indirect(blend, int(width), int(height))
+    np.savez(out, irradiance=result["irradiance"], bake_seconds=result["bake_seconds"],
+             render_seconds=result["render_seconds"], resolution=np.array(result["resolution"]), notes=result["notes"])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -4,9 +4,11 @@ probe) are measured in the same run on the same pixels.
 
 Points are a resolution x iterations grid at the default transport plus one-knob-at-a-time
 variations around it (shadow map size, occlusion, re-emission, backend): a full factorial of six
-knobs would be hundreds of bakes per scene, most of them answering no question. The "classic" rows
-bake with Kaplanyan's cosine re-emission, the textbook 6 x 5 scheme, with the flux-conservation
-fixes of the engine issue (it has no first-step gain to turn back on).
+knobs would be hundreds of bakes per scene, most of them answering no question. The grid bakes
+with the default directional re-emission; "beam re-emission" rows show what keeping the light's
+direction inside each face's cone buys; the "classic" rows bake with Kaplanyan's cosine
+re-emission, the textbook 6 x 5 scheme, with the flux-conservation fixes of the engine issue (it
+has no first-step gain to turn back on).
 
 Bake time is the engine's own per-stage timing (RSM, injection, geometry volume, propagation),
 the median over `repeats` bakes; the lookup at the reference's pixels is not part of a bake
@@ -25,6 +27,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from ..engine import SceneData, Settings, bake
+from ..engine.settings import DEFAULT_REEMISSION
 from ..engine.settings import PRESETS as ENGINE_PRESETS
 from . import metrics
 
@@ -40,7 +43,7 @@ class Point:
     iterations: int
     rsm_size: int = 1024
     occlusion: bool = True
-    reemission: str = "beam"
+    reemission: str = DEFAULT_REEMISSION
     backend: str = "gpu"
 
     def settings(self, bounds) -> Settings:
@@ -52,7 +55,7 @@ class Point:
         parts = [f"{self.resolution}³", f"{self.iterations} it", f"RSM {self.rsm_size}²"]
         if not self.occlusion:
             parts.append("no occlusion")
-        if self.reemission != "beam":
+        if self.reemission != DEFAULT_REEMISSION:
             parts.append(f"{self.reemission} re-emission")
         parts.append("numpy" if self.backend == "cpu" else "GPU")
         return ", ".join(parts)
@@ -69,6 +72,7 @@ def full_points(backend: str = "gpu") -> list[Point]:
     points += [Point("shadow map size", 32, 32, s, backend=backend) for s in (256, 512, 2048)]
     points += [Point("shadow map size", 64, 64, s, backend=backend) for s in (256, 512, 2048)]
     points += [Point("no occlusion", r, i, occlusion=False, backend=backend) for r, i in ((16, 16), (32, 32), (64, 64))]
+    points += [Point("beam re-emission", r, i, reemission="beam", backend=backend) for r, i in ((16, 16), (16, 32), (32, 32), (64, 64))]
     points += [Point("classic (cosine re-emission)", r, i, reemission="cosine", backend=backend)
                for r in (16, 32, 64) for i in (8, 16, 32, 64)]
     if backend != "cpu":

@@ -29,7 +29,9 @@ FRAME_MODE_ITEMS = [
 ]
 
 REEMISSION_ITEMS = [
-    ("beam", "Beam", "Light that crossed a cell face keeps the directions of that face (less diffusive)"),
+    ("directional", "Directional",
+     "Light that crossed a cell face travels on with the directions it had inside that face's cone (least diffusive)"),
+    ("beam", "Beam", "Light that crossed a cell face is spread evenly over that face's cone"),
     ("cosine", "Cosine", "Kaplanyan's cosine lobe along the face normal (the classic scheme)"),
 ]
 
@@ -72,7 +74,7 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
     )
     backend: EnumProperty(name="Backend", description="Where the bake runs", items=BACKEND_ITEMS, default="auto")
     reemission: EnumProperty(
-        name="Re-emission", description="How propagated light leaves a cell", items=REEMISSION_ITEMS, default="beam"
+        name="Re-emission", description="How propagated light leaves a cell", items=REEMISSION_ITEMS, default="directional"
     )
     bounds_mode: EnumProperty(name="Bounds", description="What the light volume covers", items=BOUNDS_ITEMS, default="SCENE")
     bounds_object: PointerProperty(

@@ -9,7 +9,7 @@ from typing import Optional
 
 import numpy as np
 
-from . import inject, lookup, occlusion, propagate, rsm
+from . import inject, lookup, occlusion, propagate, rsm, settings
 from .gl import get_gpu
 from .grid import Grid
 
@@ -31,7 +31,7 @@ class CpuBackend:
     def face_transmittance(self, blocking, grid: Grid) -> list:
         return occlusion.face_transmittance_cpu(blocking)
 
-    def propagate(self, injected, transmittance, grid: Grid, iterations: int, reemission: str = "beam", progress=None):
+    def propagate(self, injected, transmittance, grid: Grid, iterations: int, reemission: str = settings.DEFAULT_REEMISSION, progress=None):
         return propagate.propagate_cpu(injected, transmittance, iterations, reemission, progress)
 
     def irradiance(self, volume: np.ndarray, grid: Grid, points, normals) -> np.ndarray:
@@ -76,7 +76,7 @@ class GpuBackend:
     def face_transmittance(self, blocking_buffer, grid: Grid) -> list:
         return occlusion.face_transmittance_gpu(self.gpu, blocking_buffer, grid)
 
-    def propagate(self, injected_buffer, transmittance, grid: Grid, iterations: int, reemission: str = "beam", progress=None):
+    def propagate(self, injected_buffer, transmittance, grid: Grid, iterations: int, reemission: str = settings.DEFAULT_REEMISSION, progress=None):
         injected_flux = propagate.total_flux(self.read_grid(injected_buffer, grid, 4))
         run = propagate.PropagationGpu(self.gpu, grid, injected_buffer, transmittance, reemission)
         try:

@@ -133,6 +133,11 @@ def estimate_bake_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> di
     # re-emitted lobes (float64 (3, C, 4)): ~800 B per cell. On the GPU: the readback of the
     # accumulated and final volumes (float32 48 B per cell each, and their copies).
     out["propagation_temporaries"] = 800 * C if backend == "cpu" else 4 * 48 * C
+    if backend == "cpu" and getattr(settings, "reemission", "") == "directional":
+        # Its per-direction extras: the positive-flux mask (bool (3, C, 5)), the face weights and
+        # their product with the transmittance (float64 (3, 5, C), twice), the source copy and
+        # one face's lobe with its transposed copy (float64 (3, 4, C), three): ~600 B per cell.
+        out["propagation_temporaries"] += 600 * C
 
     # Stage peaks: what a stage holds at once, including what it receives and passes on.
     rsm_stage = out["rsm_triangle_setup"] + out["rsm_textures"] + out.get("rsm_raster_temporaries", 0) + out.get("rsm_vertex_buffer", 0)

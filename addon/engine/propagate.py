@@ -18,10 +18,16 @@ What we do differently from the classic scheme, and why:
 - Re-emission. Kaplanyan re-emits the flux through a face as a cosine lobe along the face's normal
   (REEMISSION 'cosine'). That turns light that crossed a side face while travelling mostly forward
   into light travelling sideways, and half of that turns back at the next step: the scheme's strong
-  diffusion. By default ('beam') we re-emit it as what it is: light spread over the directions of
-  the face's solid angle, I(w) = Phi_f / Omega_f on Omega_f, whose SH is Phi_f B_f / Omega_f. On the
-  analytic floor (tests/test_analytic_floor.py) 'beam' halves the fall-off with height. Either
-  lobe carries exactly the face's flux (its band 0 is Phi_f Y00).
+  diffusion. 'beam' re-emits it as light spread evenly over the directions of the face's solid
+  angle, I(w) = Phi_f / Omega_f on Omega_f, whose SH is Phi_f B_f / Omega_f: on the analytic floor
+  (tests/test_analytic_floor.py) that halves the fall-off with height. By default ('directional')
+  we re-emit what actually crossed: the source's intensity restricted to the face's solid angle,
+  projected to band 0+1, i.e. the SH product sum_j a_j T_f[j, k] with T_f[j, k] = integral over
+  face f of Y_j Y_k (FaceTables.product). Beam forgets how the light was spread inside the face's
+  cone: light from a floor that crossed a lateral face travelling upwards comes out half upward,
+  half downward, and the downward half lights the floor itself (near-field self-illumination).
+  Directional keeps the tilt. Each lobe carries exactly the face's flux: band 0 of the beam lobe
+  is Phi_f Y00, and row 0 of T_f is Y00 B_f, so band 0 of the directional lobe is Y00 (a . B_f).
 - Occlusion multiplies each face flux by the transmittance of the shared face (occlusion.py); what
   it removes is reported as `flux_occluded`. Flux whose destination lies outside the grid leaves
   and is reported as `flux_left_grid`. Nothing else changes the total.
@@ -91,21 +97,59 @@ class FaceTables:
     basis_integral[d, f]: integral of [Y00, Y1-1, Y10, Y11] over the face's solid angle (4,)
     reemission[mode][d, f]: SH of the re-emitted light per watt (4,): 'cosine', cosine_lobe_sh(normal)
     / pi; 'beam', basis_integral / solid_angle
+    product[d, f]: T_f[j, k] = integral over the face of Y_j Y_k (4, 4), for 'directional': the
+    band 0+1 projection of (intensity a restricted to the face) is a @ T_f
     solid_angle[d, f], normal[d, f], central_direction[d, f] (source centre to face centre)
     transmittance_index[d, f]: which of the shared face's 5 transmittances applies (occlusion.py
     evaluates them for the positive direction; blocking is even, so for a negative direction the
     +side and -side entries swap)."""
 
     basis_integral: np.ndarray  # (6, 5, 4)
-    reemission: dict  # mode -> (6, 5, 4)
+    reemission: dict  # mode -> (6, 5, 4) ('beam', 'cosine')
+    product: np.ndarray  # (6, 5, 4, 4)
     solid_angle: np.ndarray  # (6, 5)
     normal: np.ndarray  # (6, 5, 3)
     central_direction: np.ndarray  # (6, 5, 3)
     transmittance_index: np.ndarray  # (6, 5) int
 
 
+# Gauss-Legendre nodes per side of a face for its second moment (below). The integrand is analytic
+# on the face (the source centre is at least half a cell from the face's plane), so the rule
+# converges exponentially: 48 nodes reproduce the closed-form solid angle to ~1e-15
+# (tests/test_sh_constants.py checks trace(M) = Omega and the sum over the 30 faces).
+SECOND_MOMENT_NODES = 48
+
+
+def face_second_moment(vertices: np.ndarray) -> np.ndarray:
+    """M = integral of w w^T over the solid angle of the parallelogram vertices[0..3] (3, 3).
+    With p(u, v) = v0 + u (v1 - v0) + v (v3 - v0), u, v in [0, 1], the solid angle element is
+    dOmega = |n . p| / |p|^3 |e1 x e2| du dv; w = p / |p|."""
+    nodes, weights = np.polynomial.legendre.leggauss(SECOND_MOMENT_NODES)
+    t, wt = 0.5 * (nodes + 1.0), 0.5 * weights
+    e1, e2 = vertices[1] - vertices[0], vertices[3] - vertices[0]
+    area_normal = np.cross(e1, e2)
+    p = vertices[0] + t[:, None, None] * e1 + t[None, :, None] * e2  # (m, m, 3)
+    r = np.linalg.norm(p, axis=-1)
+    d_omega = np.abs(p @ area_normal) / r**3 * np.outer(wt, wt)
+    w = p / r[..., None]
+    moment = np.einsum("uv,uvi,uvj->ij", d_omega, w, w)
+    return 0.5 * (moment + moment.T)  # exactly symmetric (the GPU reads it either way round)
+
+
+def face_product_table(omega: float, direction_integral: np.ndarray, second_moment: np.ndarray) -> np.ndarray:
+    """T[j, k] = integral of Y_j Y_k over the face for [Y00, Y1-1, Y10, Y11] = [Y00, Y1 y, Y1 z, Y1 x]:
+    Y00^2 Omega, Y00 Y1 (integral of w), Y1^2 M."""
+    order = [1, 2, 0]  # SH order y, z, x
+    T = np.empty((4, 4))
+    T[0, 0] = sh.Y00 * sh.Y00 * omega
+    T[0, 1:] = T[1:, 0] = sh.Y00 * sh.Y1 * direction_integral[order]
+    T[1:, 1:] = sh.Y1 * sh.Y1 * second_moment[np.ix_(order, order)]
+    return T
+
+
 def _build_face_tables() -> FaceTables:
     basis = np.zeros((6, 5, 4))
+    product = np.zeros((6, 5, 4, 4))
     reemit = np.zeros((6, 5, 4))
     omega = np.zeros((6, 5))
     normals = np.zeros((6, 5, 3))
@@ -123,12 +167,13 @@ def _build_face_tables() -> FaceTables:
             omega[d, f] = polygon_solid_angle(verts)
             vec = polygon_direction_integral(verts)
             basis[d, f] = [sh.Y00 * omega[d, f], sh.Y1 * vec[1], sh.Y1 * vec[2], sh.Y1 * vec[0]]
+            product[d, f] = face_product_table(omega[d, f], vec, face_second_moment(verts))
             reemit[d, f] = sh.cosine_lobe_sh(n) / math.pi
             normals[d, f] = n
             central[d, f] = centre / np.linalg.norm(centre)
             t_index[d, f] = f if (sign > 0 or f == 0) else (f + 1 if f % 2 == 1 else f - 1)
     beam = basis / omega[..., None]
-    return FaceTables(basis, {"beam": beam, "cosine": reemit}, omega, normals, central, t_index)
+    return FaceTables(basis, {"beam": beam, "cosine": reemit}, product, omega, normals, central, t_index)
 
 
 FACES = _build_face_tables()
@@ -190,7 +235,27 @@ def face_fluxes(state, scale, direction: int) -> np.ndarray:
     return np.moveaxis(phi, -1, 1)
 
 
-def step_cpu(state: np.ndarray, transmittance: Optional[list[np.ndarray]], reemission: str = "beam"):
+# A non-negative intensity's band 1 is at most sqrt(3) times its band 0 (|integral of I w| <= the
+# integral of I, and Y1 / Y00 = sqrt(3)): a single ray. a @ T_f can exceed it where a face's flux
+# is small but the source lobe is negative over part of the face; the excess is cut (band 1 scaled
+# back, band 0 and with it the flux untouched), which also keeps the lobe continuous as the face
+# flux goes to 0 and is clamped away.
+MAX_DIRECTIONALITY = math.sqrt(3.0)
+
+
+def bound_directionality(lobe: np.ndarray) -> np.ndarray:
+    """lobe (3, 4, ...): band 1 scaled down to at most MAX_DIRECTIONALITY x band 0 (>= 0)."""
+    band0 = np.maximum(lobe[:, 0], 0.0)
+    length = np.sqrt(np.sum(lobe[:, 1:] ** 2, axis=1))
+    limit = MAX_DIRECTIONALITY * band0
+    factor = np.divide(limit, length, out=np.ones_like(length), where=length > limit)
+    out = lobe.copy()
+    out[:, 0] = band0
+    out[:, 1:] *= factor[:, None]
+    return out
+
+
+def step_cpu(state: np.ndarray, transmittance: Optional[list[np.ndarray]], reemission: str = settings.DEFAULT_REEMISSION):
     """One propagation step. transmittance[axis] has shape (5, nz, ny, nx) with the grid axis
     shortened by one (interior faces), or None without occlusion.
     Returns (new_state, occluded (3,), left_grid (3,), redistributed (3,))."""
@@ -209,12 +274,24 @@ def step_cpu(state: np.ndarray, transmittance: Optional[list[np.ndarray]], reemi
             t = transmittance[axis][FACES.transmittance_index[d]]  # (5, ...)
             occluded += (through * (1.0 - t)).sum(axis=(1, 2, 3, 4))
             through = through * t
-        lobes = FACES.reemission[reemission][d]
-        new[dst] += np.tensordot(through, lobes, axes=([1], [0])).transpose(0, 4, 1, 2, 3)
+        if reemission == "directional":
+            # Face f re-emits (a @ T_f) weighted by what the beam path applies to its flux: the
+            # outflow scale where a . B_f > 0 (else nothing) and the transmittance.
+            positive = np.tensordot(state[src], FACES.basis_integral[d], axes=([1], [1])) > 0.0  # (3, ..., 5)
+            weight = np.moveaxis(positive, -1, 1) * scale[src[:1] + src[2:]][:, None]  # (3, 5, ...)
+            if transmittance is not None:
+                weight = weight * t
+            source = state[src].astype(np.float64)
+            for f in range(FACES_PER_DIRECTION):
+                lobe = np.tensordot(FACES.product[d, f], source, axes=([0], [1])).transpose(1, 0, 2, 3, 4)
+                new[dst] += weight[:, f][:, None] * bound_directionality(lobe)
+        else:
+            lobes = FACES.reemission[reemission][d]
+            new[dst] += np.tensordot(through, lobes, axes=([1], [0])).transpose(0, 4, 1, 2, 3)
     return new.astype(np.float32), occluded, left, redistributed.sum(axis=(1, 2, 3))
 
 
-def propagate_cpu(injected: np.ndarray, transmittance, iterations: int, reemission: str = "beam", progress=None) -> Propagation:
+def propagate_cpu(injected: np.ndarray, transmittance, iterations: int, reemission: str = settings.DEFAULT_REEMISSION, progress=None) -> Propagation:
     state = injected.astype(np.float32)
     accumulated = state.astype(np.float64)
     occluded = np.zeros(3)
@@ -236,8 +313,14 @@ def propagate_cpu(injected: np.ndarray, transmittance, iterations: int, reemissi
 
 def _face_uniforms(prog, reemission: str) -> None:
     prog["basis_integral"].write(FACES.basis_integral.astype(np.float32).tobytes())
+    if "directional" in prog:
+        prog["directional"].value = int(reemission == "directional")
     if "reemission" in prog:
-        prog["reemission"].write(FACES.reemission[reemission].astype(np.float32).tobytes())
+        lobes = FACES.reemission.get(reemission, FACES.reemission["beam"])  # unused when directional
+        prog["reemission"].write(lobes.astype(np.float32).tobytes())
+    if "face_product" in prog:
+        # T_f is symmetric, so GLSL's column-major mat4 reads it the same either way.
+        prog["face_product"].write(FACES.product.astype(np.float32).tobytes())
     if "transmittance_index" in prog:
         prog["transmittance_index"].write(FACES.transmittance_index.astype(np.int32).tobytes())
 
@@ -247,7 +330,7 @@ class PropagationGpu:
     0 source state, 1 destination state, 2 accumulated, 3 outflow scale, 4 redistributed (per cell),
     5 occluded (per cell), 6-8 transmittance of the x, y, z faces."""
 
-    def __init__(self, gpu, grid: Grid, injected_buffer, transmittance_buffers: Optional[list], reemission: str = "beam"):
+    def __init__(self, gpu, grid: Grid, injected_buffer, transmittance_buffers: Optional[list], reemission: str = settings.DEFAULT_REEMISSION):
         ctx = gpu.ctx
         self.gpu = gpu
         self.grid = grid

@@ -9,7 +9,8 @@ from typing import Optional, Sequence, Union
 import numpy as np
 
 BACKENDS = ("auto", "gpu", "cpu")
-REEMISSION_MODES = ("beam", "cosine")  # how propagated light is re-emitted (propagate.py)
+REEMISSION_MODES = ("directional", "beam", "cosine")  # how propagated light is re-emitted (propagate.py)
+DEFAULT_REEMISSION = "directional"
 
 Bounds = tuple[tuple[float, float, float], tuple[float, float, float]]
 
@@ -32,8 +33,10 @@ class Settings:
     occlusion: build the geometry volume and let it block propagation.
     backend: 'gpu' (moderngl compute), 'cpu' (numpy), or 'auto' (gpu where an OpenGL 4.3 context
     can be created, else cpu, with the reason in the bake's stats).
-    reemission: how light that crossed a cell face travels on: 'beam' (over the face's solid angle,
-    the default) or 'cosine' (Kaplanyan's cosine lobe along the face normal); see propagate.py.
+    reemission: how light that crossed a cell face travels on: 'directional' (the light that crossed,
+    with its spread of directions inside the face's solid angle; the default), 'beam' (spread evenly
+    over the face's solid angle) or 'cosine' (Kaplanyan's cosine lobe along the face normal, the
+    classic scheme); see propagate.py.
     memory_budget_bytes: the most memory the bake may need (memory.estimate_bake_bytes, checked
     before anything is allocated; over it bake() raises memory.BakeTooLarge). None: the machine's
     available memory (/proc/meminfo MemAvailable, else os.sysconf free pages; see memory.py)."""
@@ -44,7 +47,7 @@ class Settings:
     rsm_size: int = 512
     occlusion: bool = True
     backend: str = "auto"
-    reemission: str = "beam"
+    reemission: str = DEFAULT_REEMISSION
     memory_budget_bytes: Optional[int] = None
 
     def __post_init__(self) -> None:

@@ -375,8 +375,9 @@ class _RecordingLayout:
         assert name in data.bl_rna.properties, name
         self.props.append(name)
 
-    def operator(self, *args, **kwargs):
-        return None
+    def operator(self, idname, **kwargs):
+        assert hasattr(getattr(bpy.ops, idname.split(".")[0]), idname.split(".")[1]), idname
+        return SimpleNamespace()  # operator properties are set on what UILayout.operator returns
 
     def label(self, **kwargs):
         assert isinstance(kwargs.get("text", ""), str)
