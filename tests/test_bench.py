@@ -1,5 +1,7 @@
 """The benchmark runs and prints its numbers (it asserts nothing about speed)."""
 
+import json
+import math
 import subprocess
 import sys
 
@@ -11,3 +13,30 @@ def test_bench_smoke():
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     assert "== backend cpu" in done.stdout and "Mcell*it/s" in done.stdout and "peak RSS" in done.stdout
+
+
+def test_scaling_smoke(tmp_path):
+    report_path = tmp_path / "scaling.json"
+    cmd = [sys.executable, "-m", "addon.engine.bench", "--scaling", "--quick", "--json", str(report_path)]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    out = done.stdout
+    for expected in ("scaling along grid cells", "scaling along RSM texels", "scaling along triangles",
+                     "growth exponent vs cells, cpu", "growth exponent vs texels, cpu", "growth exponent vs triangles, cpu"):
+        assert expected in out, f"{expected!r} missing from:\n{out}"
+    report = json.loads(report_path.read_text())
+    assert set(report) >= {"info", "points", "exponents", "wall_s"}
+    points = [p for p in report["points"] if p["backend"] == "cpu"]
+    assert [(p["axis"], p["size_label"]) for p in points] == [
+        ("grid", "8^3"), ("grid", "16^3"), ("rsm", "64^2"), ("rsm", "128^2"), ("triangles", "1e3"), ("triangles", "4e3")]
+    for p in report["points"]:
+        if "skipped" in p:  # only the gpu backend may be missing (no OpenGL 4.3 context)
+            assert p["backend"] == "gpu", p
+            continue
+        assert "failed" not in p, p
+        assert all(math.isfinite(v) and v > 0 for v in p["median_s"].values()), p["median_s"]
+        assert p["estimate_bytes"] > 0 and p["peak_rss_growth_bytes"] is not None and p["peak_rss_growth_bytes"] >= 0
+    assert [p["cells"] for p in points[:2]] == [8**3, 16**3]
+    for axis in ("grid", "rsm", "triangles"):
+        fit = report["exponents"][axis]["cpu"]
+        assert all(math.isfinite(fit[stage]) for stage in ("rsm", "inject", "geometry", "propagate", "total")), fit

@@ -3,13 +3,13 @@ It prints numbers and asserts nothing. Needs bpy (Blender as a module, or a Blen
 
     python -m addon.blender.bench [--quick] [--backends gpu,cpu] [--scenes cornell_open,...] [--json PATH]
 
-1. Extraction (extract.extract of an evaluated depsgraph) of a million triangles, built three ways:
+1. Extraction (extract.extract of an evaluated depsgraph) of a million triangles, built four ways:
    one mesh object (a grid written with foreach_set), the same with its triangles made by a
    Subdivision Surface modifier (what extraction reads is the evaluated mesh), 1,000 linked
    duplicates of one 1,000-triangle mesh, and 1,000 collection instances of one 1,000-triangle
    object. CPU seconds (time.process_time, every thread of the process) and wall seconds: the
    first call on a freshly evaluated depsgraph ("cold": Blender computes the loop triangles then)
-   and the median of the next --repeats calls ("warm": what a preview re-extraction costs when only
+   and the median of the next 3 calls ("warm": what a preview re-extraction costs when only
    the sun moved).
 2. Write-back (writeback.write_back) of a smooth synthetic LightVolume at 32^3, 64^3 and 128^3 into
    an empty scene with a few objects and materials, split into its parts by wrapping writeback's
@@ -21,7 +21,7 @@ It prints numbers and asserts nothing. Needs bpy (Blender as a module, or a Blen
    the depsgraph re-evaluation, preview.scene_signature, pipeline.prepare (the extraction),
    pipeline.run_engine (the bake; the engine's own seconds per stage) and preview._write_back,
    at 32^3 and RSM 256^2 with 8 and 16 iterations on each backend, the sun rotated 3 degrees
-   before every run; one untimed warm-up run, then the median of --preview-repeats runs. The
+   before every run; one untimed warm-up run, then the median of 5 runs. The
    0.25 s debounce before the bake starts is not counted.
 """
 
@@ -234,18 +234,18 @@ def bench_extraction(triangles: int, instances: int, repeats: int) -> list[dict]
 
 # writeback's module functions timed while write_back runs, and the part each belongs to.
 WRITEBACK_PARTS = (
-    ("radiance_sh", "radiance SH"),
-    ("atlas_from_volume", "atlas layout"),
-    ("write_exr", "EXR write (3 files)"),
-    ("write_vdb", "VDB write"),
-    ("_load_image", "image load (3)"),
-    ("_build_node_group", "node group"),
-    ("_load_volume_data", "Volume load"),
-    ("_remove_from_material", "materials"),
-    ("_insert_into_material", "materials"),
+    ("radiance_sh", "radiance"),  # intensity SH -> radiance SH (float64)
+    ("atlas_from_volume", "atlas"),  # the three RGBA atlases with gutters
+    ("write_exr", "exr"),  # three ZIP-compressed EXR files
+    ("write_vdb", "vdb"),  # the 13 OpenVDB grids and their file
+    ("_load_image", "images"),  # three image datablocks
+    ("_build_node_group", "node group"),  # the LPV Indirect group, node by node
+    ("_load_volume_data", "volume"),  # the Volume datablock (loads the VDB file)
+    ("_remove_from_material", "materials"),  # taking the last bake's nodes out of the materials ...
+    ("_insert_into_material", "materials"),  # ... and inserting the new group
 )
-PART_ORDER = ("radiance SH", "atlas layout", "EXR write (3 files)", "VDB write", "image load (3)", "node group",
-              "Volume load", "materials", "other")
+# "other": the rest of write_back's wall time (file renames, datablock swaps, checks).
+PART_ORDER = ("radiance", "atlas", "exr", "vdb", "images", "node group", "volume", "materials", "other")
 
 
 @contextmanager
@@ -458,10 +458,10 @@ def print_summary(report: dict) -> None:
             print(f"  {r['case']:<32} {r['triangles']:>10,} {r['objects']:>8} {r['cold_cpu_s']:>11.3f} {r['cold_wall_s']:>12.3f} "
                   f"{r['median_cpu_s']:>15.3f} {r['median_wall_s']:>16.3f}")
     if report["writeback"]:
-        print("write-back   wall s   " + "  ".join(f"{p[:12]:>12}" for p in PART_ORDER) + "   EXR MB   VDB MB   (parts in ms)")
+        print("write-back  wall s " + "".join(f"{p:>11}" for p in PART_ORDER) + "   EXR MB   VDB MB   (parts: ms)")
         for r in report["writeback"]:
-            parts = "  ".join(f"{r['median_parts_s'][p] * MS:>12.1f}" for p in PART_ORDER)
-            print(f"  {str(r['resolution']) + '^3':<9} {r['median_wall_s']:>7.3f}   {parts}  {r['bytes_exr'] / MB:>7.2f}  {r['bytes_vdb'] / MB:>7.2f}")
+            parts = "".join(f"{r['median_parts_s'][p] * MS:>11.1f}" for p in PART_ORDER)
+            print(f"  {str(r['resolution']) + '^3':<9}{r['median_wall_s']:>7.3f} {parts} {r['bytes_exr'] / MB:>8.2f} {r['bytes_vdb'] / MB:>8.2f}")
         growth = writeback_growth(report["writeback"])
         if growth is not None:
             print(f"  write-back growth exponent vs cells (slope of log t vs log cells, largest two): {growth:.2f}")

@@ -49,7 +49,7 @@ from .backends import CpuBackend, GpuBackend
 from .gl import get_gpu
 from .grid import Grid, make_grid
 from .scene import SceneData, Sun
-from .settings import Settings
+from .settings import DEFAULT_REEMISSION, Settings
 
 DEFAULT_GRIDS = (16, 32, 64, 128)
 QUICK_GRIDS = (16, 32)
@@ -59,7 +59,7 @@ DEFAULT_STAGE_BUDGET_S = 90.0
 RSM_SIZES = (512, 1024)
 ITERATION_COUNTS = (8, 32)
 OCCLUSION = True  # the default setting; the traffic model below includes its transmittance reads
-REEMISSION = "beam"
+REEMISSION = DEFAULT_REEMISSION  # what a user gets; the README tables say which mode they measured
 
 FLOAT32 = 4
 FLOAT64 = 8
@@ -785,8 +785,8 @@ def point_line(point: dict) -> str:
     if "skipped" in point or "failed" in point:
         return f"{head} {point.get('skipped') or 'FAILED ' + point['failed']}"
     m = point["median_s"]
-    stages = "  ".join(f"{stage} {m[stage]:.4g}" for stage in SCALING_STAGES[:-1])
-    return (f"{head} {stages}  total {m['total']:.4g} s  ({point['runs']} run{'s' if point['runs'] != 1 else ''}, "
+    stages = "  ".join(f"{stage} {m[stage]:.3g}" for stage in SCALING_STAGES[:-1])
+    return (f"{head} {stages}  total {m['total']:.3g} s  ({point['runs']} run{'s' if point['runs'] != 1 else ''}, "
             f"{point['triangles']:,} triangles, {point['cells']:,} cells)  peak RSS +{_mb(point['peak_rss_growth_bytes'])} MB "
             f"(estimate {_mb(point['estimate_bytes'])} MB)")
 
@@ -803,7 +803,7 @@ def growth_exponent(sizes, values) -> Optional[float]:
 def print_scaling_tables(points: list[dict], backends) -> dict:
     exponents = {}
     headers = ("size", "backend", "runs") + tuple(f"{s} s" for s in SCALING_STAGES) + ("peak RSS MB", "estimate MB")
-    widths = (9, 8, 5, 10, 10, 10, 11, 10, 12, 11)
+    widths = (9, 8, 5, 11, 11, 12, 13, 11, 13, 11)
     row = lambda values: "".join(str(v).ljust(w) for v, w in zip(values, widths)).rstrip()
     for axis, (counted, unit) in AXES.items():
         on_axis = [p for p in points if p["axis"] == axis]
@@ -820,7 +820,7 @@ def print_scaling_tables(points: list[dict], backends) -> dict:
             if "median_s" not in p:
                 print(row([p["size_label"], p["backend"], "-", p.get("skipped") or "FAILED"]))
                 continue
-            print(row([p["size_label"], p["backend"], p["runs"]] + [f"{p['median_s'][s]:.4g}" for s in SCALING_STAGES]
+            print(row([p["size_label"], p["backend"], p["runs"]] + [f"{p['median_s'][s]:.3g}" for s in SCALING_STAGES]
                       + [_mb(p["peak_rss_growth_bytes"]), _mb(p["estimate_bytes"])]))
         exponents[axis] = {}
         for backend in backends:
@@ -853,7 +853,7 @@ def run_scaling(args) -> int:
     print(f"load average at start: {info['load_average_at_start']}")
     print("each point: a fresh subprocess, one untimed warm-up bake (8^3, RSM 64^2), then up to "
           f"{args.repeats} whole bakes (fewer once the next would pass {args.stage_budget:g} s); median seconds per stage, "
-          "GPU finished at every stage boundary; occlusion on, beam re-emission")
+          "GPU finished at every stage boundary; occlusion on, " + f"{REEMISSION} re-emission")
     print(f"memory: {info['memory']}")
     points = []
     room, room_bounds = bench_scene()
