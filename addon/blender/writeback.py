@@ -143,7 +143,9 @@ def volume_from_atlas(atlases: list[np.ndarray], layout: AtlasLayout) -> np.ndar
 
 def radiance_sh(volume) -> np.ndarray:
     """The volume's accumulated intensity SH turned into radiance SH (what the files store)."""
-    return (volume.intensity_sh.astype(np.float64) * lookup.irradiance_scale(volume.grid)).astype(np.float32)
+    # In float32: the product is stored as float32 anyway, and a float64 round trip cost 0.2-0.7 s
+    # at 128^3 for a relative difference of 6e-8 (python -m addon.blender.bench).
+    return volume.intensity_sh.astype(np.float32, copy=False) * np.float32(lookup.irradiance_scale(volume.grid))
 
 
 # --- files -------------------------------------------------------------------------------------
@@ -175,7 +177,9 @@ def vdb_file_name(frame: int, generation: int) -> str:
 def write_exr(path: str, rgba_bottom_up: np.ndarray) -> None:
     import OpenEXR
 
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    # Uncompressed: ZIP saved 12% of a 128^3 bake's atlases (94.7 MB against 107 MB; float SH
+    # data hardly compresses) for 1.5 s of the write-back's 3.6 s (python -m addon.blender.bench).
+    header = {"compression": OpenEXR.NO_COMPRESSION, "type": OpenEXR.scanlineimage}
     # EXR scanlines run top to bottom; Blender's pixel rows run bottom to top.
     pixels = np.ascontiguousarray(rgba_bottom_up[::-1], dtype=np.float32)
     try:
