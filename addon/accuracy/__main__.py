@@ -8,7 +8,8 @@ Cycles reference (cached under --cache), Cycles at low sample counts and EEVEE's
 as peers, then every sweep point baked through the engine API and sampled at the reference's
 positions and normals. Writes accuracy.csv (every row), accuracy.md (one table per scene and the
 presets), accuracy.png (error versus time, Pareto front marked) and <scene>_strip.png (reference |
-LPV at the "final" preset | relative error), and prints one progress line per step.
+LPV at the "final" preset | relative error, written with sources.md, the error-source
+measurements), and prints one progress line per step.
 """
 
 from __future__ import annotations
@@ -87,7 +88,6 @@ def run(args, width: int, height: int, samples: int) -> None:
         print("no OpenGL 4.3 context: the sweep's main rows run on numpy", flush=True)
         backend = "cpu"
     points = sweep.quick_points(backend) if args.quick else sweep.full_points(backend)
-    final = dataclasses.replace(sweep.PRESETS["final"], backend=backend)
     peer_samples = (1, 4) if args.quick else (1, 2, 4, 8, 16, 32, 64, 128)
     args.output.mkdir(parents=True, exist_ok=True)
     rows: list[sweep.Row] = []
@@ -112,22 +112,14 @@ def run(args, width: int, height: int, samples: int) -> None:
                 rows.append(_eevee_row(name, blend, width, height, ref, pixels))
         finally:
             addon.unregister()
-        strip_volume = None
         for index, point in enumerate([] if args.only_peers else points):
             repeats = args.repeats if sweep.expected_seconds(point) < 10.0 else 1
-            row, volume = sweep.measure_point(name, scene_data, bounds, point, pixels, repeats,
-                                              keep_volume=point == final or (args.quick and index == 0))
-            strip_volume = volume or strip_volume
+            row, _ = sweep.measure_point(name, scene_data, bounds, point, pixels, repeats)
             rows.append(row)
             m = row.metrics
             _log(name)(f"[{index + 1}/{len(points)}] {point.family}: {point.label}: {row.seconds:.3f} s, "
                        f"rel. RMSE {100 * m.rrmse:.1f}%, bias {100 * m.bias:+.1f}%, image {100 * m.image_rrmse:.1f}% "
                        f"(no indirect {100 * m.image_rrmse_no_indirect:.1f}%)  [{time.perf_counter() - started:.0f} s]")
-        if strip_volume is not None:
-            estimate = _image_of(strip_volume, ref)
-            report.image_strip(ref.indirect_irradiance, estimate, ref.surface,
-                               f"{name}: {strip_volume.stats['grid']['dims']} cells, {strip_volume.stats['iterations']} iterations",
-                               args.output / f"{name}_strip.png")
         _log(name)(f"done ({scene_index + 1}/{len(scenes)} scenes)")
         # Rows so far, after every scene: a crash later costs only the scenes not yet done.
         (args.output / "rows.partial.json").write_text(json.dumps({"rows": [r.to_json() for r in rows]}))
@@ -149,7 +141,7 @@ def error_sources(args, width: int, height: int, samples: int) -> None:
     import addon
 
     from . import reference as reference_module
-    from . import sources, sweep
+    from . import report, sources, sweep
 
     lines = ["### Near-field self-illumination (lattice diffusion)", "",
              "An 8 m sunlit floor, an upward-facing receiver on it (exact indirect irradiance: 0), "
@@ -179,6 +171,10 @@ def error_sources(args, width: int, height: int, samples: int) -> None:
             volume = _bake(scene_data, dataclasses.replace(point, backend=args.backend).settings(bounds))
             estimate = volume.irradiance(pixels.position, pixels.normal).astype(np.float64)
             split = sources.error_by_orientation(estimate, pixels.indirect, pixels.normal)
+            if preset == "final":  # the image strip: reference | LPV | relative error
+                report.image_strip(ref.indirect_irradiance, _image_of(volume, ref), ref.surface,
+                                   f"{name}: final preset, {point.label} ({volume.stats['grid']['dims']} cells)",
+                                   args.output / f"{name}_strip.png")
             cells = [f"{100 * split[k][0]:.0f}% of error, {100 * split[k][1]:.0f}% of pixels, bias {_signed_pct(split[k][2])}"
                      if k in split else "no pixels" for k in sources.ORIENTATIONS]
             lines.append(f"| {name} | {preset} | {' | '.join(cells)} |")

@@ -15,12 +15,14 @@ DEFAULT_REEMISSION = "directional"
 Bounds = tuple[tuple[float, float, float], tuple[float, float, float]]
 
 # The quality presets a user picks from (panel buttons, README): points of the accuracy sweep's
-# resolution x iterations grid chosen from its measured Pareto front against Cycles
-# (docs/accuracy/accuracy.md). Iterations grow with resolution: light moves one cell per step.
+# resolution x iterations grid on its measured Pareto front against Cycles on all three sample
+# scenes (docs/accuracy/accuracy.md). All are 16 cells: on every sample scene 32^3 to 128^3 had a
+# higher error (the lattice's near-field self-illumination grows with the cells across a lit
+# floor, docs/accuracy/sources.md); they differ in how far light travels (iterations).
 PRESETS = {
     "preview": {"resolution": 16, "iterations": 8, "rsm_size": 1024},
     "balanced": {"resolution": 16, "iterations": 16, "rsm_size": 1024},
-    "final": {"resolution": 32, "iterations": 32, "rsm_size": 1024},
+    "final": {"resolution": 16, "iterations": 32, "rsm_size": 1024},  # finer grids measured worse (README)
 }
 
 
