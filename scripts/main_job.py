@@ -34,13 +34,14 @@ import numpy as np  # noqa: E402
 
 from addon.engine import Settings, bake  # noqa: E402
 from addon.engine.bake import STAGES  # noqa: E402
-from addon.engine.settings import BACKENDS  # noqa: E402
+from addon.engine.settings import BACKENDS, PRESETS  # noqa: E402
 from sample_scenes import raycast  # noqa: E402
 from sample_scenes.procedural import SCENES, SampleScene, load  # noqa: E402
 
-BAKE_RESOLUTION = 32
-BAKE_ITERATIONS = 32
-RSM_SIZE = 512
+# The "Final" quality preset: the lowest error against Cycles measured on these scenes (README).
+BAKE_RESOLUTION = PRESETS["final"]["resolution"]
+BAKE_ITERATIONS = PRESETS["final"]["iterations"]
+RSM_SIZE = PRESETS["final"]["rsm_size"]
 
 
 def bake_settings(bounds, backend: str) -> Settings:
