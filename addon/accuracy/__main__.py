@@ -73,11 +73,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 def run(args, width: int, height: int, samples: int) -> None:
     import bpy
 
-    import addon
     from addon.engine import backends
 
     from . import reference as reference_module
-    from . import report, sweep
+    from . import sweep
 
     scenes = [s for s in args.scenes.split(",") if s]
     unknown = [s for s in scenes if not (REPO_ROOT / "sample_scenes" / f"{s}.blend").exists()]
@@ -94,24 +93,18 @@ def run(args, width: int, height: int, samples: int) -> None:
     started = time.perf_counter()
     for scene_index, name in enumerate(scenes):
         blend = REPO_ROOT / "sample_scenes" / f"{name}.blend"
-        bpy.ops.wm.open_mainfile(filepath=str(blend))
-        addon.register()
-        try:
-            scene_data, bounds = _engine_input(bpy.context.scene)
-            ref = reference_module.cached_reference(blend, width, height, samples, args.cache, log=_log(name))
-            pixels = sweep.ScenePixels.from_reference(ref)
-            _log(name)(f"{pixels.position.shape[0]} surface pixels; reference noise "
-                       f"{100 * pixels.compare(pixels.indirect).reference_noise_rrmse:.2f}%")
+        scene_data, bounds, ref = _open_with_reference(name, args.cache, width, height, samples)
+        pixels = sweep.ScenePixels.from_reference(ref)
+        _log(name)(f"{pixels.position.shape[0]} surface pixels; reference noise "
+                   f"{100 * pixels.compare(pixels.indirect).reference_noise_rrmse:.2f}%")
 
-            def cycles_render(peer_samples_count, seed, scene=bpy.context.scene):
-                arrays, seconds = reference_module.render_passes(scene, width, height, peer_samples_count, seed)
-                return math.pi * arrays["diffuse_indirect"], seconds
+        def cycles_render(peer_samples_count, seed, scene=bpy.context.scene):
+            arrays, seconds = reference_module.render_passes(scene, width, height, peer_samples_count, seed)
+            return math.pi * arrays["diffuse_indirect"], seconds
 
-            rows += sweep.cycles_peer_rows(name, cycles_render, ref.surface, pixels, peer_samples)
-            if not args.no_eevee and not args.quick:
-                rows.append(_eevee_row(name, blend, width, height, ref, pixels))
-        finally:
-            addon.unregister()
+        rows += sweep.cycles_peer_rows(name, cycles_render, ref.surface, pixels, peer_samples)
+        if not args.no_eevee and not args.quick:
+            rows.append(_eevee_row(name, blend, width, height, ref, pixels))
         for index, point in enumerate([] if args.only_peers else points):
             repeats = args.repeats if sweep.expected_seconds(point) < 10.0 else 1
             row, _ = sweep.measure_point(name, scene_data, bounds, point, pixels, repeats)
@@ -135,12 +128,8 @@ def run(args, width: int, height: int, samples: int) -> None:
 
 def error_sources(args, width: int, height: int, samples: int) -> None:
     """sources.md: the measurements that say which error source dominates (sources.py)."""
-    import bpy
     import numpy as np
 
-    import addon
-
-    from . import reference as reference_module
     from . import report, sources, sweep
 
     lines = ["### Near-field self-illumination (lattice diffusion)", "",
@@ -155,14 +144,7 @@ def error_sources(args, width: int, height: int, samples: int) -> None:
               "surface faces:", "",
               "| scene | preset | facing up | vertical | facing down |", "|---|---|---|---|---|"]
     for name in [s for s in args.scenes.split(",") if s]:
-        blend = REPO_ROOT / "sample_scenes" / f"{name}.blend"
-        bpy.ops.wm.open_mainfile(filepath=str(blend))
-        addon.register()
-        try:
-            scene_data, bounds = _engine_input(bpy.context.scene)
-            ref = reference_module.cached_reference(blend, width, height, samples, args.cache, log=_log(name))
-        finally:
-            addon.unregister()
+        scene_data, bounds, ref = _open_with_reference(name, args.cache, width, height, samples)
         pixels = sweep.ScenePixels.from_reference(ref)
         variants = dict(sweep.PRESETS)
         variants["final, no occlusion"] = dataclasses.replace(sweep.PRESETS["final"], occlusion=False)
@@ -220,6 +202,25 @@ def merge(paths, output: Path) -> None:
             rows[(row.scene, row.method, row.family, row.label)] = row
     output.mkdir(parents=True, exist_ok=True)
     write_reports(list(rows.values()), run_info, output)
+
+
+def _open_with_reference(name: str, cache: Path, width: int, height: int, samples: int):
+    """Open sample scene `name`; its engine input (SceneData, bounds) and its Cycles reference."""
+    import bpy
+
+    import addon
+
+    from . import reference as reference_module
+
+    blend = REPO_ROOT / "sample_scenes" / f"{name}.blend"
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    addon.register()
+    try:
+        scene_data, bounds = _engine_input(bpy.context.scene)
+        ref = reference_module.cached_reference(blend, width, height, samples, cache, log=_log(name))
+    finally:
+        addon.unregister()
+    return scene_data, bounds, ref
 
 
 def _engine_input(scene):

@@ -36,8 +36,6 @@ Limits a reader must keep in mind when comparing with the one-bounce Cycles refe
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 import time
 
 import numpy as np
@@ -193,47 +191,13 @@ def _bake(probe, view_layer) -> float:
 
 
 def _render_passes(scene, view_layer) -> tuple[dict, float]:
-    """One EEVEE render; returns {socket name: float32 (height, width, 3)} and its seconds.
-
-    As for the Cycles reference, passes go to disk through a compositor File Output node: Blender
-    5.0 writes only the Combined pass through render.image_settings."""
-    import bpy
-    import OpenEXR
+    """One EEVEE render; returns {socket name: float32 (height, width, 3)} and its seconds
+    (through the same File Output node as the Cycles reference)."""
+    from .reference import render_pass_files
 
     view_layer.use_pass_diffuse_direct = True  # EEVEE's "Diffuse Light"
     view_layer.use_pass_diffuse_color = True  # written for pixel-alignment checks against Cycles
-    tree = bpy.data.node_groups.new("EEVEE Peer Passes", "CompositorNodeTree")
-    with tempfile.TemporaryDirectory(prefix="lpv_eevee_peer_") as folder:
-        try:
-            layers = tree.nodes.new("CompositorNodeRLayers")
-            layers.scene, layers.layer = scene, view_layer.name
-            output = tree.nodes.new("CompositorNodeOutputFile")
-            output.format.media_type = "IMAGE"
-            output.format.file_format = "OPEN_EXR"
-            output.format.color_depth = "32"
-            output.format.color_mode = "RGB"
-            output.directory = folder + os.sep
-            output.file_name = "pass_"
-            for socket_name in (DIFFUSE_LIGHT_SOCKET, COLOR_SOCKET):
-                output.file_output_items.new("RGBA", socket_name)
-                tree.links.new(layers.outputs[socket_name], output.inputs[socket_name])
-            scene.compositing_node_group = tree
-            scene.render.use_compositing = True
-            started = time.perf_counter()
-            bpy.ops.render.render(write_still=False)
-            seconds = time.perf_counter() - started
-            arrays = {}
-            for socket_name in (DIFFUSE_LIGHT_SOCKET, COLOR_SOCKET):
-                with OpenEXR.File(os.path.join(folder, f"pass_{socket_name}.exr"), separate_channels=True) as exr:
-                    channels = exr.channels()
-                    arrays[socket_name] = np.stack(
-                        [np.asarray(channels[c].pixels, dtype=np.float32) for c in "RGB"], axis=-1
-                    )
-        finally:
-            scene.compositing_node_group = None
-            bpy.data.node_groups.remove(tree)
-    # OpenEXR's first row is the top of the image, as everywhere in this package.
-    return arrays, seconds
+    return render_pass_files(scene, view_layer, (DIFFUSE_LIGHT_SOCKET, COLOR_SOCKET))
 
 
 def main(argv=None) -> int:

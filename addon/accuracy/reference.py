@@ -167,17 +167,28 @@ def configure_cycles(scene, width: int, height: int, samples: int, seed: int) ->
 
 
 def render_passes(scene, width: int, height: int, samples: int, seed: int) -> tuple[dict, float]:
-    """One Cycles render; returns {array name: float32 (height, width, 3)} and its seconds.
-
-    Blender 5.0 writes only the Combined pass through render.image_settings, even as a multilayer
-    EXR, so the passes go to disk through a compositor File Output node (one EXR per pass)."""
-    import bpy
-    import OpenEXR
-
+    """One Cycles render; returns {array name: float32 (height, width, 3)} and its seconds."""
     configure_cycles(scene, width, height, samples, seed)
     layer = scene.view_layers[0]
     for option in ("diffuse_indirect", "diffuse_direct", "diffuse_color", "position", "normal"):
         setattr(layer, f"use_pass_{option}", True)
+    by_socket, seconds = render_pass_files(scene, layer, PASSES)
+    return {PASSES[socket]: pixels for socket, pixels in by_socket.items()}, seconds
+
+
+VECTOR_SOCKETS = ("Position", "Normal")
+
+
+def render_pass_files(scene, layer, sockets) -> tuple[dict, float]:
+    """Render `scene` (its engine as configured) and return {socket name: float32 (height, width,
+    3)} for the Render Layers outputs named in `sockets`, and the render's seconds.
+
+    Blender 5.0 writes only the Combined pass through render.image_settings, even as a multilayer
+    EXR, so the passes go to disk through a compositor File Output node (one EXR per pass); the
+    scene's own compositor setting is put back afterwards."""
+    import bpy
+    import OpenEXR
+
     saved_tree, saved_compositing = scene.compositing_node_group, scene.render.use_compositing
     tree = bpy.data.node_groups.new("LPV Reference Passes", "CompositorNodeTree")
     with tempfile.TemporaryDirectory(prefix="lpv_reference_") as folder:
@@ -191,8 +202,8 @@ def render_passes(scene, width: int, height: int, samples: int, seed: int) -> tu
             output.format.color_mode = "RGB"
             output.directory = folder + os.sep
             output.file_name = "pass_"
-            for socket_name in PASSES:
-                output.file_output_items.new("VECTOR" if socket_name in ("Position", "Normal") else "RGBA", socket_name)
+            for socket_name in sockets:
+                output.file_output_items.new("VECTOR" if socket_name in VECTOR_SOCKETS else "RGBA", socket_name)
                 tree.links.new(layers.outputs[socket_name], output.inputs[socket_name])
             scene.compositing_node_group = tree
             scene.render.use_compositing = True
@@ -200,11 +211,11 @@ def render_passes(scene, width: int, height: int, samples: int, seed: int) -> tu
             bpy.ops.render.render(write_still=False)
             seconds = time.perf_counter() - started
             arrays = {}
-            for socket_name, name in PASSES.items():
+            for socket_name in sockets:
                 with OpenEXR.File(os.path.join(folder, f"pass_{socket_name}.exr"), separate_channels=True) as exr:
                     channels = exr.channels()
                     keys = ("X", "Y", "Z") if "X" in channels else ("R", "G", "B")
-                    arrays[name] = np.stack([np.asarray(channels[k].pixels, dtype=np.float32) for k in keys], axis=-1)
+                    arrays[socket_name] = np.stack([np.asarray(channels[k].pixels, dtype=np.float32) for k in keys], axis=-1)
         finally:
             scene.compositing_node_group, scene.render.use_compositing = saved_tree, saved_compositing
             bpy.data.node_groups.remove(tree)

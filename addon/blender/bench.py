@@ -28,7 +28,6 @@ It prints numbers and asserts nothing. Needs bpy (Blender as a module, or a Blen
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
@@ -45,7 +44,7 @@ import bpy
 import numpy as np
 
 from ..engine import LightVolume, sh
-from ..engine.bench import cpu_model, load_average
+from ..engine.bench import cpu_model, finish_report, load_average
 from ..engine.gl import get_gpu
 from ..engine.grid import make_grid
 
@@ -534,13 +533,7 @@ def main(argv=None) -> int:
         report["preview"], report["skipped"] = bench_preview(args.scenes, args.backends, QUICK["preview"] if quick else PREVIEW,
                                                              QUICK["preview_repeats"] if quick else PREVIEW_REPEATS)
     print_summary(report)
-    report["wall_s"] = time.perf_counter() - started
-    report["load_average_at_end"] = load_average()
-    print(f"\nbenchmark wall time: {report['wall_s']:.0f} s; load average at the end: {report['load_average_at_end']}")
-    if args.json:
-        with open(args.json, "w", encoding="utf-8") as f:
-            json.dump(report, f, indent=2)
-        print(f"numbers written to {args.json}")
+    finish_report(report, started, args.json)
     return 0
 
 

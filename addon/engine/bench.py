@@ -944,14 +944,19 @@ def main(argv=None) -> int:
         report["backends"][backend.name] = {"device": backend.device, "measurements": [m.to_json() for m in measurements],
                                             "memory": memory}
     report["cpu_over_gpu_propagation"] = print_ratios(results, args.grids)
+    finish_report(report, started, args.json)
+    return 0
+
+
+def finish_report(report: dict, started: float, json_path) -> None:
+    """The closing lines every benchmark prints (wall time, load), and the JSON file if asked."""
     report["wall_s"] = time.perf_counter() - started
     report["load_average_at_end"] = load_average()
-    print(f"\nbenchmark wall time: {report['wall_s']:.0f} s; load average at the end: {load_average()}")
-    if args.json:
-        with open(args.json, "w", encoding="utf-8") as f:
+    print(f"\nbenchmark wall time: {report['wall_s']:.0f} s; load average at the end: {report['load_average_at_end']}")
+    if json_path:
+        with open(json_path, "w", encoding="utf-8") as f:
             json.dump(report, f, indent=2)
-        print(f"numbers written to {args.json}")
-    return 0
+        print(f"numbers written to {json_path}")
 
 
 if __name__ == "__main__":
