@@ -680,11 +680,13 @@ def scaling_point(spec: dict) -> dict:
         totals = [r["seconds"]["total"] for r in runs]
         if runs and sum(totals) + statistics.median(totals) > spec["budget_s"]:
             break
-        peak_was_reset = reset_peak_rss()
         before = current_rss()
+        peak_was_reset = reset_peak_rss()
         seconds = timed_bake(backend, scene, grid, spec["rsm_size"], spec["iterations"], sync)
         peak = peak_rss_since_reset()
-        growth = peak - before if peak_was_reset and peak is not None and before is not None else None
+        # The reset sets the high-water mark to the resident set at that moment, so the true growth
+        # is >= 0; pages freed between the two reads can make the difference a few pages negative.
+        growth = max(0, peak - before) if peak_was_reset and peak is not None and before is not None else None
         runs.append({"seconds": seconds, "peak_rss_growth_bytes": growth})
     return {
         "device": backend.device,
