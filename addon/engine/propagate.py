@@ -136,13 +136,13 @@ def face_second_moment(vertices: np.ndarray) -> np.ndarray:
     return 0.5 * (moment + moment.T)  # exactly symmetric (the GPU reads it either way round)
 
 
-def face_product_table(omega: float, direction_integral: np.ndarray, second_moment: np.ndarray) -> np.ndarray:
+def face_product_table(basis_integral: np.ndarray, second_moment: np.ndarray) -> np.ndarray:
     """T[j, k] = integral of Y_j Y_k over the face for [Y00, Y1-1, Y10, Y11] = [Y00, Y1 y, Y1 z, Y1 x]:
-    Y00^2 Omega, Y00 Y1 (integral of w), Y1^2 M."""
+    row and column 0 are Y00 times the face's basis integral (Y00 is a constant), the band-1 block
+    is Y1^2 M in SH order."""
     order = [1, 2, 0]  # SH order y, z, x
     T = np.empty((4, 4))
-    T[0, 0] = sh.Y00 * sh.Y00 * omega
-    T[0, 1:] = T[1:, 0] = sh.Y00 * sh.Y1 * direction_integral[order]
+    T[0, :] = T[:, 0] = sh.Y00 * basis_integral
     T[1:, 1:] = sh.Y1 * sh.Y1 * second_moment[np.ix_(order, order)]
     return T
 
@@ -167,7 +167,7 @@ def _build_face_tables() -> FaceTables:
             omega[d, f] = polygon_solid_angle(verts)
             vec = polygon_direction_integral(verts)
             basis[d, f] = [sh.Y00 * omega[d, f], sh.Y1 * vec[1], sh.Y1 * vec[2], sh.Y1 * vec[0]]
-            product[d, f] = face_product_table(omega[d, f], vec, face_second_moment(verts))
+            product[d, f] = face_product_table(basis[d, f], face_second_moment(verts))
             reemit[d, f] = sh.cosine_lobe_sh(n) / math.pi
             normals[d, f] = n
             central[d, f] = centre / np.linalg.norm(centre)
@@ -270,17 +270,17 @@ def step_cpu(state: np.ndarray, transmittance: Optional[list[np.ndarray]], reemi
         src, dst, edge = _slices(axis, sign, n_along[axis])
         left += phi[edge].sum(axis=(1, 2, 3, 4))
         through = phi[src]
+        # Face f's weight for directional re-emission: what the clamp, the normalisation and the
+        # occlusion apply to its flux (the outflow scale where the flux is positive, else 0, times
+        # the transmittance).
+        weight = (through > 0.0) * scale[src[:1] + src[2:]][:, None]  # (3, 5, ...)
         if transmittance is not None:
             t = transmittance[axis][FACES.transmittance_index[d]]  # (5, ...)
             occluded += (through * (1.0 - t)).sum(axis=(1, 2, 3, 4))
             through = through * t
+            weight = weight * t
         if reemission == "directional":
-            # Face f re-emits (a @ T_f) weighted by what the beam path applies to its flux: the
-            # outflow scale where a . B_f > 0 (else nothing) and the transmittance.
-            positive = np.tensordot(state[src], FACES.basis_integral[d], axes=([1], [1])) > 0.0  # (3, ..., 5)
-            weight = np.moveaxis(positive, -1, 1) * scale[src[:1] + src[2:]][:, None]  # (3, 5, ...)
-            if transmittance is not None:
-                weight = weight * t
+            # Face f re-emits (a @ T_f), its band 1 bounded, times its weight.
             source = state[src].astype(np.float64)
             for f in range(FACES_PER_DIRECTION):
                 lobe = np.tensordot(FACES.product[d, f], source, axes=([0], [1])).transpose(1, 0, 2, 3, 4)
