@@ -104,7 +104,6 @@ def test_reports_from_rows(tmp_path):
     indirect, direct, albedo, noise = pixels()
     rows = cycles_rows([(1, 0.5, 0.9), (8, 2.0, 0.3)])
     for point, scale in ((sweep.PRESETS["final"], 1.05), (sweep.PRESETS["preview"], 1.3)):
-        row, _ = None, None
         m = metrics.compare(scale * indirect, indirect, direct, albedo, noise)
         rows.append(sweep.Row("s", "lpv", point.family, point.label, 0.1 * scale, {"rsm": 0.01},
                               {"resolution": point.resolution, "iterations": point.iterations, "rsm_size": point.rsm_size,

@@ -70,22 +70,33 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     return 0
 
 
-def run(args, width: int, height: int, samples: int) -> None:
-    import bpy
-
-    from addon.engine import backends
-
-    from . import reference as reference_module
-    from . import sweep
-
+def scene_names(args) -> list[str]:
+    """The --scenes list, each checked to be a sample scene."""
     scenes = [s for s in args.scenes.split(",") if s]
     unknown = [s for s in scenes if not (REPO_ROOT / "sample_scenes" / f"{s}.blend").exists()]
     if unknown:
         raise ValueError(f"no sample scene named {', '.join(unknown)}")
-    backend = args.backend
-    if backend == "gpu" and backends.gpu_backend() is None:
+    return scenes
+
+
+def sweep_backend(args) -> str:
+    """--backend, or numpy where the GPU backend was asked for and no OpenGL 4.3 context exists."""
+    from addon.engine import backends
+
+    if args.backend == "gpu" and backends.gpu_backend() is None:
         print("no OpenGL 4.3 context: the sweep's main rows run on numpy", flush=True)
-        backend = "cpu"
+        return "cpu"
+    return args.backend
+
+
+def run(args, width: int, height: int, samples: int) -> None:
+    import bpy
+
+    from . import reference as reference_module
+    from . import sweep
+
+    scenes = scene_names(args)
+    backend = sweep_backend(args)
     points = sweep.quick_points(backend) if args.quick else sweep.full_points(backend)
     peer_samples = (1, 4) if args.quick else (1, 2, 4, 8, 16, 32, 64, 128)
     args.output.mkdir(parents=True, exist_ok=True)
@@ -107,7 +118,7 @@ def run(args, width: int, height: int, samples: int) -> None:
             rows.append(_eevee_row(name, blend, width, height, ref, pixels))
         for index, point in enumerate([] if args.only_peers else points):
             repeats = args.repeats if sweep.expected_seconds(point) < 10.0 else 1
-            row, _ = sweep.measure_point(name, scene_data, bounds, point, pixels, repeats)
+            row = sweep.measure_point(name, scene_data, bounds, point, pixels, repeats)
             rows.append(row)
             m = row.metrics
             _log(name)(f"[{index + 1}/{len(points)}] {point.family}: {point.label}: {row.seconds:.3f} s, "
@@ -130,27 +141,32 @@ def error_sources(args, width: int, height: int, samples: int) -> None:
     """sources.md: the measurements that say which error source dominates (sources.py)."""
     import numpy as np
 
+    from addon.engine import bake
+
     from . import report, sources, sweep
 
+    scenes = scene_names(args)
+    backend = sweep_backend(args)
+    args.output.mkdir(parents=True, exist_ok=True)
     lines = ["### Near-field self-illumination (lattice diffusion)", "",
              "An 8 m sunlit floor, an upward-facing receiver on it (exact indirect irradiance: 0), "
              "iterations = resolution, `addon/accuracy/sources.py`. E_up / (ρS):", "",
              "| resolution | floor centre | halfway to the edge |", "|---|---|---|"]
     resolutions = (8,) if args.quick else (16, 32, 64)
-    for resolution, (centre, halfway) in sources.floor_self_illumination(resolutions, backend=args.backend).items():
+    for resolution, (centre, halfway) in sources.floor_self_illumination(resolutions, backend=backend).items():
         lines.append(f"| {resolution}³ | {centre:.3f} | {halfway:.3f} |")
     lines += ["", "### Where each preset's error sits", "",
               "Share of the squared error of indirect irradiance, share of the pixels, and bias, by the way the "
               "surface faces:", "",
               "| scene | preset | facing up | vertical | facing down |", "|---|---|---|---|---|"]
-    for name in [s for s in args.scenes.split(",") if s]:
+    for name in scenes:
         scene_data, bounds, ref = _open_with_reference(name, args.cache, width, height, samples)
         pixels = sweep.ScenePixels.from_reference(ref)
         variants = dict(sweep.PRESETS)
         variants["final, no occlusion"] = dataclasses.replace(sweep.PRESETS["final"], occlusion=False)
         variants["final, cosine (classic)"] = dataclasses.replace(sweep.PRESETS["final"], reemission="cosine")
         for preset, point in variants.items():
-            volume = _bake(scene_data, dataclasses.replace(point, backend=args.backend).settings(bounds))
+            volume = bake(scene_data, dataclasses.replace(point, backend=backend).settings(bounds))
             estimate = volume.irradiance(pixels.position, pixels.normal).astype(np.float64)
             split = sources.error_by_orientation(estimate, pixels.indirect, pixels.normal)
             if preset == "final":  # the image strip: reference | LPV | relative error
@@ -166,12 +182,6 @@ def error_sources(args, width: int, height: int, samples: int) -> None:
 
 def _signed_pct(value: float) -> str:
     return f"{100 * value:+.0f}%" if math.isfinite(value) else "— (no reference light)"
-
-
-def _bake(scene_data, settings):
-    from addon.engine import bake
-
-    return bake(scene_data, settings)
 
 
 def write_reports(rows, run_info: dict, output: Path) -> None:

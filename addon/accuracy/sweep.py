@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import statistics
-import time
 from dataclasses import dataclass, field
 from typing import Callable, Optional
 
@@ -168,11 +167,9 @@ def expected_seconds(point: Point) -> float:
     return 0.05 + per_step * (point.resolution / 128.0) ** 3 * point.iterations
 
 
-def measure_point(scene_name: str, scene: SceneData, bounds, point: Point, pixels: ScenePixels, repeats: int,
-                  keep_volume: bool = False):
+def measure_point(scene_name: str, scene: SceneData, bounds, point: Point, pixels: ScenePixels, repeats: int) -> Row:
     """Bake `repeats` times; the row holds the median seconds per stage and the error of the bake."""
     runs = []
-    volume = None
     for _ in range(max(1, repeats)):
         volume = bake(scene, point.settings(bounds))
         runs.append(volume.stats["seconds"])
@@ -182,8 +179,7 @@ def measure_point(scene_name: str, scene: SceneData, bounds, point: Point, pixel
     settings = {"resolution": point.resolution, "iterations": point.iterations, "rsm_size": point.rsm_size,
                 "occlusion": point.occlusion, "reemission": point.reemission, "backend": volume.stats["backend"],
                 "cells": volume.stats["cells"], "repeats": len(runs)}
-    row = Row(scene_name, "lpv", point.family, point.label, total, stage_seconds, settings, pixels.compare(estimate))
-    return (row, volume) if keep_volume else (row, None)
+    return Row(scene_name, "lpv", point.family, point.label, total, stage_seconds, settings, pixels.compare(estimate))
 
 
 def cycles_peer_rows(scene_name: str, render: Callable[[int, int], tuple[np.ndarray, float]], pixels_mask,
@@ -217,9 +213,3 @@ def cycles_seconds_to_reach(rows: list[Row], target_rrmse: float) -> float:
     # Below the most samples measured: error ~ samples^-1/2 ~ time^-1/2 from the last point.
     t, e = measured[-1]
     return t * (e / target_rrmse) ** 2
-
-
-def timed(function, *args, **kwargs):
-    started = time.perf_counter()
-    result = function(*args, **kwargs)
-    return result, time.perf_counter() - started
