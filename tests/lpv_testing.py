@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from addon.accuracy.sources import floor_scene  # noqa: F401  (the floor the tests bake)
 from addon.engine import SceneData, Sun
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -47,13 +48,6 @@ def random_scene(seed: int, n_boxes: int = 3, n_loose: int = 20) -> tuple[SceneD
     direction[2] = -abs(direction[2]) - 0.5
     sun = Sun(direction=tuple(direction), irradiance=tuple(rng.uniform(1.0, 5.0, 3)))
     return SceneData(tris, albedo, sun), ((-2.0, -2.0, -0.01), (2.0, 2.0, 2.0))
-
-
-def floor_scene(side: float = 8.0, albedo: float = 0.5, irradiance: float = 2.0) -> SceneData:
-    """A square floor centred at the origin at z = 0, sun at the zenith."""
-    h = side / 2.0
-    tris = quad((-h, -h, 0.0), (side, 0.0, 0.0), (0.0, side, 0.0))
-    return SceneData(tris, np.full((2, 3), albedo, np.float32), Sun((0.0, 0.0, -1.0), (irradiance,) * 3))
 
 
 def relative_cell_difference(a: np.ndarray, b: np.ndarray, threshold: float = 1e-3) -> float:

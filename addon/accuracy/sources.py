@@ -21,8 +21,9 @@ from ..engine import SceneData, Settings, Sun, bake
 ORIENTATIONS = {"facing up": (0.7, 1.01), "vertical": (-0.7, 0.7), "facing down": (-1.01, -0.7)}
 
 
-def floor_scene(side: float, albedo: float, irradiance: float) -> SceneData:
-    """A square floor at z = 0 centred on the origin, lit from the zenith."""
+def floor_scene(side: float = 8.0, albedo: float = 0.5, irradiance: float = 2.0) -> SceneData:
+    """A square floor at z = 0 centred on the origin, two triangles facing +z, lit from the zenith
+    (also the tests' floor: tests/lpv_testing.py)."""
     h = side / 2.0
     corners = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]], dtype=np.float32)
     triangles = np.stack([corners[[0, 1, 2]], corners[[0, 2, 3]]])
