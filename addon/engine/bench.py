@@ -433,15 +433,20 @@ def reset_peak_rss() -> bool:
         return False
 
 
-def current_rss() -> Optional[int]:
+def _status_bytes(field: str) -> Optional[int]:
+    """A `kB` field of /proc/self/status in bytes; None where there is no such file (not Linux)."""
     try:
         with open("/proc/self/status") as f:
             for line in f:
-                if line.startswith("VmRSS:"):
+                if line.startswith(field + ":"):
                     return int(line.split()[1]) * 1024
     except OSError:
         pass
     return None
+
+
+def current_rss() -> Optional[int]:
+    return _status_bytes("VmRSS")
 
 
 def peak_rss() -> int:
@@ -611,14 +616,7 @@ def point_scene(spec: dict) -> tuple[SceneData, tuple]:
 
 def peak_rss_since_reset() -> Optional[int]:
     """VmHWM, the resident set's high-water mark (reset by reset_peak_rss), in bytes."""
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmHWM:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return None
+    return _status_bytes("VmHWM")
 
 
 def timed_bake(backend, scene: SceneData, grid: Grid, rsm_size: int, iterations: int, sync) -> dict:
