@@ -49,7 +49,7 @@ def bake_settings(bounds, backend: str) -> Settings:
 
 
 def stage_summary(stats: dict) -> str:
-    stage_seconds = " ".join(f"{stage}={stats['seconds'][stage]:.2f}s" for stage in STAGES)
+    stage_seconds = " ".join(f"{stage}={stats['seconds'][stage]:.2f}s" for stage in STAGES if stage in stats['seconds'])
     injected = " ".join(f"{watts:.3f}" for watts in stats["flux"]["injected"])
     return f"backend={stats['backend']} {stage_seconds} bake={stats['seconds']['total']:.2f}s flux_injected_rgb=({injected}) W"
 

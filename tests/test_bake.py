@@ -22,7 +22,7 @@ def test_stats_and_flux_bookkeeping(backend, request):
     vol = bake(scene, Settings(resolution=12, bounds=bounds, iterations=10, rsm_size=256, backend=backend))
     stats = vol.stats
     assert stats["backend"] == backend and stats["backend_reason"] and stats["device"]
-    assert set(stats["seconds"]) == {"rsm", "inject", "geometry", "propagate", "total"}
+    assert set(stats["seconds"]) == {"plan", "rsm", "inject", "geometry", "propagate", "total"}
     assert stats["cells"] == vol.grid.cell_count
     flux = {k: np.array(v) for k, v in stats["flux"].items()}
     assert np.all(flux["injected"] > 0) and np.all(flux["occluded"] > 0) and np.all(flux["left_grid"] > 0)
@@ -53,16 +53,16 @@ def test_progress_is_monotonic_and_cancel_stops_between_steps():
     bake(floor_scene(2.0), Settings(resolution=8, iterations=5, rsm_size=32, backend="cpu"), progress=lambda s, f: seen.append((s, f)))
     fractions = [f for _, f in seen]
     assert fractions == sorted(fractions) and fractions[0] == 0.0 and fractions[-1] == pytest.approx(1.0)
-    assert {s for s, _ in seen} == {"rsm", "inject", "geometry", "propagate"}
+    assert {s for s, _ in seen} == {"plan", "rsm", "inject", "geometry", "propagate"}
     calls = []
 
     def cancel_after_two_steps():
         calls.append(1)
-        return len(calls) > 6  # 4 stage starts, then two propagation steps
+        return len(calls) > 7  # 5 stage starts, then two propagation steps
 
     with pytest.raises(BakeCancelled):
         bake(floor_scene(2.0), Settings(resolution=8, iterations=50, rsm_size=32, backend="cpu"), should_cancel=cancel_after_two_steps)
-    assert len(calls) == 7
+    assert len(calls) == 8
 
 
 def test_bad_input_is_refused_with_a_readable_message():

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings as hyp_settings, strategies as st
 
+from addon.engine.planner import NothingToBake
 from addon.engine import SceneData, SceneError, Settings, Sun, bake
 from addon.engine import occlusion, propagate, rsm as rsm_stage
 from addon.engine.gl import FixedPointSum
@@ -211,9 +212,9 @@ def test_fixed_point_quantum_at_the_extremes(gpu):
 def test_albedo_zero_one_and_above_one(backend, request):
     need(backend, request)
     kw = dict(resolution=8, bounds=floor_bounds(8.0), iterations=6, rsm_size=64, backend=backend)
-    black = bake(floor(8.0, albedo=0.0), Settings(**kw))
-    check_sane(black, None, backend)
-    assert np.all(black.intensity_sh == 0.0) and black.stats["flux"]["injected"] == [0.0] * 3
+    # A black floor reflects nothing: no bake, one line that says why (planner.NothingToBake).
+    with pytest.raises(NothingToBake, match="lights no surface that reflects light"):
+        bake(floor(8.0, albedo=0.0), Settings(**kw))
     white_scene = floor(8.0, albedo=1.0)
     assert white_scene.warnings == []
     white = bake(white_scene, Settings(**kw))
@@ -232,7 +233,7 @@ def test_albedo_zero_one_and_above_one(backend, request):
 @pytest.mark.parametrize("dims", [(1, 64, 3), (2, 2, 2), (1, 1, 1), (64, 1, 1), (3, 1, 5)])
 def test_odd_grids(dims, request):
     scene = floor_and_box((0.3, 0.2, -1.0))
-    vol_cpu, vol_gpu = bake_both(scene, request, resolution=dims, bounds=((-2, -2, -0.5), (2, 2, 1.5)), iterations=5, rsm_size=64)
+    vol_cpu, vol_gpu = bake_both(scene, request, resolution=dims, bounds=((-2, -2, -0.5), (2, 2, 1.5)), iterations=5, rsm_size=256)
     assert vol_cpu.grid.dims == dims
     assert_agree(vol_cpu, vol_gpu)
 
@@ -259,8 +260,8 @@ def test_degenerate_triangles(backend, request):
         vol = _bake_flux(np.concatenate([base, extra]), backend=backend)
         # A texel sees one surface whatever it is; with one albedo its flux is unchanged.
         np.testing.assert_allclose(vol.stats["flux"]["injected"], ref_flux, rtol=1e-4)
-    only_degenerate = _bake_flux(zero_area, backend=backend)
-    assert np.all(only_degenerate.intensity_sh == 0.0)
+    with pytest.raises(NothingToBake):  # nothing with an area: the sun lights nothing
+        _bake_flux(zero_area, backend=backend)
     duplicated = _bake_flux(np.concatenate([base, base]), backend=backend)
     np.testing.assert_allclose(duplicated.stats["flux"]["injected"], ref_flux, rtol=1e-6)
     flipped = _bake_flux(base[:, ::-1], backend=backend)
@@ -438,7 +439,12 @@ PROPERTY = hyp_settings(max_examples=15, deadline=None, derandomize=True, suppre
 @given(scene=small_scenes(), kw=bake_settings)
 def test_property_random_scenes_backends_agree(gpu, scene, kw):
     bounds = ((-1.2, -1.2, -0.3), (1.2, 1.2, 1.5))
-    vol_cpu = bake(scene, Settings(bounds=bounds, backend="cpu", **kw))
+    try:
+        vol_cpu = bake(scene, Settings(bounds=bounds, backend="cpu", **kw))
+    except NothingToBake:  # no texel of a small shadow map sees a lit surface: so on the GPU too
+        with pytest.raises(NothingToBake):
+            bake(scene, Settings(bounds=bounds, backend="gpu", **kw))
+        return
     vol_gpu = bake(scene, Settings(bounds=bounds, backend="gpu", **kw))
     check_sane(vol_cpu, scene, "cpu")
     check_sane(vol_gpu, scene, "gpu")

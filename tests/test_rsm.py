@@ -55,7 +55,7 @@ def test_shared_edges_cover_each_texel_once(cpu):
     prepared = rsm_stage.prepare_triangles(scene, sun, view)
     covered_total = np.zeros((size, size), int)
     for k in range(8):
-        single = rsm_stage.RsmTriangles(*(getattr(prepared, f)[k : k + 1] for f in ("window_fixed", "depth", "world", "normal", "flux")))
+        single = rsm_stage.RsmTriangles(*(getattr(prepared, f)[k : k + 1] for f in ("window_fixed", "depth", "world", "normal", "flux", "source")))
         covered_total += rsm_stage.render_rsm_cpu(single, view).covered
     union = rsm_stage.render_rsm_cpu(prepared, view).covered
     assert covered_total.max() == 1

@@ -31,8 +31,8 @@ class CpuBackend:
     def face_transmittance(self, blocking, grid: Grid) -> list:
         return occlusion.face_transmittance_cpu(blocking)
 
-    def propagate(self, injected, transmittance, grid: Grid, iterations: int, reemission: str = settings.DEFAULT_REEMISSION, progress=None):
-        return propagate.propagate_cpu(injected, transmittance, iterations, reemission, progress)
+    def propagate(self, injected, transmittance, grid: Grid, iterations: int, reemission: str = settings.DEFAULT_REEMISSION, progress=None, *, converge_fraction: float = 0.0):
+        return propagate.propagate_cpu(injected, transmittance, iterations, reemission, progress, converge_fraction=converge_fraction)
 
     def irradiance(self, volume: np.ndarray, grid: Grid, points, normals) -> np.ndarray:
         return lookup.irradiance_cpu(volume, grid, points, normals)
@@ -56,6 +56,9 @@ class CpuBackend:
     def read_transmittance(self, value, grid: Grid):
         return value
 
+    def upload_transmittance(self, value: list, grid: Grid) -> list:
+        return value
+
 
 class GpuBackend:
     name = "gpu"
@@ -76,11 +79,11 @@ class GpuBackend:
     def face_transmittance(self, blocking_buffer, grid: Grid) -> list:
         return occlusion.face_transmittance_gpu(self.gpu, blocking_buffer, grid)
 
-    def propagate(self, injected_buffer, transmittance, grid: Grid, iterations: int, reemission: str = settings.DEFAULT_REEMISSION, progress=None):
+    def propagate(self, injected_buffer, transmittance, grid: Grid, iterations: int, reemission: str = settings.DEFAULT_REEMISSION, progress=None, *, converge_fraction: float = 0.0):
         injected_flux = propagate.total_flux(self.read_grid(injected_buffer, grid, 4))
         run = propagate.PropagationGpu(self.gpu, grid, injected_buffer, transmittance, reemission)
         try:
-            run.run(iterations, progress)
+            run.run(iterations, progress, converge_fraction)
             return run.read(injected_flux)
         finally:
             run.release()
@@ -125,6 +128,14 @@ class GpuBackend:
             dims[2 - axis] -= 1
             count = int(np.prod(dims))
             out.append(np.frombuffer(buf.read(), dtype=np.float32)[: 5 * count].reshape([5] + dims).copy())
+        return out
+
+    def upload_transmittance(self, arrays: list, grid: Grid) -> list:
+        """The inverse of read_transmittance (buffers of at least 16 bytes, as the stage makes)."""
+        out = []
+        for array in arrays:
+            data = np.ascontiguousarray(array, dtype=np.float32).tobytes()
+            out.append(self.gpu.ctx.buffer(data) if len(data) >= 16 else self.gpu.ctx.buffer(reserve=16))
         return out
 
 

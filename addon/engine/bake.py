@@ -1,21 +1,24 @@
-"""The pipeline: strings the stages together on one backend and times them. No maths here."""
+"""The pipeline: plans the bake, strings the stages together on one backend and times them. No
+maths here."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import time
 from contextlib import contextmanager
 from typing import Callable, Optional
 
 import numpy as np
 
-from . import memory, occlusion, propagate, rsm
+from . import bounce, memory, occlusion, planner, propagate, rsm
 from .backends import CpuBackend, select_backend
-from .grid import grid_for
+from .cache import StageCache, content_key
 from .scene import SceneData, SceneError
-from .settings import Settings
+from .settings import AUTO, Settings
 from .volume import LightVolume
 
-STAGES = ("rsm", "inject", "geometry", "propagate")
+STAGES = ("plan", "rsm", "inject", "geometry", "propagate", "bounces")
 
 
 class BakeCancelled(Exception):
@@ -30,23 +33,26 @@ def bake(
     settings: Optional[Settings] = None,
     progress: Optional[ProgressFn] = None,
     should_cancel: Optional[Callable[[], bool]] = None,
+    cache: Optional[StageCache] = None,
 ) -> LightVolume:
     """Bake the light volume of `scene`. progress(stage, fraction of the whole bake) is called as
     work proceeds; should_cancel() is polled between stages and steps. With backend 'auto', a GPU
-    failure mid-bake falls back to numpy, and the reason is kept in stats."""
+    failure mid-bake falls back to numpy, and the reason is kept in stats. `cache`: stage results
+    on disk (cache.py) to reuse and to fill. Raises planner.NothingToBake (a SceneError) when the
+    sun lights nothing that reflects light."""
     settings = settings or Settings()
     if len(scene.triangles) == 0:
         raise SceneError("the scene has no triangles: there is nothing for the sun to light (add a mesh)")
     backend, reason = select_backend(settings.backend)
     try:
-        return _bake_on(backend, reason, scene, settings, progress, should_cancel)
-    except BakeCancelled:
+        return _bake_on(backend, reason, scene, settings, progress, should_cancel, cache)
+    except (BakeCancelled, SceneError):
         raise
     except Exception as exc:
         if backend.name != "gpu" or settings.backend != "auto" or not _is_gl_error(exc):
             raise
         reason = f"the GPU failed mid-bake ({type(exc).__name__}: {exc}); fell back to numpy"
-        return _bake_on(CpuBackend(), reason, scene, settings, progress, should_cancel)
+        return _bake_on(CpuBackend(), reason, scene, settings, progress, should_cancel, cache)
 
 
 def _is_gl_error(exc: Exception) -> bool:
@@ -54,13 +60,16 @@ def _is_gl_error(exc: Exception) -> bool:
     return type(exc).__module__.lstrip("_").startswith(("moderngl", "glcontext")) or "GL" in type(exc).__name__
 
 
-def _bake_on(backend, reason, scene, settings, progress, should_cancel) -> LightVolume:
-    grid = grid_for(scene.bounds(), settings.bounds, settings.resolution)
-    # Before anything is allocated: refuse a bake that cannot fit (memory.BakeTooLarge).
-    estimate = memory.check_budget(grid, settings, scene, backend.name)
+def _suns_array(scene: SceneData) -> np.ndarray:
+    return np.asarray([s.direction + s.irradiance for s in scene.suns], dtype=np.float64)
+
+
+def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache) -> LightVolume:
     seconds: dict[str, float] = {}
-    # Progress weights: propagation dominates; the rest share the first fifth.
-    weights = {"rsm": 0.05, "inject": 0.05, "geometry": 0.1, "propagate": 0.8}
+    # Progress weights: propagation dominates; the rest share what is left.
+    # Extra bounces take the share of propagation they may need only when they may run.
+    more = settings.bounces == AUTO or settings.bounces > 1
+    weights = {"plan": 0.02, "rsm": 0.04, "inject": 0.04, "geometry": 0.1, "propagate": 0.6 if more else 0.8, "bounces": 0.2 if more else 0.0}
 
     def report(stage: str, fraction: float) -> None:
         if progress is not None:
@@ -77,58 +86,111 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel) -> Light
         report(name, 0.0)
         start = time.perf_counter()
         yield
-        seconds[name] = time.perf_counter() - start
+        seconds[name] = seconds.get(name, 0.0) + time.perf_counter() - start
         report(name, 1.0)
+
+    with stage("plan"):
+        the_plan = planner.plan(scene, settings, backend.name)
+    settings, grid = the_plan.settings, the_plan.grid
+    # Before anything is allocated: refuse a bake that cannot fit (memory.BakeTooLarge).
+    estimate = memory.check_budget(grid, settings, scene, backend.name)
+    reused: list[str] = []
+    triangles, albedo, suns, grid_json = scene.triangles, scene.albedo, _suns_array(scene), grid.to_json()
+    result_fields = {k: v for k, v in dataclasses.asdict(settings).items() if k not in ("memory_budget_bytes", "backend")}
+    volume_key = content_key("volume", triangles, albedo, suns, grid_json, result_fields, backend.name)
+    if cache is not None:
+        hit = cache.load("volume", volume_key)
+        if hit is not None:
+            stats = json.loads(str(hit["stats"]))
+            stats.update(reused=["volume"], seconds={"plan": seconds["plan"], "total": seconds["plan"]}, backend_reason=reason,
+                         plan=the_plan.to_json() + stats.get("plan", [])[len(the_plan.decisions):])
+            return LightVolume(grid, hit["intensity_sh"], stats)
 
     live = []  # GPU objects to release whatever happens
     try:
-        with stage("rsm"):
-            rsms = []
-            texel_sizes = []
-            for sun in scene.suns:
-                view = rsm.make_view(grid, scene, sun, settings.rsm_size)
-                rsms.append(backend.render_rsm(rsm.prepare_triangles(scene, sun, view), view))
-                texel_sizes.append(view.texel_size)
-            live.extend(rsms)
-        with stage("inject"):
-            injected, flux_outside = backend.inject(rsms, grid)
-            live.append(injected)
-            backend.release(*rsms)
+        light_key = content_key("light", triangles, albedo, suns, grid_json, settings.rsm_size, backend.name)
+        light = cache.load("light", light_key) if cache is not None else None
+        if light is not None:
+            reused.append("light")
+            with stage("inject"):
+                injected = backend.upload_grid(light["injected"])
+                live.append(injected)
+            flux_outside, texel_sizes = light["flux_outside"], [float(t) for t in light["texel_sizes"]]
+        else:
+            with stage("rsm"):
+                rsms = []
+                texel_sizes = []
+                for sun in scene.suns:
+                    view = rsm.make_view(grid, scene, sun, settings.rsm_size)
+                    rsms.append(backend.render_rsm(rsm.prepare_triangles(scene, sun, view), view))
+                    texel_sizes.append(view.texel_size)
+                live.extend(rsms)
+            with stage("inject"):
+                injected, flux_outside = backend.inject(rsms, grid)
+                live.append(injected)
+                backend.release(*rsms)
+            if cache is not None:
+                cache.store("light", light_key, {"injected": backend.read_grid(injected, grid, 4),
+                                                 "flux_outside": np.asarray(flux_outside), "texel_sizes": np.asarray(texel_sizes)})
+        if float(np.sum(flux_outside)) + float(np.sum(backend.read_grid(injected, grid, 4)[:, 0])) == 0.0:
+            raise planner.NothingToBake(planner.nothing_lit_message(scene))
         transmittance = None
-        with stage("geometry"):
-            if settings.occlusion:
-                prepared = occlusion.prepare_triangles(scene.triangles, grid)
-                blocking = backend.geometry_volume(prepared, grid)
-                transmittance = backend.face_transmittance(blocking, grid)
-                backend.release(blocking)
+        if settings.occlusion:
+            geometry_key = content_key("geometry", triangles, grid_json, backend.name)
+            geometry = cache.load("geometry", geometry_key) if cache is not None else None
+            with stage("geometry"):
+                if geometry is not None:
+                    reused.append("geometry")
+                    transmittance = backend.upload_transmittance([geometry[f"axis{a}"] for a in range(3)], grid)
+                else:
+                    prepared = occlusion.prepare_triangles(scene.triangles, grid)
+                    blocking = backend.geometry_volume(prepared, grid)
+                    transmittance = backend.face_transmittance(blocking, grid)
+                    backend.release(blocking)
+                    if cache is not None:
+                        arrays = backend.read_transmittance(transmittance, grid)
+                        cache.store("geometry", geometry_key, {f"axis{a}": arrays[a] for a in range(3)})
                 live.append(transmittance)
-        with stage("propagate"):
 
+        def propagate_bounce(start, stage_name: str):
             def step_done(k: int, total: int) -> None:
-                report("propagate", k / total)
+                report(stage_name, k / total)
                 check_cancel()
 
-            result = backend.propagate(injected, transmittance, grid, settings.iterations, settings.reemission, step_done)
+            return backend.propagate(start, transmittance, grid, settings.iterations, settings.reemission, step_done,
+                                     converge_fraction=settings.converge_fraction)
+
+        with stage("propagate"):
+            result = propagate_bounce(injected, "propagate")
+        if settings.converge_fraction > 0.0:
+            stopped = "converged" if result.iterations_run < settings.iterations else "reached the cap"
+            the_plan.decide("iterations_run", result.iterations_run, f"{stopped} after {result.iterations_run} of at most {settings.iterations} steps", True)
+        accumulated, bounces = _more_bounces(backend, scene, grid, settings, result, propagate_bounce, stage, the_plan)
     finally:
         backend.release(*live)
 
     injected_flux = result.flux_injected
-    seconds["total"] = sum(seconds[s] for s in STAGES)
+    seconds["total"] = sum(seconds.get(s, 0.0) for s in STAGES)
     stats = {
         "backend": backend.name,
         "backend_reason": reason,
         "device": backend.device,
         "grid": grid.to_json(),
         "cells": grid.cell_count,
-        "iterations": settings.iterations,
+        "iterations": result.iterations_run,
+        "iterations_cap": settings.iterations,
         "rsm_size": settings.rsm_size,
         "rsm_texel_size": texel_sizes,
         "occlusion": settings.occlusion,
+        "bounces": len(bounces),
+        "bounce_flux": bounces,
         "suns": len(scene.suns),
         "triangles": int(len(scene.triangles)),
         "seconds": seconds,
         "memory_estimate_bytes": estimate["peak"],
         "warnings": list(getattr(scene, "warnings", [])),
+        "plan": the_plan.to_json(),
+        "reused": reused,
         "flux": {
             "reflected_in_rsm": _rgb(injected_flux + flux_outside),
             "injected": _rgb(injected_flux),
@@ -139,7 +201,51 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel) -> Light
             "in_last_step": _rgb(propagate.total_flux(result.final)),
         },
     }
-    return LightVolume(grid, result.accumulated, stats)
+    volume = LightVolume(grid, accumulated, stats)
+    if cache is not None:
+        cache.store("volume", volume_key, {"intensity_sh": volume.intensity_sh, "stats": np.array(json.dumps(stats))})
+    return volume
+
+
+def _more_bounces(backend, scene, grid, settings, first, propagate_bounce, stage, the_plan):
+    """Bounces 2.. (bounce.py): each re-injects the previous bounce's light at the surfaces and
+    propagates it like the first. With bounces 'auto' a bounce is propagated only while its flux,
+    measured at re-injection, is at least bounce_threshold of the flux injected so far.
+    Returns (accumulated volume of all bounces, [per bounce: injected W per colour])."""
+    wanted = settings.bounces
+    limit = planner.MAX_AUTO_BOUNCES if wanted == AUTO else wanted
+    per_bounce = [_rgb(first.flux_injected)]
+    if limit <= 1:
+        the_plan.decide("bounces", 1, "set in the settings", False)
+        return first.accumulated, per_bounce
+    total = first.accumulated.astype(np.float64)
+    source = first.accumulated
+    injected_so_far = np.asarray(first.flux_injected, dtype=np.float64)
+    reason = f"{limit} (set in the settings)"
+    with stage("bounces"):
+        samples = bounce.surface_samples(scene, grid)
+        while len(per_bounce) < limit:
+            again = bounce.reinjection(source, grid, samples)
+            fraction = bounce.estimated_extra_fraction(again.flux, injected_so_far)
+            if wanted == AUTO and fraction < settings.bounce_threshold:
+                reason = (f"bounce {len(per_bounce) + 1} would add {fraction:.1%} of the flux injected so far, under the "
+                          f"{settings.bounce_threshold:.0%} threshold: not propagated")
+                break
+            start = backend.upload_grid(again.intensity_sh)
+            try:
+                result = propagate_bounce(start, "bounces")
+            finally:
+                backend.release(start)
+            total += result.accumulated
+            source = result.accumulated
+            injected_so_far = injected_so_far + np.asarray(result.flux_injected, dtype=np.float64)
+            per_bounce.append(_rgb(result.flux_injected))
+            if wanted == AUTO:
+                reason = f"bounce {len(per_bounce)} adds {fraction:.1%} of the flux injected before it"
+                if len(per_bounce) == limit:
+                    reason += f"; {limit} is the most the planner adds (planner.MAX_AUTO_BOUNCES)"
+    the_plan.decide("bounces", len(per_bounce), reason, wanted == AUTO)
+    return total.astype(np.float32), per_bounce
 
 
 def _rgb(values) -> list[float]:

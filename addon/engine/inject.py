@@ -45,14 +45,14 @@ def vpl_cells(positions: np.ndarray, normals: np.ndarray, grid: Grid) -> tuple[n
     return flat, inside
 
 
-def inject_cpu(rsms: list[Rsm], grid: Grid) -> Injection:
-    """Every RSM (one per sun) adds to the same grid."""
-    lit = [r.covered & np.any(r.flux > 0.0, axis=-1) for r in rsms]
-    pos = np.concatenate([r.position[m] for r, m in zip(rsms, lit)])
-    nrm = np.concatenate([r.normal[m] for r, m in zip(rsms, lit)])
-    flux = np.concatenate([r.flux[m] for r, m in zip(rsms, lit)]).astype(np.float64)
-    flat, inside = vpl_cells(pos, nrm, grid)
-    lobe = sh.cosine_lobe_sh(nrm[inside])  # (N, 4)
+def splat_vpls(positions: np.ndarray, normals: np.ndarray, flux: np.ndarray, grid: Grid) -> Injection:
+    """Sum Lambertian VPLs, I(w) = flux / pi * max(0, n.w) with flux (N, 3) in watts and unit
+    normals (N, 3), into the cell half a cell in front of each position (vpl_cells). The one copy
+    of the injection rule: the first bounce's RSM texels and the later bounces' surface samples
+    (bounce.py) go through it."""
+    flux = np.asarray(flux, dtype=np.float64).reshape(-1, 3)
+    flat, inside = vpl_cells(positions, normals, grid)
+    lobe = sh.cosine_lobe_sh(normals[inside])  # (N, 4)
     weights = flux[inside] / math.pi  # (N, 3)
     n_cells = grid.cell_count
     out = np.empty((3, 4, n_cells), dtype=np.float32)
@@ -61,6 +61,15 @@ def inject_cpu(rsms: list[Rsm], grid: Grid) -> Injection:
             out[c, k] = np.bincount(flat, weights=weights[:, c] * lobe[:, k], minlength=n_cells)
     nz, ny, nx = grid.shape_zyx
     return Injection(out.reshape(3, 4, nz, ny, nx), flux[~inside].sum(axis=0))
+
+
+def inject_cpu(rsms: list[Rsm], grid: Grid) -> Injection:
+    """Every RSM (one per sun) adds to the same grid: each lit texel is a VPL of its flux."""
+    lit = [r.covered & np.any(r.flux > 0.0, axis=-1) for r in rsms]
+    pos = np.concatenate([r.position[m] for r, m in zip(rsms, lit)])
+    nrm = np.concatenate([r.normal[m] for r, m in zip(rsms, lit)])
+    flux = np.concatenate([r.flux[m] for r, m in zip(rsms, lit)])
+    return splat_vpls(pos, nrm, flux, grid)
 
 
 # --- GPU ------------------------------------------------------------------------------------------

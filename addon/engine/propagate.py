@@ -193,6 +193,30 @@ class Propagation:
     flux_occluded: np.ndarray  # (3,) W, summed over steps
     flux_left_grid: np.ndarray  # (3,) W, summed over steps
     flux_redistributed: np.ndarray  # (3,) W moved by the negative-lobe clamp, summed over steps
+    iterations_run: int  # steps taken: the requested count, or fewer where converge_fraction stopped it
+    step_flux: list[float]  # W per step taken, summed over colours (GPU: only when it measured them)
+
+
+def converged(previous_flux: Optional[float], flux: float, accumulated_flux: float, fraction: float) -> bool:
+    """Whether propagation can stop after a step whose state carries `flux` (W, summed over
+    colours), the step before it `previous_flux` (None for the first step), with `accumulated_flux`
+    the flux of the accumulated volume so far (injected + every step, this one included).
+
+    The accumulated volume's flux is the sum of the steps' fluxes, so stopping after step k leaves
+    out F_k+1 + F_k+2 + ... The decay is measured, not assumed: r = F_k / F_k-1 from the last two
+    steps. If it stays geometric, what is still to come is F_k (r + r^2 + ...) = F_k r / (1 - r);
+    stop when that is below `fraction` of the flux accumulated so far (the accumulated flux is then
+    within `fraction` of its limit). r >= 1 means the light has not started to decay (in free space
+    a step conserves flux until light reaches the boundary): no estimate, go on. A step with no
+    flux left has only zero steps after it. fraction 0 never stops: exactly the requested steps."""
+    if fraction <= 0.0:
+        return False
+    if flux == 0.0:
+        return True
+    if previous_flux is None or flux >= previous_flux:
+        return False
+    r = flux / previous_flux
+    return flux * r / (1.0 - r) < fraction * accumulated_flux
 
 
 # --- CPU ------------------------------------------------------------------------------------------
@@ -291,21 +315,39 @@ def step_cpu(state: np.ndarray, transmittance: Optional[list[np.ndarray]], reemi
     return new.astype(np.float32), occluded, left, redistributed.sum(axis=(1, 2, 3))
 
 
-def propagate_cpu(injected: np.ndarray, transmittance, iterations: int, reemission: str = settings.DEFAULT_REEMISSION, progress=None) -> Propagation:
+def propagate_cpu(
+    injected: np.ndarray,
+    transmittance,
+    iterations: int,
+    reemission: str = settings.DEFAULT_REEMISSION,
+    progress=None,
+    *,
+    converge_fraction: float = 0.0,
+) -> Propagation:
+    """At most `iterations` steps; fewer where `converged` says the rest would add less than
+    `converge_fraction` of the accumulated flux (0: exactly `iterations`)."""
     state = injected.astype(np.float32)
     accumulated = state.astype(np.float64)
     occluded = np.zeros(3)
     left = np.zeros(3)
     redistributed = np.zeros(3)
+    flux_injected = total_flux(injected)
+    accumulated_flux = float(flux_injected.sum())
+    step_flux: list[float] = []
     for k in range(iterations):
         state, occ, lft, red = step_cpu(state, transmittance, reemission)
         accumulated += state
         occluded += occ
         left += lft
         redistributed += red
+        previous = step_flux[-1] if step_flux else None
+        step_flux.append(float(total_flux(state).sum()))
+        accumulated_flux += step_flux[-1]
         if progress is not None:
             progress(k + 1, iterations)
-    return Propagation(accumulated.astype(np.float32), total_flux(injected), state, occluded, left, redistributed)
+        if converged(previous, step_flux[-1], accumulated_flux, converge_fraction):
+            break
+    return Propagation(accumulated.astype(np.float32), flux_injected, state, occluded, left, redistributed, len(step_flux), step_flux)
 
 
 # --- GPU ------------------------------------------------------------------------------------------
@@ -357,9 +399,25 @@ class PropagationGpu:
             prog["grid_dims"].value = grid.dims
             _face_uniforms(prog, reemission)
         self.step_prog["use_occlusion"].value = int(self.occlusion)
+        self.iterations_run = 0
+        self.step_flux: list[float] = []
 
-    def run(self, iterations: int, progress=None) -> None:
+    def band0_flux(self, buffer) -> float:
+        """Flux (W, summed over colours) of a state buffer from its band 0 alone: in the planar
+        layout (3 colours, 4 coefficients, nz, ny, nx) colour c's band 0 is one contiguous slice,
+        a quarter of what a full read would move."""
+        cells = self.grid.cell_count
+        band0 = [np.frombuffer(buffer.read(size=4 * cells, offset=4 * (4 * c) * cells), dtype=np.float32) for c in range(3)]
+        return float(total_flux(np.stack(band0)[:, None]).sum())
+
+    def run(self, iterations: int, progress=None, converge_fraction: float = 0.0) -> None:
+        """At most `iterations` more steps. With converge_fraction > 0 every step's flux is read
+        back (band 0 only; the read waits for the step) and `converged` decides, as on the CPU."""
         groups = dispatch_size(self.grid.dims)
+        measure = converge_fraction > 0.0
+        # The accumulated buffer holds the injected state and every step so far: the sum starts there.
+        accumulated_flux = self.band0_flux(self.accumulated) if measure else 0.0
+        previous = None
         for k in range(iterations):
             self.state.bind_to_storage_buffer(0)
             self.scale.bind_to_storage_buffer(3)
@@ -374,9 +432,19 @@ class PropagationGpu:
             self.step_prog.run(*groups)
             self.gpu.ctx.memory_barrier()
             self.state, self.spare = self.spare, self.state
+            self.iterations_run += 1
+            stop = False
+            if measure:
+                flux = self.band0_flux(self.state)
+                self.step_flux.append(flux)
+                accumulated_flux += flux
+                stop = converged(previous, flux, accumulated_flux, converge_fraction)
+                previous = flux
             if progress is not None:
                 self.gpu.ctx.finish()
                 progress(k + 1, iterations)
+            if stop:
+                break
         self.gpu.ctx.finish()
 
     def read(self, injected_flux: np.ndarray) -> Propagation:
@@ -391,7 +459,8 @@ class PropagationGpu:
         # Every step conserves flux up to occlusion and the grid's boundary (tests prove it on the
         # CPU path, which counts the outflow face by face), so what left is the remainder.
         left = injected_flux - total_flux(final) - occluded
-        return Propagation(grid_array(self.accumulated, 4).copy(), injected_flux, final, occluded, left, redistributed)
+        accumulated = grid_array(self.accumulated, 4).copy()
+        return Propagation(accumulated, injected_flux, final, occluded, left, redistributed, self.iterations_run, list(self.step_flux))
 
     def release(self) -> None:
         for buf in (self.state, self.spare, self.accumulated, self.scale, self.redistributed, self.occluded):

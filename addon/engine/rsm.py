@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Optional
 
 import numpy as np
 
@@ -50,6 +51,7 @@ class Rsm:
     flux: np.ndarray
     covered: np.ndarray
     view: RsmView
+    triangle: Optional[np.ndarray] = None  # (size, size) int64 scene triangle seen, -1: none (CPU only)
 
 
 @dataclass
@@ -61,6 +63,7 @@ class RsmTriangles:
     world: np.ndarray  # (T, 3, 3) float32
     normal: np.ndarray  # (T, 3) float32, unit, facing the sun
     flux: np.ndarray  # (T, 3) float32, watts per texel
+    source: np.ndarray  # (T,) int64, each kept triangle's index in the scene
 
     @property
     def window(self) -> np.ndarray:
@@ -140,6 +143,7 @@ def prepare_triangles(scene: SceneData, sun: Sun, view: RsmView) -> RsmTriangles
         world=scene.triangles[keep],
         normal=normal.astype(np.float32),
         flux=flux.astype(np.float32),
+        source=np.flatnonzero(keep),
     )
 
 
@@ -276,6 +280,7 @@ def render_rsm_cpu(tris: RsmTriangles, view: RsmView) -> Rsm:
         flux=flux.reshape(shape + (3,)),
         covered=covered.reshape(shape),
         view=view,
+        triangle=(np.where(covered, tris.source[np.maximum(best_tri, 0)], -1) if len(tris.source) else best_tri).reshape(shape),
     )
 
 

@@ -9,6 +9,8 @@ from typing import Optional, Sequence, Union
 import numpy as np
 
 BACKENDS = ("auto", "gpu", "cpu")
+AUTO = "auto"  # a setting the planner decides from the scene (planner.py)
+BOUNDS_RULES = ("all", "lit")  # what automatic bounds cover (planner.py)
 REEMISSION_MODES = ("directional", "beam", "cosine")  # how propagated light is re-emitted (propagate.py)
 DEFAULT_REEMISSION = "directional"
 
@@ -25,14 +27,44 @@ PRESETS = {
     "final": {"resolution": 16, "iterations": 32, "rsm_size": 1024},  # finer grids measured worse (README)
 }
 
+# The planner's settings (planner.py): Final's 16 cells, and everything the scene can decide left to
+# it. `iterations` is only the cap: propagation stops when the flux still to come is under 1% of
+# what is baked (the tail bound in propagate.converged), or when light has crossed the occupied
+# cells. The add-on's defaults for a new scene are these.
+PLANNED = {
+    "resolution": 16,
+    "iterations": 64,
+    "rsm_size": AUTO,
+    "occlusion": AUTO,
+    "converge_fraction": 0.01,
+    "bounces": AUTO,
+    "bounds_rule": "lit",
+}
+
 
 @dataclass(frozen=True)
 class Settings:
     """resolution: cells along the longest side of the bounds (cells are cubes), or (nx, ny, nz).
-    bounds: ((xmin, ymin, zmin), (xmax, ymax, zmax)) in metres, or None for the scene's bounds.
-    iterations: propagation steps (light moves one cell per step).
-    rsm_size: side of the reflective shadow map in texels.
-    occlusion: build the geometry volume and let it block propagation.
+    cell_size: the cell side in metres; when set it replaces `resolution` (the cells the bounds
+    need), and a grid over the memory budget is coarsened to fit instead of refused.
+    bounds: ((xmin, ymin, zmin), (xmax, ymax, zmax)) in metres, or None for automatic bounds.
+    bounds_rule: what automatic bounds cover: 'all' (the box of every triangle) or 'lit' (the
+    surfaces that send or receive bounce light: planner.py; a distant ground plane is cut to the
+    part near what it lights).
+    focus_planes: optional half-spaces (a, b, c, d), inside where a x + b y + c z + d >= 0 (a
+    camera's frustum): with bounds_rule 'lit' only receivers that reach inside them count.
+    iterations: propagation steps (light moves one cell per step); with converge_fraction > 0 the
+    most steps.
+    converge_fraction: stop propagating once the flux still to come (the geometric tail of the
+    last steps) is below this fraction of the flux baked so far; 0 runs every iteration.
+    rsm_size: side of the reflective shadow map in texels, or 'auto' (planner.RSM_TEXELS_PER_CELL
+    texels across a cell).
+    occlusion: build the geometry volume and let it block propagation; 'auto': only where a surface
+    can lie between a lit surface and a receiver (planner.py).
+    bounces: light bounces to simulate (1: sun -> surface -> receiver); 'auto': add bounces while
+    the next one's flux, measured before it is propagated, is at least bounce_threshold of the flux
+    baked so far (at most planner.MAX_AUTO_BOUNCES).
+    bounce_threshold: see bounces.
     backend: 'gpu' (moderngl compute), 'cpu' (numpy), or 'auto' (gpu where an OpenGL 4.3 context
     can be created, else cpu, with the reason in the bake's stats).
     reemission: how light that crossed a cell face travels on: 'directional' (the light that crossed,
@@ -46,11 +78,17 @@ class Settings:
     resolution: Union[int, Sequence[int]] = 32
     bounds: Optional[Bounds] = None
     iterations: int = 32
-    rsm_size: int = 512
-    occlusion: bool = True
+    rsm_size: Union[int, str] = 512
+    occlusion: Union[bool, str] = True
     backend: str = "auto"
     reemission: str = DEFAULT_REEMISSION
     memory_budget_bytes: Optional[int] = None
+    cell_size: Optional[float] = None
+    bounds_rule: str = "all"
+    focus_planes: Optional[tuple] = None
+    converge_fraction: float = 0.0
+    bounces: Union[int, str] = 1
+    bounce_threshold: float = 0.02
 
     def __post_init__(self) -> None:
         res = np.asarray(self.resolution).reshape(-1)
@@ -58,8 +96,26 @@ class Settings:
             raise ValueError("resolution must be a positive integer or three positive integers")
         if int(self.iterations) < 0:
             raise ValueError("iterations must be >= 0")
-        if int(self.rsm_size) < 1:
-            raise ValueError("rsm_size must be >= 1")
+        if self.rsm_size != AUTO and int(self.rsm_size) < 1:
+            raise ValueError("rsm_size must be >= 1 or 'auto'")
+        if self.occlusion not in (True, False, AUTO):
+            raise ValueError(f"occlusion must be True, False or 'auto', got {self.occlusion!r}")
+        if self.bounces != AUTO and (int(self.bounces) != self.bounces or int(self.bounces) < 1):
+            raise ValueError("bounces must be a positive integer or 'auto'")
+        if self.bounds_rule not in BOUNDS_RULES:
+            raise ValueError(f"bounds_rule must be one of {BOUNDS_RULES}, got {self.bounds_rule!r}")
+        if self.cell_size is not None and not (np.isfinite(self.cell_size) and float(self.cell_size) > 0.0):
+            raise ValueError("cell_size must be a positive number of metres or None")
+        for name in ("converge_fraction", "bounce_threshold"):
+            value = float(getattr(self, name))
+            if not (np.isfinite(value) and 0.0 <= value < 1.0):
+                raise ValueError(f"{name} must be in [0, 1)")
+            object.__setattr__(self, name, value)
+        if self.focus_planes is not None:
+            planes = np.asarray(self.focus_planes, dtype=np.float64)
+            if planes.ndim != 2 or planes.shape[1] != 4 or len(planes) == 0 or not np.all(np.isfinite(planes)):
+                raise ValueError("focus_planes must be a sequence of (a, b, c, d) half-spaces")
+            object.__setattr__(self, "focus_planes", tuple(tuple(map(float, p)) for p in planes))
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
         if self.reemission not in REEMISSION_MODES:
@@ -78,5 +134,9 @@ class Settings:
         resolution = int(res[0]) if res.shape == (1,) else tuple(int(v) for v in res)
         object.__setattr__(self, "resolution", resolution)
         object.__setattr__(self, "iterations", int(self.iterations))
-        object.__setattr__(self, "rsm_size", int(self.rsm_size))
-        object.__setattr__(self, "occlusion", bool(self.occlusion))
+        if self.rsm_size != AUTO:
+            object.__setattr__(self, "rsm_size", int(self.rsm_size))
+        if self.bounces != AUTO:
+            object.__setattr__(self, "bounces", int(self.bounces))
+        if self.cell_size is not None:
+            object.__setattr__(self, "cell_size", float(self.cell_size))

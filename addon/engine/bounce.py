@@ -1,0 +1,143 @@
+"""Further bounces: re-inject the propagated light where it meets surfaces.
+
+Bounce b + 1 is made from the light volume of bounce b alone. Every surface patch (area A, albedo
+rho, unit normal n) receives the irradiance E(p, n) on its front and E(p, -n) on its back (surfaces
+are two-sided, as in Cycles; lookup.irradiance_cpu) and re-emits rho E A on that side as a
+Lambertian VPL, I(w) = rho E A / pi * max(0, n_side.w), injected like the first bounce's RSM texels
+(inject.splat_vpls: the cell half a cell in front of the patch, the same SH lobe). The flux of
+that injection, as a fraction of the flux already baked (estimated_extra_fraction), tells a planner
+whether the bounce is worth propagating before any propagation is spent on it.
+
+Numpy only: the GPU backend reads its volume back and calls this too.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .grid import Grid
+from .inject import splat_vpls
+from .lookup import irradiance_cpu
+from .occlusion import _clip_to_box, sub_triangle_barycentrics
+from .scene import SceneData
+
+# Samples per chunk of reinjection(): a chunk's 2 * 2^18 VPLs (both sides) make the lookup's (N, 12)
+# float64 interpolation arrays about 50 MB each, whatever the sample count; beside them the splat
+# holds one grid-sized float32 volume (100 MB at 128^3) per chunk.
+CHUNK_SAMPLES = 1 << 18
+
+
+@dataclass
+class SurfaceSamples:
+    """Surface patches: centroid points (N, 3) float64, unit normals (N, 3), areas (N,) m^2 and
+    albedo (N, 3) of the triangle each patch belongs to."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    area: np.ndarray
+    albedo: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.area)
+
+
+@dataclass
+class Reinjection:
+    intensity_sh: np.ndarray  # (3, 4, nz, ny, nx) float32: the next bounce's injected state
+    flux: np.ndarray  # (3,) W re-emitted: rho E A over both sides of every sample
+    flux_outside: np.ndarray  # (3,) W of VPLs whose cell lies outside the grid (part of flux)
+
+
+def surface_samples(scene: SceneData, grid: Grid, spacing_cells: float = 0.5) -> SurfaceSamples:
+    """Patches covering the scene's triangles inside the grid, no more than spacing_cells cells
+    across.
+
+    Why half a cell: the lookup interpolates trilinearly between cell centres, so E along a
+    surface is piecewise linear, each piece one cell long (kinks on the cell-centre planes). A
+    patch's centroid gives the exact mean of a linear function over it, so the error comes only
+    from patches that cross a kink; patches at most half a cell wide put at least two on every
+    piece (the Nyquist rate of a one-cell feature). The splat bins each patch's whole flux into
+    one cell, misplacing at most half a cell of surface, no more than the half-cell injection
+    offset already moves light. Halving again costs 4x the samples for detail the volume does not
+    hold.
+
+    Each triangle is split into m x m congruent sub-triangles (as occlusion.prepare_triangles does)
+    with m = ceil(longest edge / (spacing_cells h)), so every sub-triangle edge is at most
+    spacing_cells h; a patch is one sub-triangle, at its centroid, with area A / m^2, so a
+    triangle's patches sum to its area exactly. Patches whose centroid lies outside the grid are
+    dropped: the kept area equals the area inside the grid to within the patches cut by the grid's
+    faces. Triangles much larger than the grid (reach over twice its span, the rule of
+    occlusion.prepare_triangles) are clipped to the grid first, so that a huge ground plane does
+    not spend its samples outside."""
+    if spacing_cells <= 0.0:
+        raise ValueError("spacing_cells must be positive")
+    h = grid.cell_size
+    lo, hi = np.asarray(grid.origin), np.asarray(grid.upper)
+    tris = scene.triangles.astype(np.float64)
+    source = np.flatnonzero(np.all(tris.max(axis=1) >= lo, axis=1) & np.all(tris.min(axis=1) <= hi, axis=1))
+    tris = tris[source]
+    reach = np.max(tris.max(axis=1) - tris.min(axis=1), axis=1)
+    oversized = reach > 2.0 * float(np.max(hi - lo))
+    if oversized.any():
+        big = zip(tris[oversized], source[oversized])
+        pieces = [(piece, t) for tri, t in big for piece in _clip_to_box(tri, lo, hi)]
+        tris = np.concatenate([tris[~oversized], np.array([p for p, _ in pieces]).reshape(-1, 3, 3)])
+        source = np.concatenate([source[~oversized], np.array([t for _, t in pieces], dtype=np.int64)])
+    cross = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+    double_area = np.linalg.norm(cross, axis=1)
+    keep = double_area > 0.0
+    tris, cross, double_area, source = tris[keep], cross[keep], double_area[keep], source[keep]
+    edges = np.stack([tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 1], tris[:, 0] - tris[:, 2]], axis=1)
+    m = np.maximum(1, np.ceil(np.linalg.norm(edges, axis=2).max(axis=1) / (spacing_cells * h))).astype(np.int64)
+    counts = m * m
+    tri = np.repeat(np.arange(len(tris)), counts)
+    q = np.arange(len(tri)) - np.repeat(np.cumsum(counts) - counts, counts)  # sub-triangle within its triangle
+    u, v = sub_triangle_barycentrics(q, m[tri])
+    verts = tris[tri]
+    points = verts[:, 0] + u[:, None] * (verts[:, 1] - verts[:, 0]) + v[:, None] * (verts[:, 2] - verts[:, 0])
+    inside = np.all((points >= lo) & (points <= hi), axis=1)
+    tri = tri[inside]
+    return SurfaceSamples(
+        points=points[inside],
+        normals=cross[tri] / double_area[tri, None],
+        area=0.5 * double_area[tri] / counts[tri],
+        albedo=scene.albedo[source[tri]].astype(np.float64),
+    )
+
+
+def reinjection(volume_sh: np.ndarray, grid: Grid, samples: SurfaceSamples, chunk: int = CHUNK_SAMPLES) -> Reinjection:
+    """The injected state of the next bounce, lit by the light volume `volume_sh` (3, 4, nz, ny,
+    nx) of this bounce alone. Samples are processed `chunk` at a time to bound memory; the chunks'
+    float32 volumes add in float32 (a rounding of 2^-24 per chunk, far below the lookup's)."""
+    out = np.zeros((3, 4) + grid.shape_zyx, dtype=np.float32)
+    flux = np.zeros(3)
+    flux_outside = np.zeros(3)
+    for start in range(0, len(samples), chunk):
+        part = slice(start, start + chunk)
+        p, n = samples.points[part], samples.normals[part]
+        positions = np.concatenate([p, p])
+        normals = np.concatenate([n, -n])  # front, then back
+        reflectance = np.tile(samples.albedo[part] * samples.area[part, None], (2, 1))  # rho A, (2k, 3)
+        emitted = reflectance * irradiance_cpu(volume_sh, grid, positions, normals)  # rho E A, W
+        lit = np.any(emitted > 0.0, axis=1)  # dark VPLs add nothing: skip their binning
+        splat = splat_vpls(positions[lit], normals[lit], emitted[lit], grid)
+        out += splat.intensity_sh
+        flux += emitted.sum(axis=0)
+        flux_outside += splat.flux_outside
+    return Reinjection(out, flux, flux_outside)
+
+
+def estimated_extra_fraction(reinjected_flux, flux_so_far) -> float:
+    """The next bounce's injected flux as a fraction of the flux already baked (both summed over
+    colours), flux_so_far being the injected flux of the bounces baked so far. Every bounce goes
+    through the same propagation, so the ratio of injected fluxes estimates the share the bounce
+    would add to the volume; a planner propagates it when this exceeds its threshold (e.g. 0.02).
+    Nothing baked yet and nothing to add is 0; nothing baked but something to add is infinite."""
+    extra = float(np.sum(reinjected_flux))
+    so_far = float(np.sum(flux_so_far))
+    if so_far <= 0.0:
+        return 0.0 if extra <= 0.0 else math.inf
+    return extra / so_far

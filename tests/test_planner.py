@@ -1,0 +1,246 @@
+"""The bake planner (addon/engine/planner.py): for each decision, a scene built to trigger it and
+one built not to; every decision is in stats['plan'] and a setting overrides it."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from addon.engine import SceneData, Settings, Sun, bake, planner
+from addon.engine import rsm as rsm_stage
+from addon.engine.cache import StageCache
+from addon.engine.memory import estimate_bake_bytes
+from addon.engine.settings import PLANNED
+from lpv_testing import box, quad
+
+SUN = Sun((0.3, 0.2, -1.0), (3.0, 3.0, 3.0))
+
+
+def scene_of(parts, albedo=0.5, sun=SUN) -> SceneData:
+    tris = np.concatenate(parts).astype(np.float32)
+    return SceneData(tris, np.full((len(tris), 3), albedo, np.float32), sun)
+
+
+def ground(side: float, z: float = 0.0) -> np.ndarray:
+    return quad((-side / 2, -side / 2, z), (side, 0, 0), (0, side, 0))
+
+
+def ground_and_box(side: float, albedo=0.5, sun=SUN) -> SceneData:
+    return scene_of([ground(side), box((-0.5, -0.5, 0.0), (0.5, 0.5, 1.0))], albedo, sun)
+
+
+def floor_and_back_wall() -> SceneData:
+    """An L: a 4 m floor and a wall along its back edge. Each plane has the other on one side."""
+    return scene_of([ground(4.0), quad((-2, 2, 0), (4, 0, 0), (0, 0, 2))])
+
+
+def closed_box(albedo: float) -> SceneData:
+    """A 2 m room lit through a hole in its ceiling (the ceiling is 4 quads round the hole)."""
+    lo, hi = np.array([-1.0, -1.0, 0.0]), np.array([1.0, 1.0, 2.0])
+    walls = box(lo, hi)
+    walls = walls[~(np.isclose(walls[:, :, 2], 2.0).all(axis=1))]  # drop the ceiling
+    ceiling = [quad((-1, -1, 2), (2, 0, 0), (0, 0.7, 0)), quad((-1, 0.3, 2), (2, 0, 0), (0, 0.7, 0)),
+               quad((-1, -0.3, 2), (0.7, 0, 0), (0, 0.6, 0)), quad((0.3, -0.3, 2), (0.7, 0, 0), (0, 0.6, 0))]
+    return scene_of([walls] + ceiling, albedo, Sun((0.05, 0.1, -1.0), (3.0, 3.0, 3.0)))
+
+
+def sphere(radius: float, n: int = 24) -> np.ndarray:
+    """A closed UV sphere of triangles (the sky dome)."""
+    theta = np.linspace(0, math.pi, n + 1)
+    phi = np.linspace(0, 2 * math.pi, 2 * n + 1)
+    p = radius * np.stack([np.sin(theta)[:, None] * np.cos(phi), np.sin(theta)[:, None] * np.sin(phi),
+                           np.cos(theta)[:, None] * np.ones_like(phi)], axis=-1)
+    a, b, c, d = p[:-1, :-1], p[:-1, 1:], p[1:, 1:], p[1:, :-1]
+    tris = np.concatenate([np.stack([a, b, c], 2).reshape(-1, 3, 3), np.stack([a, c, d], 2).reshape(-1, 3, 3)])
+    area = np.linalg.norm(np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0]), axis=1)
+    return tris[area > 1e-9]
+
+
+def decision(stats_or_plan, name):
+    rows = stats_or_plan["plan"] if isinstance(stats_or_plan, dict) else stats_or_plan.to_json()
+    found = [d for d in rows if d["decision"] == name]
+    assert found, f"no {name} decision in {rows}"
+    return found[-1]
+
+
+def planned(**overrides) -> Settings:
+    return Settings(**{**PLANNED, "backend": "cpu", **overrides})
+
+
+# --- bounds --------------------------------------------------------------------------------------
+
+
+def test_a_distant_ground_plane_is_cut_to_the_part_near_what_it_lights():
+    plan = planner.plan(ground_and_box(400.0), planned())
+    lo, hi = (np.asarray(v) for v in decision(plan, "bounds")["value"])
+    # The box (1 m) reaches REACH_FACTOR x its size: the ground within 2 m of it, not 400 m.
+    assert np.all(lo[:2] >= -0.5 - 2.0 - 1e-6) and np.all(hi[:2] <= 0.5 + 2.0 + 1e-6)
+    assert np.all(lo <= [-0.5, -0.5, 0.0]) and np.all(hi >= [0.5, 0.5, 1.0])
+    assert "cut to" in decision(plan, "bounds")["reason"] and decision(plan, "bounds")["automatic"]
+    assert plan.grid.cell_size < 0.5  # 16 cells over ~5 m, not over 400 m
+    # Rule 'all' (the override) keeps the whole ground.
+    whole = planner.plan(ground_and_box(400.0), planned(bounds_rule="all"))
+    assert whole.grid.cell_size > 20.0 and not decision(whole, "bounds")["automatic"]
+
+
+def test_a_compact_scene_keeps_its_whole_box():
+    scene = ground_and_box(3.0)
+    plan = planner.plan(scene, planned())
+    lo, hi = (np.asarray(v) for v in decision(plan, "bounds")["value"])
+    np.testing.assert_allclose(lo, scene.bounds()[0], atol=1e-6)
+    np.testing.assert_allclose(hi, scene.bounds()[1], atol=1e-6)
+    assert "the whole scene" in decision(plan, "bounds")["reason"]
+
+
+def test_a_sky_dome_that_blocks_the_sun_is_refused_with_the_reason():
+    scene = scene_of([ground(20.0), box((-0.5, -0.5, 0.0), (0.5, 0.5, 1.0)), sphere(40.0)])
+    with pytest.raises(planner.NothingToBake, match="sky dome"):
+        bake(scene, planned())
+
+
+def test_focus_planes_drop_receivers_outside_the_view():
+    near = box((-0.5, -0.5, 0.0), (0.5, 0.5, 1.0))
+    far = box((19.5, -0.5, 0.0), (20.5, 0.5, 1.0))
+    scene = scene_of([ground(60.0), near, far])
+    everything = planner.plan(scene, planned())
+    assert np.asarray(decision(everything, "bounds")["value"])[1][0] > 20.0
+    looking_at_near = ((-1.0, 0.0, 0.0, 5.0),)  # x <= 5
+    focused = planner.plan(scene, planned(focus_planes=looking_at_near))
+    hi = np.asarray(decision(focused, "bounds")["value"])[1]
+    assert hi[0] < 5.0
+
+
+# --- sun -----------------------------------------------------------------------------------------
+
+
+def test_no_sun_strength_or_nothing_that_faces_anything_is_refused():
+    with pytest.raises(planner.NothingToBake, match="strength is 0"):
+        bake(ground_and_box(4.0, sun=Sun((0, 0, -1), (0, 0, 0))), planned())
+    below = ground_and_box(4.0, sun=Sun((0.1, 0.2, 1.0), (3, 3, 3)))  # lights the ground's underside
+    with pytest.raises(planner.NothingToBake, match="none faces another surface"):
+        bake(below, planned())
+    with pytest.raises(planner.NothingToBake, match="lone plane"):
+        bake(scene_of([ground(4.0)]), planned())
+    # Built not to: the same ground and box under a sun above bakes.
+    assert bake(ground_and_box(4.0), planned()).stats["flux"]["injected"][0] > 0.0
+
+
+# --- resolution and shadow map -------------------------------------------------------------------
+
+
+def test_cell_size_sets_the_grid_and_a_small_budget_coarsens_it():
+    scene = ground_and_box(4.0)
+    plan = planner.plan(scene, planned(cell_size=0.25))
+    assert plan.grid.cell_size <= 0.25 + 1e-9 and max(plan.grid.dims) == 4.0 / 0.25 + 1
+    assert "from the cell size" in decision(plan, "resolution")["reason"]
+    fine = planner.plan(scene, planned(cell_size=0.05))
+    need = estimate_bake_bytes(fine.grid, fine.settings, scene, "cpu")["peak"]
+    coarse = planner.plan(scene, planned(cell_size=0.05, memory_budget_bytes=need // 4))
+    assert coarse.grid.cell_size > 0.05 and "coarsened" in decision(coarse, "resolution")["reason"]
+    assert estimate_bake_bytes(coarse.grid, coarse.settings, scene, "cpu")["peak"] <= need // 4
+
+
+def test_shadow_map_size_follows_the_cell():
+    scene = ground_and_box(4.0)
+    for resolution in (8, 16, 64):
+        plan = planner.plan(scene, planned(resolution=resolution))
+        size = plan.settings.rsm_size
+        assert decision(plan, "rsm_size")["automatic"] and size == 1 << int(math.log2(size))
+        # The smallest power of two with RSM_TEXELS_PER_CELL texels across a cell (at least 64).
+        map_side = rsm_stage.make_view(plan.grid, scene, scene.suns[0], 1).texel_size
+        need = map_side / plan.grid.cell_size * planner.RSM_TEXELS_PER_CELL
+        assert size >= need and (size == planner.RSM_SIZE_LIMITS[0] or size < 2 * need)
+    fixed = planner.plan(scene, planned(rsm_size=300))
+    assert fixed.settings.rsm_size == 300 and not decision(fixed, "rsm_size")["automatic"]
+
+
+# --- occlusion -----------------------------------------------------------------------------------
+
+
+def test_occlusion_is_built_only_where_something_can_block_light():
+    box_on_floor = planner.plan(ground_and_box(4.0), planned())
+    assert decision(box_on_floor, "occlusion")["value"] is True  # the box's walls cut the floor
+    l_shape = planner.plan(floor_and_back_wall(), planned())
+    assert decision(l_shape, "occlusion")["value"] is False
+    assert "one side" in decision(l_shape, "occlusion")["reason"]
+    lone = planner.plan(scene_of([ground(4.0)]), planned(bounds=((-2, -2, -1), (2, 2, 1))))
+    assert decision(lone, "occlusion")["value"] is False
+    forced = planner.plan(floor_and_back_wall(), planned(occlusion=True))
+    assert forced.settings.occlusion is True and not decision(forced, "occlusion")["automatic"]
+    # A skipped geometry volume costs no geometry time and changes nothing where nothing blocks.
+    skipped = bake(floor_and_back_wall(), planned(bounces=1))
+    built = bake(floor_and_back_wall(), planned(bounces=1, occlusion=True))
+    assert "geometry" not in skipped.stats["seconds"] and built.stats["occlusion"] is True
+    assert skipped.stats["flux"]["occluded"] == [0.0] * 3
+
+
+def test_a_shelf_between_floor_and_ceiling_needs_occlusion():
+    shelf = quad((-0.5, -0.5, 1.0), (1, 0, 0), (0, 1, 0))
+    scene = scene_of([ground(4.0), ground(4.0, z=2.0), shelf])
+    plan = planner.plan(scene, planned(bounds=((-2, -2, -0.1), (2, 2, 2.1))))
+    assert decision(plan, "occlusion")["value"] is True
+
+
+# --- iterations ----------------------------------------------------------------------------------
+
+
+def test_iterations_stop_on_convergence_and_are_reported():
+    scene = closed_box(0.5)
+    vol = bake(scene, planned(bounces=1, iterations=200))
+    cap = decision(vol.stats, "iterations")["value"]
+    assert cap == planner.crossing_steps(scene, vol.grid) < 200  # light crosses the room first
+    run = vol.stats["iterations"]
+    assert run < cap and decision(vol.stats, "iterations_run")["value"] == run
+    fixed = bake(scene, planned(bounces=1, iterations=20, converge_fraction=0.0))
+    assert fixed.stats["iterations"] == 20 and not decision(fixed.stats, "iterations")["automatic"]
+
+
+# --- bounces -------------------------------------------------------------------------------------
+
+
+def test_a_second_bounce_is_added_only_where_it_carries_enough_light():
+    bright = bake(closed_box(0.9), planned(resolution=12))
+    dark = bake(closed_box(0.01), planned(resolution=12))
+    assert bright.stats["bounces"] >= 2 and "adds" in decision(bright.stats, "bounces")["reason"]
+    assert dark.stats["bounces"] == 1 and "threshold" in decision(dark.stats, "bounces")["reason"]
+    one = bake(closed_box(0.9), planned(resolution=12, bounces=1))
+    # The extra bounces add light (band 0 is the flux density: never lower), and only that.
+    assert np.all(bright.intensity_sh[:, 0] >= one.intensity_sh[:, 0] - 1e-6 * one.intensity_sh[:, 0].max())
+    extra = sum(bright.stats["bounce_flux"][1][c] for c in range(3)) / sum(bright.stats["bounce_flux"][0])
+    assert 0.02 <= extra < 0.9  # what the second bounce re-injects: below the albedo
+    forced = bake(closed_box(0.01), planned(resolution=12, bounces=2))
+    assert forced.stats["bounces"] == 2 and not decision(forced.stats, "bounces")["automatic"]
+
+
+# --- the stage cache -----------------------------------------------------------------------------
+
+
+def test_unchanged_stages_are_reused_from_the_disk_cache(tmp_path):
+    scene = ground_and_box(4.0)
+    settings = planned(bounces=1)
+    first = bake(scene, settings, cache=StageCache(tmp_path))
+    assert first.stats["reused"] == []
+    again = bake(scene, settings, cache=StageCache(tmp_path))
+    assert again.stats["reused"] == ["volume"] and set(again.stats["seconds"]) == {"plan", "total"}
+    np.testing.assert_array_equal(again.intensity_sh, first.intensity_sh)
+    moved_sun = SceneData(scene.triangles, scene.albedo, Sun((-0.2, 0.4, -1.0), (3, 3, 3)))
+    other = bake(moved_sun, settings, cache=StageCache(tmp_path))
+    assert other.stats["reused"] == ["geometry"]  # the sun does not change what blocks light
+    reference = bake(moved_sun, settings)
+    np.testing.assert_allclose(other.intensity_sh, reference.intensity_sh, rtol=1e-6, atol=1e-9)
+    darker = SceneData(scene.triangles, scene.albedo * 0.5, SUN)
+    assert bake(darker, settings, cache=StageCache(tmp_path)).stats["reused"] == ["geometry"]
+    # A damaged entry is recomputed, not fatal.
+    for path in tmp_path.glob("volume-*.npz"):
+        path.write_bytes(b"not an npz")
+    assert bake(scene, settings, cache=StageCache(tmp_path)).stats["reused"] == ["light", "geometry"]
+
+
+def test_the_cache_stays_under_its_size(tmp_path):
+    cache = StageCache(tmp_path, max_bytes=3000)
+    for k in range(5):
+        cache.store("volume", f"{k:064x}", {"a": np.zeros(100, np.float64)})  # ~1 kB each
+    assert sum(p.stat().st_size for p in tmp_path.glob("*.npz")) <= 3000
+    assert cache.load("volume", f"{4:064x}") is not None and cache.load("volume", f"{0:064x}") is None
