@@ -70,10 +70,10 @@ def test_estimate_lists_every_buffer():
     assert "geometry_volume" not in without and without["peak"] <= estimate["peak"]
 
 
-@pytest.mark.parametrize("which,rsm_size", [("random", 512), ("random", 64), ("floor", 512), ("floor", 64)])
-def test_estimate_within_a_factor_of_two_of_the_measured_peak(which, rsm_size):
+@pytest.mark.parametrize("which,rsm_size,bounces", [("random", 512, 1), ("random", 64, 1), ("floor", 512, 1), ("floor", 64, 1), ("random", 64, 3)])
+def test_estimate_within_a_factor_of_two_of_the_measured_peak(which, rsm_size, bounces):
     scene, bounds = random_scene(3) if which == "random" else (floor_scene(8.0), ((-4, -4, -0.01), (4, 4, 8)))
-    settings = Settings(resolution=32, bounds=bounds, iterations=8, rsm_size=rsm_size, backend="cpu")
+    settings = Settings(resolution=32, bounds=bounds, iterations=8, rsm_size=rsm_size, backend="cpu", bounces=bounces)
     grid = grid_for(scene.bounds(), bounds, 32)
     estimate = estimate_bake_bytes(grid, settings, scene, "cpu")["peak"]
     tracemalloc.start()
@@ -83,7 +83,7 @@ def test_estimate_within_a_factor_of_two_of_the_measured_peak(which, rsm_size):
     finally:
         tracemalloc.stop()
     assert vol.stats["memory_estimate_bytes"] == estimate
-    print(f"\n{which} scene, grid {grid.dims}, rsm {rsm_size}: estimate {estimate / 1e6:.1f} MB, "
+    print(f"\n{which} scene, grid {grid.dims}, rsm {rsm_size}, {bounces} bounce(s): estimate {estimate / 1e6:.1f} MB, "
           f"measured peak {peak / 1e6:.1f} MB (ratio {estimate / peak:.2f})")
     assert 0.5 < estimate / peak < 2.0
 

@@ -21,7 +21,7 @@ import numpy as np
 from .grid import Grid
 from .inject import splat_vpls
 from .lookup import irradiance_cpu
-from .occlusion import _clip_to_box, sub_triangle_barycentrics
+from .occlusion import clip_to_box, sub_triangle_barycentrics
 from .scene import SceneData
 
 # Samples per chunk of reinjection(): a chunk's 2 * 2^18 VPLs (both sides) make the lookup's (N, 12)
@@ -83,7 +83,7 @@ def surface_samples(scene: SceneData, grid: Grid, spacing_cells: float = 0.5) ->
     oversized = reach > 2.0 * float(np.max(hi - lo))
     if oversized.any():
         big = zip(tris[oversized], source[oversized])
-        pieces = [(piece, t) for tri, t in big for piece in _clip_to_box(tri, lo, hi)]
+        pieces = [(piece, t) for tri, t in big for piece in clip_to_box(tri, lo, hi)]
         tris = np.concatenate([tris[~oversized], np.array([p for p, _ in pieces]).reshape(-1, 3, 3)])
         source = np.concatenate([source[~oversized], np.array([t for _, t in pieces], dtype=np.int64)])
     cross = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])

@@ -26,6 +26,8 @@ from .grid import Grid
 _RSM_CHUNK = 1 << 22  # rsm._PIXELS_PER_CHUNK: texels the numpy rasteriser tests at once
 _SAMPLE_CHUNK = 1 << 22  # occlusion.geometry_volume_cpu: surface samples processed at once
 _SUBDIVISION_EDGE = 0.25  # occlusion.SUBDIVISION_EDGE
+_BOUNCE_SPACING = 0.5  # bounce.surface_samples' default spacing, in cells
+_BOUNCE_CHUNK = 1 << 18  # bounce.CHUNK_SAMPLES
 
 
 class BakeTooLarge(MemoryError, ValueError):
@@ -49,9 +51,10 @@ def available_memory_bytes() -> Optional[int]:
         return None
 
 
-def _sample_count(triangles: np.ndarray, grid: Grid) -> int:
+def _sample_count(triangles: np.ndarray, grid: Grid, spacing_cells: float = _SUBDIVISION_EDGE) -> int:
     """Surface samples of the geometry volume (occlusion.prepare_triangles: m = ceil(longest edge /
-    (h / 4)) per triangle, m^2 samples), without the culling to the volume (an upper bound).
+    (h / 4)) per triangle, m^2 samples; bounce.surface_samples: spacing h / 2), without the culling
+    to the volume (an upper bound).
     Triangles far larger than the volume are clipped to it there, so an edge counts at most the
     volume's diagonal. Computed in float32 chunks: a few MB at most."""
     h = grid.cell_size
@@ -62,7 +65,7 @@ def _sample_count(triangles: np.ndarray, grid: Grid) -> int:
         longest = np.zeros(len(t), dtype=np.float32)
         for a, b in ((0, 1), (1, 2), (2, 0)):
             np.maximum(longest, np.linalg.norm(t[:, b] - t[:, a], axis=1), out=longest)
-        m = np.maximum(1.0, np.ceil(np.minimum(longest.astype(np.float64), diagonal) / (_SUBDIVISION_EDGE * h)))
+        m = np.maximum(1.0, np.ceil(np.minimum(longest.astype(np.float64), diagonal) / (spacing_cells * h)))
         total += int((m * m).sum())
     return total
 
@@ -139,6 +142,16 @@ def estimate_bake_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> di
         # one face's lobe with its transposed copy (float64 (3, 4, C), three): ~600 B per cell.
         out["propagation_temporaries"] += 600 * C
 
+    bounces = getattr(settings, "bounces", 1)
+    if bounces == "auto" or bounces > 1:
+        # bounce.surface_samples: ~30 float64 values per sample at its peak (points, normals, area,
+        # albedo, the barycentrics and vertex copies it builds them from): 240 B; reinjection, per
+        # chunk of bounce.CHUNK_SAMPLES samples (2 VPLs each): the lookup's (N, 12) float64
+        # interpolation arrays and the splat's temporaries, ~600 B per VPL, and one float32 volume
+        # per chunk; the bounces' float64 sum (96 B per cell) and the next bounce's start (48 B).
+        B = _sample_count(scene.triangles, grid, _BOUNCE_SPACING)
+        out["bounce_samples"] = 240 * B
+        out["bounce_temporaries"] = 600 * 2 * min(B, _BOUNCE_CHUNK) + 48 * C + 96 * C + 48 * C
     # Stage peaks: what a stage holds at once, including what it receives and passes on.
     rsm_stage = out["rsm_triangle_setup"] + out["rsm_textures"] + out.get("rsm_raster_temporaries", 0) + out.get("rsm_vertex_buffer", 0)
     inject_stage = out["rsm_textures"] + out["inject_temporaries"] + out["injected_volume"] + out.get("fixed_point_counters", 0)
@@ -154,7 +167,10 @@ def estimate_bake_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> di
         + out.get("face_transmittance", 0)
         + out["propagation_temporaries"]
     )
-    out["peak"] = int(max(rsm_stage, inject_stage, geometry_stage, propagate_stage))
+    # Extra bounces run after the first propagation: its result, the transmittance and the samples
+    # stay while each bounce is re-injected and propagated like the first.
+    bounce_stage = propagate_stage + out.get("bounce_samples", 0) + out.get("bounce_temporaries", 0)
+    out["peak"] = int(max(rsm_stage, inject_stage, geometry_stage, propagate_stage, bounce_stage))
     return {k: int(v) for k, v in out.items()}
 
 

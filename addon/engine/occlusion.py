@@ -61,9 +61,9 @@ def _clip_polygon(poly: list[np.ndarray], axis: int, value: float, keep_above: b
     return out
 
 
-def _clip_to_box(tri: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list[np.ndarray]:
-    """Triangles covering the part of `tri` inside the box (Sutherland-Hodgman, then a fan)."""
-    poly = [tri[0], tri[1], tri[2]]
+def clip_polygon_to_box(poly: list[np.ndarray], lo: np.ndarray, hi: np.ndarray) -> list[np.ndarray]:
+    """The vertices of the part of a convex polygon inside the box (Sutherland-Hodgman); [] if
+    less than a triangle is left."""
     for axis in range(3):
         poly = _clip_polygon(poly, axis, lo[axis], True)
         if len(poly) < 3:
@@ -71,6 +71,12 @@ def _clip_to_box(tri: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list[np.nda
         poly = _clip_polygon(poly, axis, hi[axis], False)
         if len(poly) < 3:
             return []
+    return poly
+
+
+def clip_to_box(tri: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list[np.ndarray]:
+    """Triangles covering the part of `tri` inside the box (clip_polygon_to_box, then a fan)."""
+    poly = clip_polygon_to_box([tri[0], tri[1], tri[2]], lo, hi)
     return [np.array([poly[0], poly[k], poly[k + 1]]) for k in range(1, len(poly) - 1)]
 
 
@@ -87,7 +93,7 @@ def prepare_triangles(triangles: np.ndarray, grid: Grid) -> SampledTriangles:
     reach = np.max(tris.max(axis=1) - tris.min(axis=1), axis=1) if len(tris) else np.zeros(0)
     oversized = reach > 2.0 * span
     if oversized.any():
-        clipped = [piece for tri in tris[oversized] for piece in _clip_to_box(tri, lo, hi)]
+        clipped = [piece for tri in tris[oversized] for piece in clip_to_box(tri, lo, hi)]
         tris = np.concatenate([tris[~oversized], np.array(clipped).reshape(-1, 3, 3)])
     cross = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
     double_area = np.linalg.norm(cross, axis=1)

@@ -42,6 +42,7 @@ from typing import Any, Optional
 import numpy as np
 
 from . import memory, rsm
+from .occlusion import clip_polygon_to_box
 from .grid import Grid, grid_for, make_grid
 from .scene import SceneData, SceneError
 from .settings import AUTO, Settings
@@ -504,30 +505,11 @@ def _clipped_points(planes: PlaneGroups, groups: np.ndarray, lo: np.ndarray, hi:
     points = [v[whole].reshape(-1, 3)]
     owners = [np.repeat(owner_of[whole], 3)]
     for t, g in zip(v[~whole], owner_of[~whole]):
-        polygon = list(t)
-        for axis in range(3):
-            for bound, sign in ((lo[axis], 1.0), (hi[axis], -1.0)):
-                polygon = _clip(polygon, axis, bound, sign)
-                if not polygon:
-                    break
-            if not polygon:
-                break
+        polygon = clip_polygon_to_box(list(t), lo, hi)
         if polygon:
             points.append(np.asarray(polygon))
             owners.append(np.full(len(polygon), g))
     return np.concatenate(points), np.concatenate(owners)
-
-
-def _clip(polygon: list, axis: int, bound: float, sign: float) -> list:
-    """Keep the part of a convex polygon where sign * (x[axis] - bound) >= 0."""
-    out = []
-    for a, b in zip(polygon, polygon[1:] + polygon[:1]):
-        da, db = sign * (a[axis] - bound), sign * (b[axis] - bound)
-        if da >= 0.0:
-            out.append(a)
-        if (da >= 0.0) != (db >= 0.0):
-            out.append(a + (b - a) * (da / (da - db)))
-    return out
 
 
 def _fmt(v) -> str:
