@@ -20,11 +20,12 @@ import io
 import json
 import logging
 import os
-import tempfile
 from pathlib import Path
 from typing import Optional
 
 import numpy as np
+
+from .volume import write_atomically
 
 log = logging.getLogger(__name__)
 
@@ -105,15 +106,7 @@ class StageCache:
             self.directory.mkdir(parents=True, exist_ok=True)
             buffer = io.BytesIO()
             np.savez(buffer, **arrays)
-            fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=self.directory)
-            try:
-                with os.fdopen(fd, "wb") as f:
-                    f.write(buffer.getvalue())
-                os.replace(tmp, path)
-            except BaseException:
-                if os.path.exists(tmp):
-                    os.unlink(tmp)
-                raise
+            write_atomically(path, buffer.getvalue())
             self._evict()
         except OSError as exc:
             log.warning("LPV cache: could not write %s (%s)", path.name, exc)

@@ -17,6 +17,21 @@ from .grid import Grid
 FORMAT_VERSION = 1
 
 
+def write_atomically(path, data: bytes) -> None:
+    """Write `data` to a temporary name beside `path` and rename it over `path`: readers see the
+    old file or the whole new one, never a part (also when the writer is killed)."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
 @dataclass
 class LightVolume:
     """grid: the cells; intensity_sh: float32 (3 colours, 4 SH coefficients, nz, ny, nx), the
@@ -53,15 +68,7 @@ class LightVolume:
             grid=np.array(json.dumps(self.grid.to_json())),
             stats=np.array(json.dumps(self.stats)),
         )
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                f.write(buffer.getvalue())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        write_atomically(path, buffer.getvalue())
 
     @staticmethod
     def load(path) -> "LightVolume":
