@@ -569,6 +569,15 @@ def _build_node_group(name: str, grid: Grid, layout: AtlasLayout, images: dict, 
     return tree
 
 
+# Bump when _build_node_group changes what it builds: a group with another signature is rebuilt.
+NODE_GROUP_VERSION = 1
+
+
+def _group_signature(grid: Grid, layout: AtlasLayout, frames: list[int], intensity: float) -> str:
+    return json.dumps({"version": NODE_GROUP_VERSION, "grid": grid.to_json(), "layout": asdict(layout),
+                       "frames": [int(f) for f in frames], "intensity": float(intensity)}, sort_keys=True)
+
+
 def _group_frames(group) -> list[int]:
     return [int(f) for f in group.get("lpv_frames", [])] if group is not None else []
 
@@ -792,9 +801,12 @@ def _existing(collection, name: str):
     return item if item is not None and _is_ours(item) else None
 
 
-def write_back(scene, volume, frame: int, object_names: list[str]) -> dict:
+def write_back(scene, volume, frame: int, object_names: list[str], write_volume: bool = True) -> dict:
     """Write the frame's files and (re)create the datablocks that show the volume; see the module
-    docstring. Returns a report: files, image names, node group, volume object, materials."""
+    docstring. Returns a report: files, image names, node group, volume object, materials.
+    write_volume=False leaves the OpenVDB file and the Volume object as they are (the live
+    preview's intermediate steps: the VDB is the display aid that costs most to write, and the
+    lighting is in the images)."""
     started = time.perf_counter()
     grid = volume.grid
     layout = AtlasLayout.for_grid(grid)
@@ -812,7 +824,7 @@ def write_back(scene, volume, frame: int, object_names: list[str]) -> dict:
     directory = output_directory(scene)
     old_volume_data = _existing(bpy.data.volumes, VOLUME_OBJECT_NAME)
     old_generation = int(old_volume_data.get("lpv_generation", 0)) if old_volume_data is not None else 0
-    generation = old_generation + 1
+    generation = old_generation + 1 if write_volume else old_generation
     paths = {key: os.path.join(directory, name) for key, name in frame_file_names(frame, generation).items()}
 
     files = _StagedFiles()
@@ -823,31 +835,44 @@ def write_back(scene, volume, frame: int, object_names: list[str]) -> dict:
             files.make_directory(directory)
             for colour, atlas in zip(COLOURS, atlas_from_volume(radiance, layout)):
                 files.stage(paths[colour], lambda tmp, atlas=atlas: write_exr(tmp, atlas))
-            files.stage(paths["volume"], lambda tmp: grid_names.extend(write_vdb(tmp, radiance, grid)))
+            if write_volume:
+                files.stage(paths["volume"], lambda tmp: grid_names.extend(write_vdb(tmp, radiance, grid)))
             files.place()
             # The other frames of the sequence move to this generation's names; this frame's old
             # file goes once the new one is in use.
-            for other in frames_baked:
+            for other in frames_baked if write_volume else []:
                 old_path = os.path.join(directory, vdb_file_name(other, old_generation))
                 if other != frame and os.path.exists(old_path):
                     files.move(old_path, os.path.join(directory, vdb_file_name(other, generation)))
         except OSError as exc:  # missing, read-only or full: say which folder, in one line
             raise _output_error(directory, exc) from exc
-        files.delete_on_commit(os.path.join(directory, vdb_file_name(frame, old_generation)))
+        if write_volume:
+            files.delete_on_commit(os.path.join(directory, vdb_file_name(frame, old_generation)))
 
         images = {}
         for colour in COLOURS:
             images[colour] = _load_image(IMAGE_NAMES[colour] + PENDING_SUFFIX, paths[colour])
             undo.push(lambda image=images[colour]: bpy.data.images.remove(image))
-        group = _build_node_group(NODE_GROUP_NAME + PENDING_SUFFIX, grid, layout, images, frames, intensity)
-        undo.push(lambda: bpy.data.node_groups.remove(group))
-        group["lpv_frames"] = frames_baked
+        # The node group is a function of the grid, the atlas layout, the sequence's frames and the
+        # intensity, not of the light: when those are unchanged (a re-bake of the same frame, every
+        # step of the live preview) the old group is kept and only its images are swapped below.
+        signature = _group_signature(grid, layout, frames_baked, intensity)
+        reuse_group = old_group is not None and old_group.get("lpv_signature") == signature
+        if reuse_group:
+            group = old_group
+        else:
+            group = _build_node_group(NODE_GROUP_NAME + PENDING_SUFFIX, grid, layout, images, frames, intensity)
+            undo.push(lambda: bpy.data.node_groups.remove(group))
+            group["lpv_frames"] = frames_baked
+            group["lpv_signature"] = signature
 
-        volume_data = _load_volume_data(VOLUME_OBJECT_NAME + PENDING_SUFFIX, paths["volume"], frames)
-        undo.push(lambda: bpy.data.volumes.remove(volume_data))
-        volume_data["lpv_generation"] = generation
-        volume_object = _existing(bpy.data.objects, VOLUME_OBJECT_NAME)
-        if volume_object is None:
+        volume_data = volume_object = None
+        if write_volume:
+            volume_data = _load_volume_data(VOLUME_OBJECT_NAME + PENDING_SUFFIX, paths["volume"], frames)
+            undo.push(lambda: bpy.data.volumes.remove(volume_data))
+            volume_data["lpv_generation"] = generation
+            volume_object = _existing(bpy.data.objects, VOLUME_OBJECT_NAME)
+        if write_volume and volume_object is None:
             volume_object = bpy.data.objects.new(VOLUME_OBJECT_NAME, volume_data)
             volume_object[MARKER] = True
             undo.push(lambda: bpy.data.objects.remove(volume_object))
@@ -876,10 +901,12 @@ def write_back(scene, volume, frame: int, object_names: list[str]) -> dict:
 
         # The swap: nothing above touched the old datablocks' users, and nothing here can fail
         # short of Blender itself failing.
-        displaced_data = volume_object.data if volume_object.data is not volume_data else None
-        _replace(displaced_data, volume_data, VOLUME_OBJECT_NAME, bpy.data.volumes)
-        _replace(old_group, group, NODE_GROUP_NAME, bpy.data.node_groups)
-        for colour in COLOURS:
+        if write_volume:
+            displaced_data = volume_object.data if volume_object.data is not volume_data else None
+            _replace(displaced_data, volume_data, VOLUME_OBJECT_NAME, bpy.data.volumes)
+        if not reuse_group:
+            _replace(old_group, group, NODE_GROUP_NAME, bpy.data.node_groups)
+        for colour in COLOURS:  # a kept group's image nodes follow the remap to the new images
             _replace(_existing(bpy.data.images, IMAGE_NAMES[colour]), images[colour], IMAGE_NAMES[colour], bpy.data.images)
     except BaseException:
         undo.rollback()
@@ -891,9 +918,11 @@ def write_back(scene, volume, frame: int, object_names: list[str]) -> dict:
         "frame": int(frame),
         "frames_in_sequence": frames_baked,
         "output_dir": directory,
-        "files": {"exr": [paths[c] for c in COLOURS], "vdb": paths["volume"]},
+        "files": {"exr": [paths[c] for c in COLOURS], "vdb": paths["volume"] if write_volume else None},
+        "volume_written": write_volume,
         "images": [IMAGE_NAMES[c] for c in COLOURS],
         "node_group": NODE_GROUP_NAME,
+        "node_group_reused": reuse_group,
         "volume_object": VOLUME_OBJECT_NAME,
         "vdb_grids": grid_names,
         "atlas": {**asdict(layout), "width": layout.width, "height": layout.height},

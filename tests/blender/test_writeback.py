@@ -282,6 +282,43 @@ def test_node_group_irradiance_matches_engine(scene, tmp_path, engine):
     assert np.all(rendered[:, 0] == 0.0)
 
 
+def test_a_rebake_on_the_same_grid_keeps_the_node_group_and_shows_the_new_light(scene, tmp_path):
+    """The node group depends on the grid, the layout, the frames and the intensity only: a re-bake
+    of the frame swaps its images and keeps the group (no rebuild), and renders the new light."""
+    first = writeback.write_back(scene, smooth_volume(seed=0), 1, [])
+    group = bpy.data.node_groups[writeback.NODE_GROUP_NAME]
+    assert first["node_group_reused"] is False
+    second_volume = smooth_volume(seed=3, scale=0.5)
+    second = writeback.write_back(scene, second_volume, 1, [])
+    assert second["node_group_reused"] is True
+    assert bpy.data.node_groups[writeback.NODE_GROUP_NAME].as_pointer() == group.as_pointer()
+    assert len([g for g in bpy.data.node_groups if writeback._is_ours(g)]) == 1
+    material = _emission_material("Irradiance Only", group)
+    build_render_scene(scene, lambda index: material)
+    rendered, _ = render_to_array(scene, "CYCLES", str(tmp_path / "render.exr"))
+    points, normals, pixels, _ = shading_points()
+    expected = second_volume.irradiance(points, normals).astype(np.float64)
+    assert _max_relative_error(rendered[pixels[:, 0], pixels[:, 1]], expected) < RENDER_TOLERANCE
+    # Built not to reuse: another intensity, or another frame in the sequence, rebuilds the group.
+    scene.lpv.intensity = 2.0
+    assert writeback.write_back(scene, second_volume, 1, [])["node_group_reused"] is False
+    assert writeback.write_back(scene, second_volume, 2, [])["node_group_reused"] is False
+
+
+def test_write_volume_false_keeps_the_vdb_and_volume_object(scene):
+    first = writeback.write_back(scene, smooth_volume(seed=0), 1, [])
+    data = bpy.data.objects[writeback.VOLUME_OBJECT_NAME].data
+    exr_before = writeback.read_exr(first["files"]["exr"][0])
+    vdbs = sorted(os.listdir(first["output_dir"]))
+    quick = writeback.write_back(scene, smooth_volume(seed=5, scale=0.3), 1, [], write_volume=False)
+    assert quick["volume_written"] is False and quick["files"]["vdb"] is None
+    assert sorted(os.listdir(first["output_dir"])) == vdbs  # no file added, none renamed
+    assert bpy.data.objects[writeback.VOLUME_OBJECT_NAME].data.as_pointer() == data.as_pointer()
+    assert quick["files"]["exr"][0] == first["files"]["exr"][0]  # the images show the new light
+    assert not np.allclose(writeback.read_exr(quick["files"]["exr"][0]), exr_before)
+    assert writeback.write_back(scene, smooth_volume(seed=5), 1, [])["volume_written"] is True
+
+
 def test_inserted_material_adds_albedo_irradiance_over_pi(scene, tmp_path):
     """The real path: Principled materials get albedo * E / pi added as emission (Cycles). The
     BSDF itself adds nothing: no lights, black world, no bounces, planes invisible to each other."""
