@@ -159,28 +159,38 @@ def test_shadow_map_size_follows_the_cell():
 # --- occlusion -----------------------------------------------------------------------------------
 
 
-def test_occlusion_is_built_only_where_something_can_block_light():
+def test_occlusion_is_skipped_only_where_no_surface_lies_inside_the_volume():
     box_on_floor = planner.plan(ground_and_box(4.0), planned())
-    assert decision(box_on_floor, "occlusion")["value"] is True  # the box's walls cut the floor
+    assert decision(box_on_floor, "occlusion")["value"] is True
+    assert "both sides" in decision(box_on_floor, "occlusion")["reason"]  # the box's walls cut the floor
     l_shape = planner.plan(floor_and_back_wall(), planned())
-    assert decision(l_shape, "occlusion")["value"] is False
-    assert "one side" in decision(l_shape, "occlusion")["reason"]
-    lone = planner.plan(scene_of([ground(4.0)]), planned(bounds=((-2, -2, -1), (2, 2, 1))))
-    assert decision(lone, "occlusion")["value"] is False
-    forced = planner.plan(floor_and_back_wall(), planned(occlusion=True))
-    assert forced.settings.occlusion is True and not decision(forced, "occlusion")["automatic"]
-    # A skipped geometry volume costs no geometry time and changes nothing where nothing blocks.
-    skipped = bake(floor_and_back_wall(), planned(bounces=1))
-    built = bake(floor_and_back_wall(), planned(bounces=1, occlusion=True))
-    assert "geometry" not in skipped.stats["seconds"] and built.stats["occlusion"] is True
-    assert skipped.stats["flux"]["occluded"] == [0.0] * 3
+    # Nothing lies between two surfaces, but the walls' own geometry volume damps the lattice's
+    # self-illumination: built, and the reason says so.
+    assert decision(l_shape, "occlusion")["value"] is True and "no surface lies between" in decision(l_shape, "occlusion")["reason"]
+    # A volume over the air above the floor: the floor's light enters its bottom cells (within
+    # half a cell), no surface is inside.
+    above = planner.plan(scene_of([ground(4.0, z=-0.05)]), planned(bounds=((-2, -2, 0.0), (2, 2, 2.0))))
+    assert decision(above, "occlusion")["value"] is False and "no surface lies inside" in decision(above, "occlusion")["reason"]
+    forced = planner.plan(floor_and_back_wall(), planned(occlusion=False))
+    assert forced.settings.occlusion is False and not decision(forced, "occlusion")["automatic"]
+    skipped = bake(scene_of([ground(4.0, z=-0.05)]), planned(bounds=((-2, -2, 0.0), (2, 2, 2.0)), bounces=1))
+    assert "geometry" not in skipped.stats["seconds"] and skipped.stats["occlusion"] is False
+    assert skipped.stats["flux"]["occluded"] == [0.0] * 3 and skipped.stats["flux"]["injected"][0] > 0.0
 
 
 def test_a_shelf_between_floor_and_ceiling_needs_occlusion():
     shelf = quad((-0.5, -0.5, 1.0), (1, 0, 0), (0, 1, 0))
     scene = scene_of([ground(4.0), ground(4.0, z=2.0), shelf])
-    plan = planner.plan(scene, planned(bounds=((-2, -2, -0.1), (2, 2, 2.1))))
-    assert decision(plan, "occlusion")["value"] is True
+    planes = planner.PlaneGroups.of(scene)
+    every = np.arange(planes.count)
+    points = planes.vertices[planes.order].reshape(-1, 3)
+    owner = np.repeat(planes.group_of[planes.order], 3)
+    blocker = planner.blocking_plane(planes, every, points, owner)
+    assert blocker is not None and abs(planes.offset[blocker] - 1.0) < 1e-6  # the shelf
+    two_floors = planner.PlaneGroups.of(scene_of([ground(4.0), ground(4.0, z=2.0)]))
+    order = two_floors.order
+    assert planner.blocking_plane(two_floors, np.arange(two_floors.count), two_floors.vertices[order].reshape(-1, 3),
+                                  np.repeat(two_floors.group_of[order], 3)) is None
 
 
 # --- iterations ----------------------------------------------------------------------------------

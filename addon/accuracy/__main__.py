@@ -2,6 +2,7 @@
 
     python -m addon.accuracy                 # the full sweep -> docs/accuracy/ (about an hour here)
     python -m addon.accuracy --quick --output /tmp/acc   # a few points on tiny references (CI)
+    python -m addon.accuracy --planner       # the bake planner against the Final preset -> planner.md, planner.json
 
 For each sample scene (sample_scenes/<name>.blend, its camera and its "LPV Bounds" empty): the
 Cycles reference (cached under --cache), Cycles at low sample counts and EEVEE's volume light probe
@@ -40,12 +41,16 @@ def parse(argv):
     parser.add_argument("--height", type=int, help="reference height (default 180, quick 24)")
     parser.add_argument("--samples", type=int, help="reference samples per render, two renders (default 1024, quick 16)")
     parser.add_argument("--backend", choices=("gpu", "cpu"), default="gpu", help="backend of the sweep's main rows")
-    parser.add_argument("--repeats", type=int, default=3, help="bakes per point whose median time is reported")
+    parser.add_argument("--repeats", type=int,
+                        help="bakes per point whose median time is reported (default 3; --planner 5, with --quick 1)")
     parser.add_argument("--no-eevee", action="store_true", help="skip the EEVEE light probe peer")
     parser.add_argument("--only-peers", action="store_true", help="measure the peers only (no LPV points)")
     parser.add_argument("--only-sources", action="store_true",
                         help="only the error-source measurements (sources.md): the floor's self-illumination and each "
                              "preset's error split by surface orientation")
+    parser.add_argument("--planner", action="store_true",
+                        help="only the planner check (planner.md, planner.json): the planner's bake against the Final "
+                             "preset's, error and seconds per scene, and which decision causes a miss")
     parser.add_argument("--merge", type=Path, nargs="+",
                         help="no measuring: write the reports into --output from these rows.json files "
                              "(e.g. a sweep and a peers-only run), later files replacing earlier rows of the same scene, method and label")
@@ -57,9 +62,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     width = args.width or (32 if args.quick else 240)
     height = args.height or (24 if args.quick else 180)
     samples = args.samples or (16 if args.quick else 1024)
+    if args.repeats is None:
+        args.repeats = (1 if args.quick else 5) if args.planner else 3
     try:
         if args.merge:
             merge(args.merge, args.output)
+        elif args.planner:
+            planner_check(args, width, height, samples)
         elif args.only_sources:
             error_sources(args, width, height, samples)
         else:
@@ -178,6 +187,44 @@ def error_sources(args, width: int, height: int, samples: int) -> None:
             lines.append(f"| {name} | {preset} | {' | '.join(cells)} |")
     (args.output / "sources.md").write_text("\n".join(lines) + "\n")
     print(f"wrote {args.output / 'sources.md'}", flush=True)
+
+
+def planner_check(args, width: int, height: int, samples: int) -> None:
+    """planner.md and planner.json: the bake planner against the Final preset (planner_check.py),
+    on the cached references (rendered only where the cache has none)."""
+    from . import planner_check as check
+    from . import sweep
+
+    scenes = scene_names(args)
+    backend = sweep_backend(args)
+    started = time.perf_counter()
+    rows = []
+    for name in scenes:
+        scene_data, bounds, ref = _open_with_reference(name, args.cache, width, height, samples)
+        pixels = sweep.ScenePixels.from_reference(ref)
+        rows += check.measure_scene(name, scene_data, bounds, pixels, backend, args.repeats,
+                                    focus_planes=_camera_focus_planes(), log=_log(name))
+    command = "python -m addon.accuracy --planner" + (" --quick" if args.quick else "")
+    run_info = {"command": command, "width": width, "height": height, "samples": samples, "scenes": scenes,
+                "repeats": args.repeats, "quick": args.quick, "seconds": round(time.perf_counter() - started),
+                "backend_name": _device(backend) if backend == "cpu" else f"GPU backend, {_device(backend)}",
+                "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {_device(backend)}"}
+    md, js = check.write(rows, run_info, args.output)
+    print(check.summary_table(check.summary(rows)), end="", flush=True)
+    print(f"wrote {md}, {js.name}", flush=True)
+
+
+def _camera_focus_planes():
+    """The open scene's camera frustum as Settings.focus_planes (the add-on's Limit to Camera), or None."""
+    import bpy
+
+    from addon.blender import pipeline
+    from addon.engine import SceneError
+
+    try:
+        return pipeline.camera_focus_planes(bpy.context.scene)
+    except SceneError:
+        return None
 
 
 def _signed_pct(value: float) -> str:

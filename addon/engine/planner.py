@@ -20,11 +20,11 @@ they lie on. Surfaces are two-sided, as in Cycles: a sun lights the side of a pl
 - Resolution: cells from `cell_size` when set, coarsened until the memory estimate fits the budget;
   otherwise `resolution` as given.
 - Shadow map size 'auto': RSM_TEXELS_PER_CELL texels across a cell.
-- Occlusion 'auto': a surface can block bounce light between a sender and a receiver only if they
-  lie on opposite sides of its plane (the segment between them crosses the plane there). So when
-  every plane in the volume has all other geometry on one side (a lone floor, two facing walls,
-  the inside of a convex room, one convex object), no surface blocks any path and the geometry
-  volume is not built. Otherwise it is built.
+- Occlusion 'auto': built whenever a surface lies inside the volume, skipped otherwise. A surface
+  can block bounce light between two others only if they lie on opposite sides of its plane, and
+  the plan says whether one does; but a skip where none does (a lone floor, the inside of a convex
+  room) was measured to cost accuracy: the geometry volume also damps the lattice's spread of a
+  surface's bounce light back onto it (occlusion_needed).
 - Iterations with converge_fraction > 0: the cap is the smaller of `iterations` and the number of
   steps light needs to cross the occupied cells (their box's nx + ny + nz: light moves one cell
   along one axis per step); propagation stops earlier once converged (propagate.converged).
@@ -55,10 +55,13 @@ from .settings import AUTO, Settings
 # light on a large receiver falls off the same way with the sender's size. Twice the smaller size
 # keeps all but ~4% of such light while a ground plane far larger than the house still gets cut.
 REACH_FACTOR = 2.0
-# Texels of the shadow map across one cell. Each lit texel is one VPL binned into a cell; with 4 x 4
-# texels per cell face a cell's injected flux is resolved to the texel (the sweep measured the
-# error change from 256^2 to 2048^2 shadow maps at 32^3 below 0.3 points: docs/accuracy/accuracy.md).
-RSM_TEXELS_PER_CELL = 4
+# Texels of the shadow map across one cell, measured perpendicular to the sun. Each lit texel is
+# one VPL binned into a cell; a surface lit at angle theta from its normal gets 8 cos(theta) texels
+# along a cell, so 8 keeps at least 4 x 4 per cell face (the sweep: 256^2 to 2048^2 maps at 32^3
+# change the error by under 0.3 points, docs/accuracy/accuracy.md) down to theta = 60 degrees, a
+# floor under a sun 30 degrees high. Measured on window_room (that sun): 4 gave +1.1 points of
+# relative RMSE over a 1024^2 map, 8 gave +0.25 (docs/accuracy/planner.md).
+RSM_TEXELS_PER_CELL = 8
 RSM_SIZE_LIMITS = (64, 4096)
 # The planning shadow map only tells which planes the sun reaches: 256^2 over the whole scene finds
 # every lit plane wider than 1/256 of the scene as seen from the sun (a narrower one is then not
@@ -465,31 +468,41 @@ def crossing_steps(scene: SceneData, grid: Grid) -> int:
 
 
 def occlusion_needed(planes: Optional[PlaneGroups], grid: Grid) -> tuple[bool, str]:
-    """Whether some plane inside the grid has other geometry inside the grid on both sides (then
-    it may block a path between them); with the reason, for the plan."""
+    """Whether to build the geometry volume, with the reason, for the plan. It is built whenever a
+    surface lies inside the volume: besides blocking light between surfaces, a surface's own
+    geometry volume damps the lattice's spread of its bounce light back onto itself (measured with
+    the accuracy tool: window_room 76.6% rRMSE without it, 64.2% with; the analytic sunlit floor's
+    self-illumination 0.248 without, 0.174 with: docs/accuracy/planner.md). So it is skipped only
+    when no surface lies inside the volume (bounds over open air that bounce light crosses). The
+    reason also says whether a surface lies between two others (blocking_plane)."""
     lo, hi = np.asarray(grid.origin), np.asarray(grid.upper)
     inside = np.flatnonzero(np.all(planes.upper >= lo, axis=1) & np.all(planes.lower <= hi, axis=1))
-    if len(inside) > MAX_PLANES:
-        return True, f"built: {len(inside)} distinct planes in the volume, more than the {MAX_PLANES} the planner checks"
-    if len(inside) <= 1:
-        return False, "skipped: the volume holds a single plane, which cannot block light between its own points"
-    clipped = _clipped_points(planes, inside, lo, hi)
+    clipped = _clipped_points(planes, inside, lo, hi) if 0 < len(inside) <= MAX_PLANES else None
+    if len(inside) == 0 or (clipped is not None and len(clipped[0]) == 0):
+        return False, "skipped: no surface lies inside the volume, so nothing can block light there"
+    damping = "its surfaces' own geometry volume also keeps their bounce light from spreading back onto them"
     if clipped is None:
-        return True, f"built: more than {MAX_CLIPPED} triangles cross the volume's faces, too many to check"
-    points, owner = clipped
-    if len(points) == 0:
-        return False, "skipped: no surface lies inside the volume"
+        return True, f"built: {len(inside)} planes in the volume (not analysed); {damping}"
+    blocker = blocking_plane(planes, inside, *clipped)
+    if blocker is None:
+        return True, f"built: no surface lies between two others, but {damping}"
+    t = planes.triangles(blocker)[0]
+    return True, (f"built: surfaces lie on both sides of the plane of triangle {int(t)} (normal "
+                  f"{_fmt(planes.normal[blocker])}), so it can block light between them")
+
+
+def blocking_plane(planes: PlaneGroups, groups: np.ndarray, points: np.ndarray, owner: np.ndarray) -> Optional[int]:
+    """A group whose plane has other surfaces (points, owned by groups) strictly on both sides, or
+    None. A surface can block light between two points only if they lie on opposite sides of its
+    plane (the segment between them crosses it there): with none such, nothing blocks any path (a
+    lone floor, two facing walls, the inside of a convex room, one convex object)."""
     tolerance = SIDE_TOLERANCE * planes.scale
-    for g in inside:
+    for g in groups:
         side = points @ planes.normal[g] - planes.offset[g]
         others = owner != g
-        front = others & (side > tolerance)
-        behind = others & (side < -tolerance)
-        if front.any() and behind.any():
-            t = planes.triangles(g)[0]
-            return True, (f"built: surfaces lie on both sides of the plane of triangle {int(t)} "
-                          f"(normal {_fmt(planes.normal[g])}), so it can block light between them")
-    return False, "skipped: every plane in the volume has all other surfaces on one side, so nothing blocks light between them"
+        if np.any(others & (side > tolerance)) and np.any(others & (side < -tolerance)):
+            return int(g)
+    return None
 
 
 def _clipped_points(planes: PlaneGroups, groups: np.ndarray, lo: np.ndarray, hi: np.ndarray):

@@ -99,3 +99,33 @@ def test_unknown_scene_fails_with_one_line(tmp_path):
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 1
     assert done.stderr.strip().splitlines() == ["accuracy failed: ValueError: no sample scene named nowhere"]
+
+
+def test_quick_planner_check_records_rows_times_and_decisions(tmp_path):
+    """`--planner --quick` on one scene: the Final, planner and diagnosis rows are written with
+    positive bake times and the planner's decisions (times and the 1-point target are not checked:
+    they are what the full run measures, docs/accuracy/planner.md)."""
+    import json
+
+    done = subprocess.run([sys.executable, "-m", "addon.accuracy", "--planner", "--quick", "--scenes", "cornell_open",
+                           "--output", str(tmp_path / "out"), "--cache", str(tmp_path / "cache")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "| cornell_open |" in done.stdout  # the summary table is printed
+    assert (tmp_path / "out" / "planner.md").read_text().count("| cornell_open |") >= 2
+    data = json.loads((tmp_path / "out" / "planner.json").read_text())
+    rows = {r["settings"]["key"]: r for r in data["rows"]}
+    for key in ("final", "planner", "planner_own_bounds", "planner_bounces_auto", "planner_occlusion_on",
+                "planner_rsm_final", "planner_all_steps"):
+        row = rows[key]
+        assert row["scene"] == "cornell_open" and row["seconds"] > 0 and all(t > 0 for t in row["settings"]["seconds_runs"])
+        assert math.isfinite(row["metrics"]["rrmse"]) and row["settings"]["iterations"] > 0
+    decisions = {d["decision"]: d for d in rows["planner"]["settings"]["plan"]}
+    for name in ("rsm_size", "occlusion", "iterations", "iterations_run"):
+        assert decisions[name]["automatic"] and decisions[name]["reason"], name
+    assert rows["planner"]["settings"]["requested"]["bounces"] == 1 and rows["planner"]["settings"]["bounces"] == 1
+    assert {d["decision"]: d for d in rows["planner_own_bounds"]["settings"]["plan"]}["bounds"]["automatic"]
+    assert {d["decision"]: d for d in rows["planner_bounces_auto"]["settings"]["plan"]}["bounces"]["automatic"]
+    assert rows["final"]["settings"]["rsm_size"] == 1024 and rows["final"]["settings"]["iterations"] == 32
+    summary = data["summary"][0]
+    assert summary["scene"] == "cornell_open" and summary["time_ratio"] > 0 and math.isfinite(summary["diff_pp"])
