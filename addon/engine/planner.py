@@ -137,7 +137,7 @@ def plan(scene: SceneData, settings: Settings, backend: str = "cpu") -> Plan:
     resolved = dataclasses.replace(resolved, rsm_size=size)
 
     if settings.occlusion == AUTO:
-        needed, why = occlusion_needed(planes, grid)
+        needed, why = occlusion_needed(planes, grid, scene)
         decisions.append(Decision("occlusion", needed, why, True))
     else:
         needed = bool(settings.occlusion)
@@ -193,25 +193,22 @@ class PlaneGroups:
         return self.order[self.starts[g] : self.starts[g + 1]]
 
     @staticmethod
-    def of(scene: SceneData) -> "PlaneGroups":
-        v = scene.triangles.astype(np.float64)
+    def of(scene: SceneData) -> Optional["PlaneGroups"]:
+        """The groups, or None when there are more than MAX_PLANES (seen first on a sample of the
+        triangles, so that a curved million-triangle mesh costs milliseconds, not a full sort)."""
         lo, hi = scene.bounds()
         scale = max(float(np.linalg.norm(hi - lo)), 1e-9)
-        cross = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
-        length = np.linalg.norm(cross, axis=1)
-        valid = length > 1e-12 * scale * scale
-        n = np.divide(cross, length[:, None], out=np.zeros_like(cross), where=valid[:, None])
-        # One orientation per plane: the largest component positive.
-        largest = np.take_along_axis(n, np.argmax(np.abs(n), axis=1)[:, None], axis=1)
-        n *= np.where(largest < 0.0, -1.0, 1.0)
-        centroid = v.mean(axis=1)
-        d = np.einsum("ij,ij->i", n, centroid)
-        # The tile of the centroid is part of the key: coplanar pieces far apart (the same wall
-        # plane of two distant houses) are separate groups, or their joint box would span the gap.
-        tile = np.floor((centroid - lo) / (scale / PLANE_TILES))
-        key = np.concatenate([np.round(n / NORMAL_QUANTUM), np.round(d / (OFFSET_QUANTUM * scale))[:, None], tile], axis=1)
+        stride = max(1, len(scene.triangles) // (4 * MAX_PLANES))
+        if stride > 1:
+            valid, key, _, _ = _plane_keys(scene.triangles[::stride].astype(np.float64), lo, scale)
+            if len(np.unique(key[valid], axis=0)) > MAX_PLANES:
+                return None
+        v = scene.triangles.astype(np.float64)
+        valid, key, n, d = _plane_keys(v, lo, scale)
         index = np.flatnonzero(valid)
         _, first, inverse = np.unique(key[index], axis=0, return_index=True, return_inverse=True)
+        if len(first) > MAX_PLANES:
+            return None
         inverse = inverse.reshape(-1)
         group_of = np.full(len(v), -1, dtype=np.int64)
         group_of[index] = inverse
@@ -225,6 +222,24 @@ class PlaneGroups:
         albedo = np.maximum.reduceat(scene.albedo[order].max(axis=1), nonempty) if len(order) else np.zeros(0)
         rep = index[first]  # one triangle per group: its normal and offset stand for the group's
         return PlaneGroups(n[rep], d[rep], lower, upper, albedo.astype(np.float64), group_of, order, starts, scale, v)
+
+
+def _plane_keys(v: np.ndarray, lo: np.ndarray, scale: float):
+    """Per triangle (T, 3, 3): whether it has an area, its plane key (quantised normal, offset and
+    tile), unit normal (the largest component positive: one orientation per plane) and offset."""
+    cross = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    length = np.linalg.norm(cross, axis=1)
+    valid = length > 1e-12 * scale * scale
+    n = np.divide(cross, length[:, None], out=np.zeros_like(cross), where=valid[:, None])
+    largest = np.take_along_axis(n, np.argmax(np.abs(n), axis=1)[:, None], axis=1)
+    n *= np.where(largest < 0.0, -1.0, 1.0)
+    centroid = v.mean(axis=1)
+    d = np.einsum("ij,ij->i", n, centroid)
+    # The tile of the centroid is part of the key: coplanar pieces far apart (the same wall plane
+    # of two distant houses) are separate groups, or their joint box would span the gap.
+    tile = np.floor((centroid - lo) / (scale / PLANE_TILES))
+    key = np.concatenate([np.round(n / NORMAL_QUANTUM), np.round(d / (OFFSET_QUANTUM * scale))[:, None], tile], axis=1)
+    return valid, key, n, d
 
 
 def _box_distance(lo_a, hi_a, lo_b, hi_b) -> np.ndarray:
@@ -266,10 +281,10 @@ def _bounds(scene: SceneData, settings: Settings, planes: Optional[PlaneGroups])
     lo, hi = scene.bounds()
     if settings.bounds_rule == "all":
         return lo, hi, True, Decision("bounds", [lo, hi], "the box of every triangle (bounds rule 'all')", False)
-    if planes.count > MAX_PLANES:
+    if planes is None:
         return lo, hi, True, Decision(
-            "bounds", [lo, hi], f"the box of every triangle: {planes.count} distinct planes is more than the "
-            f"{MAX_PLANES} the planner pairs up", True)
+            "bounds", [lo, hi], f"the box of every triangle: the scene has more than the {MAX_PLANES} distinct "
+            "planes the planner pairs up", True)
     found = lit_bounds(scene, planes, settings.focus_planes)
     if found is None:
         raise NothingToBake(nothing_lit_message(scene))
@@ -467,7 +482,7 @@ def crossing_steps(scene: SceneData, grid: Grid) -> int:
 # --- occlusion -----------------------------------------------------------------------------------
 
 
-def occlusion_needed(planes: Optional[PlaneGroups], grid: Grid) -> tuple[bool, str]:
+def occlusion_needed(planes: Optional[PlaneGroups], grid: Grid, scene: SceneData) -> tuple[bool, str]:
     """Whether to build the geometry volume, with the reason, for the plan. It is built whenever a
     surface lies inside the volume: besides blocking light between surfaces, a surface's own
     geometry volume damps the lattice's spread of its bounce light back onto itself (measured with
@@ -476,11 +491,17 @@ def occlusion_needed(planes: Optional[PlaneGroups], grid: Grid) -> tuple[bool, s
     when no surface lies inside the volume (bounds over open air that bounce light crosses). The
     reason also says whether a surface lies between two others (blocking_plane)."""
     lo, hi = np.asarray(grid.origin), np.asarray(grid.upper)
+    damping = "its surfaces' own geometry volume also keeps their bounce light from spreading back onto them"
+    if planes is None:
+        tris = scene.triangles
+        touching = np.all(tris.max(axis=1) >= lo, axis=1) & np.all(tris.min(axis=1) <= hi, axis=1)
+        if not touching.any():
+            return False, "skipped: no surface lies inside the volume, so nothing can block light there"
+        return True, f"built: surfaces lie inside the volume (more than {MAX_PLANES} planes, not analysed); {damping}"
     inside = np.flatnonzero(np.all(planes.upper >= lo, axis=1) & np.all(planes.lower <= hi, axis=1))
-    clipped = _clipped_points(planes, inside, lo, hi) if 0 < len(inside) <= MAX_PLANES else None
+    clipped = _clipped_points(planes, inside, lo, hi) if len(inside) else None
     if len(inside) == 0 or (clipped is not None and len(clipped[0]) == 0):
         return False, "skipped: no surface lies inside the volume, so nothing can block light there"
-    damping = "its surfaces' own geometry volume also keeps their bounce light from spreading back onto them"
     if clipped is None:
         return True, f"built: {len(inside)} planes in the volume (not analysed); {damping}"
     blocker = blocking_plane(planes, inside, *clipped)

@@ -81,8 +81,14 @@ class SceneData:
         self.suns = suns
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Axis-aligned bounds (min, max) of all triangles, float64."""
+        """Axis-aligned bounds (min, max) of all triangles, float64 (copies: callers may change
+        them). Kept for as long as `triangles` is the same array: the planner and the stages ask
+        often, and a million triangles take ~70 ms to scan."""
         if len(self.triangles) == 0:
             raise SceneError("the scene has no triangles")
-        pts = self.triangles.reshape(-1, 3).astype(np.float64)
-        return pts.min(axis=0), pts.max(axis=0)
+        cached = self.__dict__.get("_bounds")
+        if cached is None or cached[0] is not self.triangles:
+            pts = self.triangles.reshape(-1, 3)  # min and max are exact in float32
+            cached = (self.triangles, pts.min(axis=0).astype(np.float64), pts.max(axis=0).astype(np.float64))
+            self.__dict__["_bounds"] = cached
+        return cached[1].copy(), cached[2].copy()
