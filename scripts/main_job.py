@@ -97,6 +97,9 @@ def run_scene_blender(name: str, renderer: str, backend: str, output: Path) -> s
         scene = bpy.context.scene
         lpv = scene.lpv
         lpv.resolution, lpv.iterations, lpv.rsm_size, lpv.backend = BAKE_RESOLUTION, BAKE_ITERATIONS, RSM_SIZE, backend
+        # The Final preset as a fixed bake (LPV_OT_apply_preset does the same): what the engine-only
+        # bake above runs too.
+        lpv.rsm_size_auto, lpv.converge, lpv.occlusion, lpv.bounces_auto, lpv.bounces = False, False, "ON", False, 1
         lpv.bounds_mode, lpv.bounds_object = "OBJECT", bpy.data.objects["LPV Bounds"]
         lpv.output_dir = str(output / f"{name}_lpv") + os.sep
         scene.render.engine = "CYCLES" if renderer == "cycles" else "BLENDER_EEVEE"

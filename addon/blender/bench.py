@@ -339,13 +339,19 @@ def bench_writeback(grids, repeats: int) -> list[dict]:
                 "median_parts_s": {part: median(r["parts_s"].get(part, 0.0) for r in runs) for part in PART_ORDER},
                 "bytes_exr": runs[-1]["bytes"]["exr"], "bytes_vdb": runs[-1]["bytes"]["vdb"],
                 "volume_bytes_float32": int(volume.intensity_sh.nbytes),
+                # A re-bake on the same grid keeps the node group (writeback: signature unchanged).
+                "node_group_reused": bool(report["node_group_reused"]),
             }
+            # A live-preview refinement step: the same, without the VDB and the Volume object.
+            preview_walls = [timed(lambda: writeback.write_back(scene, volume, 1, names, write_volume=False))[1] for _ in range(repeats)]
+            result["median_preview_step_wall_s"] = median(preview_walls)
             results.append(result)
             parts_text = ", ".join(f"{part} {result['median_parts_s'][part] * MS:.1f}" for part in PART_ORDER)
             print(f"write-back {n}^3 (atlas {result['atlas']} x 3): {result['median_wall_s']:.3f} s wall, "
                   f"{result['median_cpu_s']:.3f} s CPU; ms: {parts_text}; written: EXR {result['bytes_exr'] / MB:.2f} MB + "
-                  f"VDB {result['bytes_vdb'] / MB:.2f} MB (the volume is {result['volume_bytes_float32'] / MB:.1f} MB as float32)",
-                  flush=True)
+                  f"VDB {result['bytes_vdb'] / MB:.2f} MB (the volume is {result['volume_bytes_float32'] / MB:.1f} MB as float32); "
+                  f"node group {'kept' if result['node_group_reused'] else 'rebuilt'}; a preview step without the VDB: "
+                  f"{result['median_preview_step_wall_s']:.3f} s wall", flush=True)
     finally:
         reset_scene()
         if registered_here and hasattr(bpy.types.Scene, "lpv"):

@@ -9,22 +9,38 @@ frames whose engine inputs did not change, and baking on render.
     register() / unregister()          the render_pre handler of bake on render
 
 Reuse. A frame's key is a sha256 over the triangles, albedos, every sun, the resolved Settings
-(bounds included) and a fingerprint of the engine's code. Equal keys give the same volume, so a
-frame whose key equals one baked earlier in the same call takes that LightVolume (no engine run)
-and only its files are written. Keys survive the call in scene["lpv_frame_keys"] (JSON,
-{frame: key}): a frame whose stored key still matches, that is still in the node group's
-sequence and whose files are on disk is kept as it is (nothing written); a frame whose key
-matches another frame's stored key is read back from that frame's EXR files and written again.
+(bounds included) and a fingerprint of the engine's code (engine.cache.code_fingerprint). Equal
+keys give the same volume, so a frame whose key equals one baked earlier in the same call takes
+that LightVolume (no engine run) and only its files are written. Keys survive the call in
+scene["lpv_frame_keys"] (JSON, {frame: key}): a frame whose stored key still matches, that is still
+in the node group's sequence and whose files are on disk is kept as it is (nothing written); a
+frame whose key matches another frame's stored key is read back from that frame's EXR files and
+written again. Below all that, the engine's own stage cache (pipeline.cache_directory, beside the
+output files) gives back a finished volume whose inputs it has seen, in any session, even when the
+scene's stored keys are gone, and the stages a frame shares with an earlier one (a moving sun
+keeps the geometry volume): the frame's entry lists them ("reused_stages").
 
 One grid per sequence. writeback keeps the frames of one sequence only while their grid is the
-same. With explicit bounds (Object, Manual) every frame has the same grid anyway. With Scene bounds
-the engine would fit each frame's own box, so moving geometry would give every frame another grid
-and each frame would restart the sequence. Here the union of the frames' boxes is taken first and
-every frame is baked with the explicit bounds of the grid the engine would fit to that union
-(`auto_grid_bounds`: the box of engine.grid.grid_for(union, None, resolution), which make_grid
-reproduces exactly: same cell size, dims and origin). When a sequence already exists and its
-stored bounds (scene["lpv_sequence_bounds"]) still hold the new frames with the auto rule's
-margin, those bounds are kept so the earlier frames stay in the sequence.
+same. With explicit bounds (Object, Manual) every frame has the same grid anyway. With automatic
+bounds (Lit Surfaces, Scene) the engine would fit each frame's own box, so moving geometry (or a
+moving sun, or camera, for Lit Surfaces) would give every frame another grid and each frame would
+restart the sequence. Here each frame's box is found first (Scene: the box of its triangles; Lit
+Surfaces: the planner's box of the surfaces that exchange bounce light, planner.plan), their union
+is taken and the planner sizes the grid for it as it would for automatic bounds (margin, cell
+size or resolution, memory budget); every frame is then baked with that grid as explicit bounds
+and cell counts, which make_grid reproduces exactly (for Scene bounds with a resolution this is
+`auto_grid_bounds`: the box of engine.grid.grid_for(union, None, resolution)). The report's plan
+shows the bounds and resolution decisions made here in place of the engine's "set in the
+settings". When a sequence already exists and its stored grid (scene["lpv_sequence_bounds"])
+still holds the new frames with the auto rule's margin, it is kept so the earlier frames stay in
+the sequence.
+
+Nothing to bake. A frame with no light to bounce (planner.NothingToBake: every surface the sun
+reaches is black; or extract finds no sun with any strength: a sun keyed to strength 0 at night,
+or hidden) does not stop a sequence: the frame gets an all-black volume on the sequence's grid
+(its entry's action is "empty", with the reason) and the report warns, naming the frames. A bake
+of one frame raises the error instead, so the button shows it; bake on render writes the black
+frame too (the render must not show the last frame's light).
 
 Bake on render. A render_pre handler: Blender calls render_pre for a still (F12, -f) and for every
 frame of an animation (Ctrl F12, -a), after it has set scene.frame_current to the frame and before
@@ -45,23 +61,25 @@ import logging
 import os
 import threading
 import time
-from pathlib import Path
 from typing import Callable, Optional
 
 import bpy
 import numpy as np
 from bpy.app.handlers import persistent
 
-from ..engine import BakeCancelled, LightVolume, Settings, lookup
-from ..engine.grid import grid_for, make_grid
+from ..engine import BakeCancelled, LightVolume, Settings, lookup, planner
+from ..engine.cache import code_fingerprint
+from ..engine.grid import Grid, grid_for
+from ..engine.scene import SceneError
 from ..engine.volume import FORMAT_VERSION
 from . import extract, pipeline, writeback
+from .properties import AUTOMATIC_BOUNDS
 
 log = logging.getLogger(__name__)
 
 # Bump when anything that changes a bake's result changes outside the engine's own files
 # (extraction rules, how settings are resolved here).
-KEY_VERSION = 1
+KEY_VERSION = 2  # 2: automatic bounds bake with the sequence's grid as bounds and cell counts
 KEYS_PROPERTY = "lpv_frame_keys"
 BOUNDS_PROPERTY = "lpv_sequence_bounds"
 
@@ -100,33 +118,11 @@ def frame_list(scene) -> list[int]:
 # --- keys ----------------------------------------------------------------------------------------
 
 
-_engine_fingerprint: Optional[str] = None
-
-
-def engine_fingerprint() -> str:
-    """sha256 of the engine's Python files and the GPU shaders: a code change invalidates keys."""
-    global _engine_fingerprint
-    if _engine_fingerprint is None:
-        digest = hashlib.sha256()
-        package = Path(__file__).resolve().parents[1]  # addon/
-        sources = sorted((package / "engine").glob("*.py"))
-        for shaders in (package / "shaders", package.parent / "shaders"):
-            if shaders.is_dir():
-                sources += sorted(p for p in shaders.iterdir() if p.is_file())
-        for path in sources:
-            if path.name == "bench.py":
-                continue
-            digest.update(path.name.encode())
-            digest.update(path.read_bytes())
-        _engine_fingerprint = digest.hexdigest()
-    return _engine_fingerprint
-
-
 def frame_key(extraction: extract.Extraction, settings: Settings) -> str:
     """Content hash of one frame's engine inputs: triangles, albedo, suns, every Settings field
     (bounds included), the volume format version and the engine's code."""
     digest = hashlib.sha256()
-    digest.update(f"lpv-frame-key {KEY_VERSION} format {FORMAT_VERSION} engine {engine_fingerprint()}\n".encode())
+    digest.update(f"lpv-frame-key {KEY_VERSION} format {FORMAT_VERSION} engine {code_fingerprint()}\n".encode())
     scene = extraction.scene
     for name, array in (("triangles", scene.triangles), ("albedo", scene.albedo)):
         array = np.ascontiguousarray(array, dtype=np.float32)
@@ -150,10 +146,9 @@ def auto_grid_bounds(lower, upper, resolution) -> tuple:
     return tuple(float(v) for v in grid.origin), tuple(float(v) for v in grid.upper)
 
 
-def _holds(bounds, resolution, lower, upper) -> bool:
-    """Whether a sequence grid (explicit bounds) keeps the box [lower, upper] inside with the auto
-    rule's margin (half a cell on every side)."""
-    grid = make_grid(bounds[0], bounds[1], resolution)
+def _holds(grid: Grid, lower, upper) -> bool:
+    """Whether a sequence grid keeps the box [lower, upper] inside with the auto rule's margin
+    (half a cell on every side)."""
     margin = 0.5 * grid.cell_size * (1.0 - 1e-6)
     return bool(np.all(np.asarray(lower) >= np.asarray(grid.origin) + margin)
                 and np.all(np.asarray(upper) <= np.asarray(grid.upper) - margin))
@@ -191,6 +186,52 @@ def forget(scene) -> None:
 
 def _sequence_frames() -> list[int]:
     return writeback._group_frames(writeback._existing(bpy.data.node_groups, writeback.NODE_GROUP_NAME))
+
+
+def _engine_backend_name(settings: Settings) -> str:
+    # The grid's memory estimate (cell size mode) depends on the backend; 'auto' is taken as the
+    # CPU's without creating a GPU context just to size the grid.
+    return "gpu" if settings.backend == "gpu" else "cpu"
+
+
+def engine_grid(settings: Settings, scene) -> Grid:
+    """The grid the engine bakes for explicit `settings.bounds` (as planner.plan sizes it)."""
+    lower, upper = (np.asarray(b, dtype=np.float64) for b in settings.bounds)
+    if settings.cell_size is None:
+        return grid_for((lower, upper), (lower, upper), settings.resolution)
+    return planner.grid_decision(lower, upper, False, scene, settings, _engine_backend_name(settings))[0]
+
+
+def frame_region(scene, settings: Settings) -> tuple[np.ndarray, np.ndarray, dict]:
+    """What automatic bounds cover at one frame, before the grid's margin: (lower, upper, the
+    plan's bounds decision as JSON). Raises planner.NothingToBake (Lit Surfaces: the planner's
+    reasons; any rule: a sun without strength)."""
+    # Only the bounds are wanted: occlusion set and no convergence skip the other analyses.
+    quick = dataclasses.replace(settings, occlusion=True, converge_fraction=0.0)
+    plan = planner.plan(scene, quick, _engine_backend_name(settings))
+    decision = next(d for d in plan.decisions if d.name == "bounds")
+    lower, upper = (np.asarray(v, dtype=np.float64) for v in decision.value)
+    return lower, upper, decision.to_json()
+
+
+# What extract.extract raises for a frame without light (its sun keyed to strength 0, or hidden).
+# These are SceneErrors, not planner.NothingToBake: matched by their opening words.
+NO_LIGHT_MESSAGES = ("Every sun lamp has strength 0", "The scene has no sun lamp")
+
+
+def no_light(exc: BaseException) -> bool:
+    """Whether a bake failed because the frame has no light to bounce (NothingToBake, or the
+    extraction found no sun with any strength)."""
+    return isinstance(exc, planner.NothingToBake) or (isinstance(exc, SceneError) and str(exc).startswith(NO_LIGHT_MESSAGES))
+
+
+def empty_volume(grid: Grid, message: str) -> LightVolume:
+    """The all-black volume of a frame with nothing to bake."""
+    stats = {"backend": "none", "device": "nothing to bake", "grid": grid.to_json(), "cells": grid.cell_count,
+             "iterations": 0, "seconds": {"total": 0.0}, "reused": [],
+             "plan": [{"decision": "nothing to bake", "value": True, "reason": message, "automatic": True}],
+             "flux": {"injected": [0.0, 0.0, 0.0], "occluded": [0.0, 0.0, 0.0], "left_grid": [0.0, 0.0, 0.0]}}
+    return LightVolume(grid, np.zeros((3, 4) + grid.shape_zyx, dtype=np.float32), stats)
 
 
 # --- scene access --------------------------------------------------------------------------------
@@ -251,7 +292,14 @@ class BakeRun:
         self.entries: list[dict] = []
         self.volumes: dict[str, tuple[int, LightVolume]] = {}  # key -> (frame, volume) of this call
         self.keys = stored_keys(scene)
-        self.bounds: Optional[tuple] = None  # the sequence's explicit bounds when bounds come from the scene
+        self.bounds: Optional[tuple] = None  # the sequence grid's box when the bounds are automatic
+        self.grid: Optional[Grid] = None  # the sequence's grid when the bounds are automatic
+        self.grid_decisions: dict[int, list[dict]] = {}  # per frame: the plan decisions made here
+        self.nothing: dict[int, str] = {}  # frames the planner found nothing to bake in, and why
+        self._sizing: Optional[dict] = None  # what the sequence grid was sized with (_sizing)
+        self._object_names: list[str] = []  # of the last frame read: a frame without light keeps their materials' light
+        # Frames with nothing to bake get a black volume (module docstring); a one-frame bake raises.
+        self.black_when_nothing = len(self.frames) > 1
         self.last_report: Optional[dict] = None
         # What the last-bake box shows while no frame of this run has been written (every frame
         # up to date): the report of the bake that is in the file.
@@ -264,27 +312,87 @@ class BakeRun:
         self._prepared = False
         self.force_frame_set = False  # bake on render: evaluate the frame as the render will
 
-    # The sequence's grid (Scene bounds): union of the grid frames' boxes, or the stored bounds.
+    # The sequence's grid (automatic bounds): union of the grid frames' boxes, or the stored grid.
     def _resolve_bounds(self) -> None:
         self._prepared = True
-        if "bounds" in self.overrides or self.scene.lpv.bounds_mode != "SCENE":
+        if "bounds" in self.overrides or self.scene.lpv.bounds_mode not in AUTOMATIC_BOUNDS:
             return
-        resolution = None
-        lower = upper = None
+        regions: dict[int, tuple] = {}
+        boxes = []
+        settings = scene = None
         for frame in self.grid_frames:
             self._check_cancel()
-            job = pipeline.prepare(self.scene, _go_to(self.scene, frame, self.force_frame_set), self.overrides or None)
-            lo, hi = job.extraction.scene.bounds()
-            lower = lo if lower is None else np.minimum(lower, lo)
-            upper = hi if upper is None else np.maximum(upper, hi)
-            resolution = job.settings.resolution
-        stored = _stored_json(self.scene, BOUNDS_PROPERTY, None)
-        others = set(_sequence_frames()) - set(self.frames)
-        if (stored and others and stored.get("resolution") == _jsonable_resolution(resolution)
-                and _holds(stored["bounds"], resolution, lower, upper)):
-            self.bounds = (tuple(stored["bounds"][0]), tuple(stored["bounds"][1]))
+            try:
+                job = pipeline.prepare(self.scene, _go_to(self.scene, frame, self.force_frame_set), self.overrides or None)
+            except SceneError as exc:
+                if not (self.black_when_nothing and no_light(exc)):
+                    raise
+                self.nothing[frame] = str(exc)
+                continue
+            settings, scene = job.settings, job.extraction.scene
+            self._object_names = job.extraction.object_names
+            boxes.append(scene.bounds())
+            try:
+                regions[frame] = frame_region(scene, settings)
+            except planner.NothingToBake as exc:
+                if not self.black_when_nothing:
+                    raise
+                self.nothing[frame] = str(exc)
+        if regions:
+            lower = np.min([r[0] for r in regions.values()], axis=0)
+            upper = np.max([r[1] for r in regions.values()], axis=0)
+        elif len(self.frames) == 1 and self.black_when_nothing and boxes:  # bake on render: a black frame
+            lower, upper = np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0)
+        elif len(self.frames) == 1 and self.black_when_nothing and self._known_grid() is not None:
+            self.grid = self._known_grid()  # no extraction at all: the sequence's grid in the file
+            self.bounds = (tuple(self.grid.origin), tuple(self.grid.upper))
+            return
         else:
-            self.bounds = auto_grid_bounds(lower, upper, resolution)
+            first = min(self.nothing)
+            raise planner.NothingToBake(f"nothing to bake on frames {_ranges(sorted(self.nothing))} "
+                                        f"(frame {first}: {self.nothing[first]})")
+        sizing = self._sizing = _sizing(settings)
+        stored = _stored_json(self.scene, BOUNDS_PROPERTY, None)
+        others = sorted(set(_sequence_frames()) - set(self.frames))
+        kept = None
+        if stored and others and stored.get("sizing") == sizing and "grid" in stored:
+            candidate = Grid.from_json(stored["grid"])
+            if _holds(candidate, lower, upper):
+                kept = candidate
+        if kept is not None:
+            self.grid = kept
+            resolution = {"decision": "resolution", "value": list(kept.dims), "automatic": True,
+                          "reason": f"kept from the baked sequence (frames {_ranges(others)}), whose grid holds these frames"}
+        else:
+            self.grid, decision = planner.grid_decision(lower, upper, True, scene, settings, _engine_backend_name(settings))
+            resolution = decision.to_json()
+        self.bounds = (tuple(self.grid.origin), tuple(self.grid.upper))
+        several = len(self.grid_frames) > 1
+        for frame in self.grid_frames:
+            if frame in regions:
+                bounds = dict(regions[frame][2])
+            else:
+                bounds = {"decision": "bounds", "value": [lower.tolist(), upper.tolist()], "automatic": False,
+                          "reason": "nothing to bake at this frame: the sequence's box"}
+            if kept is not None:
+                bounds["value"] = [list(kept.origin), list(kept.upper)]
+                bounds["reason"] += f"; the baked sequence's volume (frames {_ranges(others)}) holds it and is kept"
+            elif several:
+                bounds["value"] = [lower.tolist(), upper.tolist()]
+                bounds["reason"] += f"; widened to the union over frames {_ranges(self.grid_frames)}, one grid for the sequence"
+            self.grid_decisions[frame] = [bounds, resolution]
+
+    def _prepare_frame(self, frame: int) -> pipeline.BakeJob:
+        """The frame's job, with the sequence's grid as explicit bounds and cell counts."""
+        job = pipeline.prepare(self.scene, _go_to(self.scene, frame, self.force_frame_set), self.overrides or None)
+        if self.grid is not None and job.settings.bounds is None:
+            # The frame's focus planes went into the sequence's bounds; with bounds given the engine
+            # does not read them, and they must not make a camera move a different key.
+            job.settings = dataclasses.replace(job.settings, bounds=self.bounds, resolution=tuple(self.grid.dims),
+                                               cell_size=None, focus_planes=None)
+            job.decisions = self.grid_decisions.get(frame, [])
+        self._object_names = job.extraction.object_names
+        return job
 
     def _check_cancel(self) -> None:
         if self.should_cancel is not None and self.should_cancel():
@@ -336,13 +444,21 @@ class BakeRun:
 
     def _start(self, frame: int) -> None:
         self._report_progress(f"frame {frame}", 0.0)
-        job = pipeline.prepare(self.scene, _go_to(self.scene, frame, self.force_frame_set), self.overrides or None)
-        if job.settings.bounds is None:
-            job.settings = dataclasses.replace(job.settings, bounds=self.bounds)
+        try:
+            job = self._prepare_frame(frame)
+        except SceneError as exc:
+            grid = self._known_grid() if self.black_when_nothing and no_light(exc) else None
+            if grid is None:
+                raise
+            self._start_without_light(frame, str(exc), grid)
+            return
         key = frame_key(job.extraction, job.settings)
         started = time.perf_counter()
         if self._is_current(frame, key):
             self._done(frame, {"frame": frame, "action": "kept", "key": key, "seconds": 0.0})
+            return
+        if frame in self.nothing:
+            self._write_empty(job, key, self.nothing[frame], started)
             return
         if key in self.volumes:
             source, volume = self.volumes[key]
@@ -350,7 +466,7 @@ class BakeRun:
             return
         source = next((f for f, k in self.keys.items() if k == key and f != frame and self._files_exist(f)), None)
         if source is not None:
-            volume = self._read_back(source, job.settings)
+            volume = self._read_back(source, job)
             if volume is not None:
                 self.volumes[key] = (source, volume)
                 self._write(job, key, volume, {"action": "reused", "from_frame": source}, started)
@@ -364,9 +480,48 @@ class BakeRun:
 
     def _collect(self) -> None:
         pending, self.pending = self.pending, None
-        volume = pending.future.result()
+        try:
+            volume = pending.future.result()
+        except planner.NothingToBake as exc:
+            if not self.black_when_nothing:
+                raise
+            self._write_empty(pending.job, pending.key, str(exc), pending.started)
+            return
         self.volumes[pending.key] = (pending.frame, volume)
-        self._write(pending.job, pending.key, volume, {"action": "baked"}, pending.started)
+        self._write(pending.job, pending.key, volume, {"action": "baked", "reused_stages": list(volume.stats.get("reused", []))},
+                    pending.started)
+
+    def _write_empty(self, job, key: str, message: str, started: float, grid: Optional[Grid] = None) -> None:
+        if grid is None:
+            sequence = self.grid is not None and job.settings.bounds == self.bounds
+            grid = self.grid if sequence else engine_grid(job.settings, job.extraction.scene)
+        log.warning("LPV: frame %d has nothing to bake (%s); its light volume is black", job.frame, message)
+        self._write(job, key, empty_volume(grid, message), {"action": "empty", "reason": message}, started)
+
+    def _start_without_light(self, frame: int, message: str, grid: Grid) -> None:
+        """A frame whose extraction found no light (no sun with any strength): a black volume on
+        `grid`, keyed by the message and the grid (nothing else of the frame can change it)."""
+        started = time.perf_counter()
+        key = _no_light_key(message, grid)
+        if self._is_current(frame, key):
+            self._done(frame, {"frame": frame, "action": "kept", "key": key, "seconds": 0.0})
+            return
+        extraction = extract.Extraction(scene=None, object_names=list(self._object_names), triangle_count=0,
+                                        bounds=(np.zeros(3), np.zeros(3)), sun_names=[], warnings=[])
+        job = pipeline.BakeJob(self.scene.name, frame, extraction, None, None, self.grid_decisions.get(frame, []))
+        self._write_empty(job, key, message, started, grid)
+
+    def _known_grid(self) -> Optional[Grid]:
+        """The grid a frame without light shares: the sequence's (automatic bounds), else that of
+        the last frame this run wrote, else that of the sequence in the file."""
+        if self.grid is not None:
+            return self.grid
+        if self.last_report and self.last_report.get("grid"):
+            return Grid.from_json(self.last_report["grid"])
+        group = writeback._existing(bpy.data.node_groups, writeback.NODE_GROUP_NAME)
+        if group is not None and "lpv_dims" in group:
+            return Grid(tuple(group["lpv_grid_origin"]), float(group["lpv_cell_size"]), tuple(int(n) for n in group["lpv_dims"]))
+        return None
 
     def _write(self, job, key: str, volume: LightVolume, entry: dict, started: float) -> None:
         # write_back's sequence logic is by frame number; the job's frame is the scene's frame.
@@ -379,9 +534,9 @@ class BakeRun:
         self.keys = {f: k for f, k in self.keys.items() if f in sequence}
         self.keys[job.frame] = key
         _store_keys(self.scene, self.keys)
-        if self.bounds is not None:
+        if self.grid is not None and self._sizing is not None:
             self.scene[BOUNDS_PROPERTY] = json.dumps({"bounds": [list(self.bounds[0]), list(self.bounds[1])],
-                                                       "resolution": _jsonable_resolution(job.settings.resolution)})
+                                                       "grid": self.grid.to_json(), "sizing": self._sizing})
         self._done(job.frame, {"frame": job.frame, **entry, "key": key, "seconds": time.perf_counter() - started,
                                "engine_seconds": volume.stats.get("seconds", {}).get("total", 0.0) if entry["action"] == "baked" else 0.0})
 
@@ -402,11 +557,12 @@ class BakeRun:
         names = writeback.frame_file_names(frame, generation)
         return all(os.path.isfile(os.path.join(directory, name)) for name in names.values())
 
-    def _read_back(self, frame: int, settings: Settings) -> Optional[LightVolume]:
+    def _read_back(self, frame: int, job: pipeline.BakeJob) -> Optional[LightVolume]:
         """The volume of an earlier bake of `frame` from its EXR files (radiance SH back to
         intensity SH), for a frame whose key is the same."""
+        settings = job.settings
         try:
-            grid = make_grid(settings.bounds[0], settings.bounds[1], settings.resolution)
+            grid = engine_grid(settings, job.extraction.scene)
             layout = writeback.AtlasLayout.for_grid(grid)
             directory = writeback.output_directory(self.scene)
             names = writeback.frame_file_names(frame, 0)
@@ -431,11 +587,14 @@ class BakeRun:
 
     @property
     def report(self) -> dict:
-        counts = {action: sum(1 for e in self.entries if e["action"] == action) for action in ("baked", "reused", "kept")}
+        counts = {action: sum(1 for e in self.entries if e["action"] == action) for action in ("baked", "reused", "kept", "empty")}
         total = len(self.frames)
-        parts = [f"{counts['baked']} baked", f"{counts['reused']} reused"]
+        cached = sum(1 for e in self.entries if e.get("reused_stages") == ["volume"])
+        parts = [f"{counts['baked']} baked" + (f" ({cached} from the stage cache)" if cached else ""), f"{counts['reused']} reused"]
         if counts["kept"]:
             parts.append(f"{counts['kept']} already up to date")
+        if counts["empty"]:
+            parts.append(f"{counts['empty']} with nothing to bake")
         summary = f"{total} frame{'s' if total != 1 else ''}: " + ", ".join(parts)
         if len(self.entries) < total:
             summary += f" ({total - len(self.entries)} not done)"
@@ -447,11 +606,29 @@ class BakeRun:
             "summary": summary,
             "sequence_bounds": [list(self.bounds[0]), list(self.bounds[1])] if self.bounds else None,
         })
-        base["warnings"] = list(base.get("warnings", [])) + self.warnings
+        empty: dict[str, list[int]] = {}
+        for entry in self.entries:
+            if entry["action"] == "empty":
+                empty.setdefault(entry["reason"], []).append(entry["frame"])
+        nothing = [f"nothing to bake on frame{'s' if len(f) > 1 else ''} {_ranges(f)} ({reason}): "
+                   f"{'their light volumes are' if len(f) > 1 else 'its light volume is'} black" for reason, f in empty.items()]
+        base["warnings"] = [w for w in base.get("warnings", []) if not w.startswith("nothing to bake on frame")] + self.warnings + nothing
         return base
 
     def _store_report(self) -> None:
         self.scene.lpv.last_report = json.dumps(pipeline._jsonable(self.report))
+
+
+def _no_light_key(message: str, grid: Grid) -> str:
+    """The key of a frame without light: its black volume depends on nothing but the grid."""
+    text = f"lpv-no-light {KEY_VERSION} {code_fingerprint()} {message} {json.dumps(grid.to_json(), sort_keys=True)}"
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _sizing(settings: Settings) -> dict:
+    """What a stored sequence grid must have been sized with to be kept."""
+    return {"rule": settings.bounds_rule, "resolution": _jsonable_resolution(settings.resolution),
+            "cell_size": settings.cell_size}
 
 
 def _jsonable_resolution(resolution):
@@ -487,11 +664,16 @@ def is_up_to_date(scene, frame: int, force_frame_set: bool = False) -> bool:
     it is now at that frame. Moves the scene to `frame` to read it, then back."""
     run = BakeRun(scene, [frame])
     run.force_frame_set = force_frame_set
+    run.black_when_nothing = True  # as ensure_frame bakes it
     try:
         run._resolve_bounds()
-        job = pipeline.prepare(scene, _go_to(scene, frame, force_frame_set))
-        if job.settings.bounds is None:
-            job.settings = dataclasses.replace(job.settings, bounds=run.bounds)
+        try:
+            job = run._prepare_frame(frame)
+        except SceneError as exc:
+            grid = run._known_grid() if no_light(exc) else None
+            if grid is None:
+                raise
+            return run._is_current(frame, _no_light_key(str(exc), grid))
         return run._is_current(frame, frame_key(job.extraction, job.settings))
     finally:
         run._restore_frame()
@@ -502,6 +684,7 @@ def ensure_frame(scene, frame: int, force_frame_set: bool = False) -> bool:
     is one); returns whether it baked or wrote anything (False: it was up to date)."""
     run = BakeRun(scene, [frame])
     run.force_frame_set = force_frame_set
+    run.black_when_nothing = True  # the render must not show the last frame's light
     return run.run()["frames"][0]["action"] != "kept"
 
 

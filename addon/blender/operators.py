@@ -134,7 +134,7 @@ class LPV_OT_bake(bpy.types.Operator):
 
 def _done_message(report: dict) -> str:
     totals = report.get("totals", {})
-    if totals and not totals.get("baked") and not totals.get("reused"):
+    if totals and not totals.get("baked") and not totals.get("reused") and not totals.get("empty"):
         return f"LPV is up to date, nothing baked ({report.get('summary', '')})"
     line = "Baked LPV: " + pipeline.summary_line(report)
     if len(report.get("frames_requested", [])) > 1:
@@ -166,8 +166,26 @@ class LPV_OT_clear(bpy.types.Operator):
         return {"FINISHED"}
 
 
+# What the Auto preset sets: the planner's settings (engine.settings.PLANNED) in scene.lpv's terms.
+# Explicit bounds (Object, Manual) are the artist's and stay; Scene bounds become Lit Surfaces.
+def planned_properties() -> dict:
+    from ..engine.settings import AUTO, PLANNED, Settings
+
+    return {
+        "resolution": PLANNED["resolution"],
+        "use_cell_size": False,
+        "iterations": PLANNED["iterations"],
+        "converge": PLANNED["converge_fraction"] > 0.0,
+        "converge_fraction": PLANNED["converge_fraction"] or 0.01,
+        "rsm_size_auto": PLANNED["rsm_size"] == AUTO,
+        "occlusion": {AUTO: "AUTO", True: "ON", False: "OFF"}[PLANNED["occlusion"]],
+        "bounces_auto": PLANNED["bounces"] == AUTO,
+        "bounce_threshold": Settings.bounce_threshold,  # the dataclass default
+    }
+
+
 class LPV_OT_apply_preset(bpy.types.Operator):
-    """Set resolution, iterations and shadow map size to a measured quality preset"""
+    """Set the bake to a measured quality preset (fixed resolution, iterations and shadow map size), or back to Auto (the planner decides from the scene)"""
 
     bl_idname = "lpv.apply_preset"
     bl_label = "LPV Quality Preset"
@@ -176,6 +194,8 @@ class LPV_OT_apply_preset(bpy.types.Operator):
     preset: bpy.props.EnumProperty(
         name="Preset",
         items=[
+            ("auto", "Auto", "The planner's settings: shadow map size, occlusion and bounces decided from the scene, "
+                             "propagation until converged"),
             ("preview", "Preview", "Fastest: for blocking out light"),
             ("balanced", "Balanced", "The measured error of Final at a fraction of its time on most scenes"),
             ("final", "Final", "The lowest measured error against Cycles on the sample scenes"),
@@ -186,8 +206,17 @@ class LPV_OT_apply_preset(bpy.types.Operator):
     def execute(self, context):
         from ..engine.settings import PRESETS
 
-        values = PRESETS[self.preset]
         settings = context.scene.lpv
+        if self.preset == "auto":
+            values = planned_properties()
+            if settings.bounds_mode == "SCENE":
+                values["bounds_mode"] = "LIT"
+        else:
+            # A preset is a fixed bake, the one the accuracy tool measured: its numbers are what
+            # runs (no automatic shadow map size, every iteration propagated, the geometry volume
+            # built, one bounce).
+            values = {**PRESETS[self.preset], "use_cell_size": False, "rsm_size_auto": False, "converge": False,
+                      "occlusion": "ON", "bounces_auto": False, "bounces": 1}
         for name, value in values.items():
             setattr(settings, name, value)
         self.report({"INFO"}, f"LPV preset {self.preset}: " + ", ".join(f"{k} {v}" for k, v in values.items()))

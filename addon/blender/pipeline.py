@@ -6,6 +6,10 @@
     finish()     on the main thread: write the volume back into Blender (writeback.py) and keep
                  the report in scene.lpv.last_report
 
+The engine keeps its stage results (shadow maps and injection, geometry volume, finished volume) in
+a StageCache in the `cache` folder inside the output folder (writeback.output_directory), so a bake
+whose inputs did not change, in this session or a later one, reuses them (engine/cache.py).
+
 Nothing here changes the user's file before finish(), and finish() is transactional, so a bake
 that fails or is cancelled at any point leaves the file as it was."""
 
@@ -15,11 +19,19 @@ import concurrent.futures
 import dataclasses
 import json
 import logging
+import os
 import time
 from typing import Callable, Optional
 
+import numpy as np
+
 from ..engine import LightVolume, Settings, bake
+from ..engine.cache import StageCache
+from ..engine.scene import SceneError
 from . import extract, writeback
+from .properties import AUTOMATIC_BOUNDS
+
+CACHE_FOLDER = "cache"  # the engine's stage cache, inside the output folder
 
 log = logging.getLogger(__name__)
 
@@ -48,20 +60,82 @@ class BakeJob:
     frame: int
     extraction: extract.Extraction
     settings: Settings
+    cache_dir: Optional[str] = None  # the engine's StageCache folder; None: no cache
+    # Plan decisions made for the engine before it ran (a frame sequence resolves the bounds and
+    # the grid of all its frames): they replace the engine's decisions of the same name in the report.
+    decisions: list = dataclasses.field(default_factory=list)
 
 
 def prepare(scene, depsgraph, overrides: Optional[dict] = None) -> BakeJob:
     """Read the scene; raise SceneError/ValueError with a readable message if it cannot bake.
     `overrides` replace Settings fields (the scripting API) without touching scene.lpv."""
     extraction = extract.extract(depsgraph)
-    bounds = extract.volume_bounds(scene.lpv, extraction)
-    settings = scene.lpv.to_engine_settings(bounds)
     if overrides:
         unknown = set(overrides) - {f.name for f in dataclasses.fields(Settings)}
         if unknown:
             raise ValueError(f"unknown bake settings: {', '.join(sorted(unknown))}")
+    lpv = scene.lpv
+    bounds = None if lpv.bounds_mode in AUTOMATIC_BOUNDS else extract.volume_bounds(lpv, extraction)
+    if overrides and overrides.get("bounds") is not None:
+        bounds = overrides["bounds"]  # no camera needed for Limit to Camera: the box is given
+    settings = lpv.to_engine_settings(bounds, depsgraph)
+    if overrides:
         settings = dataclasses.replace(settings, **overrides)
-    return BakeJob(scene.name, scene.frame_current, extraction, settings)
+    return BakeJob(scene.name, scene.frame_current, extraction, settings, cache_directory(scene))
+
+
+def cache_directory(scene) -> str:
+    """The engine's stage cache: the `cache` folder inside the output folder."""
+    return os.path.join(writeback.output_directory(scene), CACHE_FOLDER)
+
+
+def camera_focus_planes(scene, depsgraph=None) -> Optional[tuple]:
+    """The active camera's view frustum as Settings.focus_planes: half-spaces (a, b, c, d), inside
+    where a x + b y + c z + d >= 0. Left, right, top and bottom pass through the camera position
+    and the edges of camera.view_frame (its frame at the scene's render aspect and shift; for an
+    orthographic camera they are parallel to the view direction), near and far are the clip
+    distances. The camera is read evaluated (animation, constraints) from `depsgraph`, or else from
+    the scene's own. A panoramic camera sees all around: None (no limit). Raises SceneError
+    without a camera."""
+    import bpy
+
+    camera = scene.camera
+    if camera is None or camera.type != "CAMERA":
+        raise SceneError("Limit to Camera is on but the scene has no active camera: set Scene > Camera, or turn the limit off")
+    if depsgraph is None:
+        if bpy.context.scene == scene and bpy.context.view_layer is not None:
+            depsgraph = bpy.context.evaluated_depsgraph_get()
+        else:
+            depsgraph = scene.view_layers[0].depsgraph
+            depsgraph.update()
+    camera = camera.evaluated_get(depsgraph)
+    data = camera.data
+    if data.type == "PANO":
+        return None
+    matrix = camera.matrix_world.normalized()  # the view ignores the object's scale
+    apex = np.asarray(matrix.translation, dtype=np.float64)
+    rotation = np.asarray(matrix.to_3x3(), dtype=np.float64)
+    forward = rotation @ np.array([0.0, 0.0, -1.0])
+    forward /= np.linalg.norm(forward)
+    corners = [np.asarray(matrix @ corner, dtype=np.float64) for corner in data.view_frame(scene=scene)]
+    inside = np.mean(corners, axis=0)  # the frame's centre: inside every side plane
+    planes = []
+    for a, b in zip(corners, corners[1:] + corners[:1]):
+        if data.type == "ORTHO":
+            normal = np.cross(b - a, forward)
+        else:
+            normal = np.cross(a - apex, b - apex)
+        length = np.linalg.norm(normal)
+        if length < 1e-12:
+            continue
+        normal /= length
+        d = -float(normal @ a)
+        if normal @ inside + d < 0.0:
+            normal, d = -normal, -d
+        planes.append((*normal, d))
+    planes.append((*forward, -float(forward @ apex) - float(data.clip_start)))
+    planes.append((*(-forward), float(forward @ apex) + float(data.clip_end)))
+    return tuple(tuple(float(v) for v in plane) for plane in planes)
 
 
 def run_engine(
@@ -69,17 +143,21 @@ def run_engine(
     progress: Optional[Callable[[str, float], None]] = None,
     should_cancel: Optional[Callable[[], bool]] = None,
 ) -> concurrent.futures.Future:
-    """Start the engine bake on the worker thread; the future's result is the LightVolume."""
-    return worker().submit(bake, job.extraction.scene, job.settings, progress, should_cancel)
+    """Start the engine bake on the worker thread; the future's result is the LightVolume. The
+    engine reuses and fills the stage cache in job.cache_dir."""
+    cache = StageCache(job.cache_dir) if job.cache_dir else None
+    return worker().submit(bake, job.extraction.scene, job.settings, progress, should_cancel, cache)
 
 
-def finish(scene, job: BakeJob, volume: LightVolume) -> dict:
-    """Write the volume back and record the report; returns the report."""
+def finish(scene, job: BakeJob, volume: LightVolume, write_volume: bool = True) -> dict:
+    """Write the volume back and record the report; returns the report. write_volume=False keeps
+    the OpenVDB file and Volume object as they are (writeback.write_back)."""
     start = time.perf_counter()
-    files = writeback.write_back(scene, volume, job.frame, job.extraction.object_names)
+    files = writeback.write_back(scene, volume, job.frame, job.extraction.object_names, write_volume=write_volume)
     # The engine's stats first: its "suns" is a count, the report's is the suns' names.
     report = {
         **volume.stats,
+        "plan": with_decisions(volume.stats.get("plan", []), job.decisions),
         "frame": job.frame,
         "objects": len(job.extraction.object_names),
         "triangles": job.extraction.triangle_count,
@@ -92,6 +170,14 @@ def finish(scene, job: BakeJob, volume: LightVolume) -> dict:
     scene.lpv.last_report = json.dumps(report)
     log.info("LPV bake of %s frame %d: %s", scene.name, job.frame, summary_line(report))
     return report
+
+
+def with_decisions(plan: list, decisions: list) -> list:
+    """The engine's plan (stats["plan"]) with the decisions made before it ran in place of its
+    own of the same name (the engine saw them as "set in the settings")."""
+    replace = {d["decision"]: d for d in decisions}
+    out = [replace.pop(d.get("decision"), d) for d in plan]
+    return list(replace.values()) + out
 
 
 def bake_scene(scene, depsgraph, overrides: Optional[dict] = None, progress=None, should_cancel=None) -> LightVolume:

@@ -66,22 +66,28 @@ def refinement_steps(lpv_settings) -> list[dict]:
     the final one is capped too, so no step costs more than the final bake.
 
     Iterations double with the resolution, so every step propagates light about as far (in metres)
-    as the one before. Returns override dicts for pipeline.bake_scene / Settings fields."""
-    final = {
-        "resolution": int(lpv_settings.resolution),
-        "iterations": int(lpv_settings.iterations),
-        "rsm_size": int(lpv_settings.rsm_size),
-    }
+    as the one before. With an automatic shadow map size every step has rsm_size 'auto' (the
+    planner sizes it to the step's cells; preview_rsm_size is not used). With Use Cell Size the
+    final cell count is the planner's: the preview step (cell_size None) is followed by the final
+    settings at once. Returns override dicts for pipeline.bake_scene / Settings fields."""
+    rsm_auto = bool(getattr(lpv_settings, "rsm_size_auto", False))
+    final = {"resolution": int(lpv_settings.resolution), "iterations": int(lpv_settings.iterations)}
     current = {
         "resolution": min(int(lpv_settings.preview_resolution), final["resolution"]),
         "iterations": min(int(lpv_settings.preview_iterations), final["iterations"]),
-        "rsm_size": min(int(lpv_settings.preview_rsm_size), final["rsm_size"]),
     }
+    if not rsm_auto:
+        final["rsm_size"] = int(lpv_settings.rsm_size)
+        current["rsm_size"] = min(int(lpv_settings.preview_rsm_size), final["rsm_size"])
+    extra = {"rsm_size": "auto"} if rsm_auto else {}
+    if getattr(lpv_settings, "use_cell_size", False):
+        preview = {**current, "resolution": int(lpv_settings.preview_resolution), "cell_size": None, **extra}
+        return [preview, {**final, "cell_size": float(lpv_settings.cell_size), **extra}]
     steps = [dict(current)]
     while current != final:
         current = {key: min(final[key], max(1, 2 * value)) for key, value in current.items()}
         steps.append(dict(current))
-    return steps
+    return [{**step, **extra} for step in steps]
 
 
 # --- signature ----------------------------------------------------------------------------------
@@ -243,7 +249,19 @@ def scene_signature(scene, depsgraph, geometry: Optional[_GeometryCache] = None,
         entries.append(tuple(entry))
     geometry.forget_except(alive)
     entries.sort(key=lambda e: e[0])
-    return hash((_settings_key(lpv_settings), tuple(entries)))
+    return hash((_settings_key(lpv_settings), tuple(entries), _camera_key(scene, depsgraph)))
+
+
+def _camera_key(scene, depsgraph):
+    """Cameras are ignored, except with Lit Surfaces limited to the camera: then its frustum is
+    part of what the bake reads (or the error that there is no camera)."""
+    lpv_settings = scene.lpv
+    if lpv_settings.bounds_mode != "LIT" or not lpv_settings.limit_to_camera:
+        return None
+    try:
+        return pipeline.camera_focus_planes(scene, depsgraph)
+    except ValueError as exc:
+        return str(exc)
 
 
 
@@ -506,7 +524,9 @@ def _collect(scene, state: PreviewState, now: float) -> None:
     if cancel.is_set() or state.pending:
         return  # finished just as a change arrived: stale, not written
     started = time.perf_counter()
-    _write_back(scene, job, volume, f"{state.step + 1}/{len(state.steps)}")
+    # The VDB (the Volume object, a display aid) is written by the last step only: it is the
+    # write-back's costliest part and the lighting is in the images.
+    _write_back(scene, job, volume, f"{state.step + 1}/{len(state.steps)}", write_volume=state.step + 1 == len(state.steps))
     state.main_thread_seconds.append(time.perf_counter() - started)
     state.history.append(step)
     state.step += 1
@@ -518,11 +538,11 @@ def _collect(scene, state: PreviewState, now: float) -> None:
         state.job = None  # the extraction is not needed any more
 
 
-def _write_back(scene, job, volume, step_text: str) -> None:
+def _write_back(scene, job, volume, step_text: str, write_volume: bool = True) -> None:
     global _writing_back
     _writing_back = True
     try:
-        report = pipeline.finish(scene, job, volume)
+        report = pipeline.finish(scene, job, volume, write_volume=write_volume)
         report["auto_update_step"] = step_text
         scene.lpv.last_report = json.dumps(pipeline._jsonable(report))
         _refresh_viewport()
@@ -534,8 +554,8 @@ def _refresh_viewport() -> None:
     """Make Material Preview and Rendered viewports show the new light.
 
     write_back loads each frame's atlases into new image datablocks (check_existing=False) and
-    remaps the old images' users to them, rebuilds the node group and re-inserts it into the
-    materials; those are depsgraph ID updates, so EEVEE re-syncs the materials (and frees the old
+    remaps the old images' users to them (the node group is kept when its grid, frames and
+    intensity are unchanged, else rebuilt) and re-inserts it into the materials; those are depsgraph ID updates, so EEVEE re-syncs the materials (and frees the old
     GPU textures with the removed images) and Cycles' viewport restarts. A new image datablock has
     no cached pixels, so nothing stale can be drawn; an image that has cached pixels anyway (the
     EXR files are rewritten in place under the same names) is reloaded, and every image is tagged

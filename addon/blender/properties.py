@@ -1,7 +1,19 @@
 """Scene settings (`scene.lpv`) and the per-object exclusion toggle (`object.lpv_exclude`).
 
 Field names match the engine's Settings where they mean the same thing, so the scripting API's
-overrides and the panel speak one vocabulary (to_engine_settings is the only translation)."""
+overrides and the panel speak one vocabulary (to_engine_settings is the only translation).
+
+New scenes start with the planner's settings (engine.settings.PLANNED): bounds around the lit
+surfaces, shadow map size, occlusion and bounces decided from the scene, propagation stopped once
+converged (iterations is then the cap). Every such decision has a switch here that fixes it:
+
+    bounds_mode 'LIT' / 'SCENE'      Settings.bounds None, bounds_rule 'lit' / 'all'
+    limit_to_camera (LIT)            Settings.focus_planes: the active camera's frustum
+    use_cell_size, cell_size         Settings.cell_size (else None: resolution)
+    rsm_size_auto, rsm_size          Settings.rsm_size 'auto' or the int
+    occlusion 'AUTO' / 'ON' / 'OFF'  Settings.occlusion 'auto' / True / False
+    converge, converge_fraction      Settings.converge_fraction (0 when converge is off)
+    bounces_auto, bounces            Settings.bounces 'auto' or the int; bounce_threshold as is"""
 
 from __future__ import annotations
 
@@ -9,6 +21,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, PointerProperty, StringProperty
 
 from ..engine import Settings
+from ..engine.settings import AUTO, PLANNED
 
 BACKEND_ITEMS = [
     ("auto", "Auto", "GPU compute where an OpenGL 4.3 context can be created, otherwise numpy"),
@@ -16,11 +29,24 @@ BACKEND_ITEMS = [
     ("cpu", "CPU", "numpy; slower, runs everywhere"),
 ]
 
+# Explicit numbers: files saved before 'LIT' existed stored SCENE/OBJECT/MANUAL as 0/1/2.
 BOUNDS_ITEMS = [
-    ("SCENE", "Scene", "The bounding box of every baked object, with one cell to spare"),
-    ("OBJECT", "Object", "The bounding box of a chosen object (an empty or a cube that marks the volume)"),
-    ("MANUAL", "Manual", "Explicit minimum and maximum corners in world space"),
+    ("LIT", "Lit Surfaces",
+     "The surfaces that send or receive bounce light, decided from the scene (a large ground is cut to the part near what it lights)", 3),
+    ("SCENE", "Scene", "The bounding box of every baked object, with one cell to spare", 0),
+    ("OBJECT", "Object", "The bounding box of a chosen object (an empty or a cube that marks the volume)", 1),
+    ("MANUAL", "Manual", "Explicit minimum and maximum corners in world space", 2),
 ]
+# The bounds modes whose box the engine decides (Settings.bounds None), and the rule each uses.
+AUTOMATIC_BOUNDS = {"LIT": "lit", "SCENE": "all"}
+
+# Explicit numbers: files saved while occlusion was a checkbox stored it as 0/1 (off/on).
+OCCLUSION_ITEMS = [
+    ("AUTO", "Auto", "Build the geometry volume only where a surface can lie between a lit surface and one it lights", 2),
+    ("ON", "On", "Let geometry block bounce light while it propagates (stops light leaking through walls)", 1),
+    ("OFF", "Off", "No blocking: bounce light passes through geometry (faster)", 0),
+]
+OCCLUSION_TO_ENGINE = {"AUTO": AUTO, "ON": True, "OFF": False}
 
 FRAME_MODE_ITEMS = [
     ("CURRENT", "Current Frame", "Bake the current frame only"),
@@ -40,18 +66,57 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
     resolution: IntProperty(
         name="Resolution",
         description="Cells along the longest side of the volume (cells are cubes)",
-        default=32,
+        default=PLANNED["resolution"],
         min=1,
         soft_max=128,
         max=512,
     )
+    use_cell_size: BoolProperty(
+        name="Use Cell Size",
+        description="Size the cells in metres instead of counting them: the volume gets as many cells as its bounds need "
+                    "(coarsened when that would not fit the memory budget)",
+        default=False,
+    )
+    cell_size: FloatProperty(
+        name="Cell Size",
+        description="Side of one cell of the light volume, with Use Cell Size",
+        default=0.25,
+        min=0.001,
+        soft_min=0.01,
+        soft_max=2.0,
+        unit="LENGTH",
+        subtype="DISTANCE",
+    )
     iterations: IntProperty(
         name="Iterations",
-        description="Propagation steps: light travels one cell per step",
-        default=32,
+        description="Propagation steps: light travels one cell per step (with Converge, the most steps)",
+        default=PLANNED["iterations"],
         min=0,
         soft_max=128,
         max=10000,
+    )
+    converge: BoolProperty(
+        name="Converge",
+        description="Stop propagating once the light still to come is under Converge Fraction of the light baked "
+                    "(and once light has crossed the occupied cells); Iterations is then the most steps",
+        default=True,
+    )
+    converge_fraction: FloatProperty(
+        name="Converge Fraction",
+        description="With Converge: propagation stops once the flux still to come is below this fraction of the flux baked so far",
+        default=PLANNED["converge_fraction"],
+        min=0.0,
+        max=0.5,
+        soft_min=0.001,
+        soft_max=0.1,
+        precision=3,
+        step=0.1,
+        subtype="FACTOR",
+    )
+    rsm_size_auto: BoolProperty(
+        name="Auto Shadow Map Size",
+        description="Choose the shadow map size from the cell size (a few texels across each cell)",
+        default=PLANNED["rsm_size"] == AUTO,
     )
     rsm_size: IntProperty(
         name="Shadow Map Size",
@@ -60,10 +125,34 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
         min=16,
         max=8192,
     )
-    occlusion: BoolProperty(
+    occlusion: EnumProperty(
         name="Occlusion",
-        description="Let geometry block bounce light while it propagates (stops light leaking through walls)",
-        default=True,
+        description="Whether geometry blocks bounce light while it propagates (stops light leaking through walls)",
+        items=OCCLUSION_ITEMS,
+        default="AUTO" if PLANNED["occlusion"] == AUTO else "ON",
+    )
+    bounces_auto: BoolProperty(
+        name="Auto Bounces",
+        description="Add bounces while the next one would still add at least Bounce Threshold of the light baked so far",
+        default=PLANNED["bounces"] == AUTO,
+    )
+    bounces: IntProperty(
+        name="Bounces",
+        description="Light bounces to simulate without Auto Bounces (1: sun, surface, receiver)",
+        default=1,
+        min=1,
+        max=8,
+    )
+    bounce_threshold: FloatProperty(
+        name="Bounce Threshold",
+        description="With Auto Bounces: a bounce is added only while its light is at least this fraction of the light baked so far",
+        default=0.02,
+        min=0.0,
+        max=0.99,
+        soft_max=0.2,
+        precision=3,
+        step=0.1,
+        subtype="FACTOR",
     )
     intensity: FloatProperty(
         name="Intensity",
@@ -76,7 +165,13 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
     reemission: EnumProperty(
         name="Re-emission", description="How propagated light leaves a cell", items=REEMISSION_ITEMS, default="directional"
     )
-    bounds_mode: EnumProperty(name="Bounds", description="What the light volume covers", items=BOUNDS_ITEMS, default="SCENE")
+    bounds_mode: EnumProperty(name="Bounds", description="What the light volume covers", items=BOUNDS_ITEMS, default="LIT")
+    limit_to_camera: BoolProperty(
+        name="Limit to Camera",
+        description="With Lit Surfaces: only surfaces inside the active camera's view (between its clip distances) count "
+                    "as receivers of bounce light",
+        default=False,
+    )
     bounds_object: PointerProperty(
         name="Bounds Object", description="The object whose bounding box the volume covers", type=bpy.types.Object
     )
@@ -126,17 +221,39 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
         name="Last Bake", description="What the last bake did (JSON, shown in the panel)", default="", options={"HIDDEN"}
     )
 
-    def to_engine_settings(self, bounds=None) -> Settings:
+    def to_engine_settings(self, bounds=None, depsgraph=None) -> Settings:
+        """The engine's Settings for these properties. `bounds`: the explicit box (Object and
+        Manual bounds, extract.volume_bounds); with Lit Surfaces or Scene bounds the engine decides
+        the box. `depsgraph`: where the camera of Limit to Camera is read (evaluated), else the
+        original objects are read. Raises SceneError when Limit to Camera has no camera."""
+        automatic = self.bounds_mode in AUTOMATIC_BOUNDS
+        focus_planes = None
+        if automatic and bounds is None and self.bounds_mode == "LIT" and self.limit_to_camera:
+            from . import pipeline
+
+            focus_planes = pipeline.camera_focus_planes(self.id_data, depsgraph)
         return Settings(
             resolution=self.resolution,
+            cell_size=_decimal(self.cell_size) if self.use_cell_size else None,
             bounds=bounds,
+            bounds_rule=AUTOMATIC_BOUNDS.get(self.bounds_mode, "all"),
+            focus_planes=focus_planes,
             iterations=self.iterations,
-            rsm_size=self.rsm_size,
-            occlusion=self.occlusion,
+            converge_fraction=_decimal(self.converge_fraction) if self.converge else 0.0,
+            rsm_size=AUTO if self.rsm_size_auto else self.rsm_size,
+            occlusion=OCCLUSION_TO_ENGINE[self.occlusion],
+            bounces=AUTO if self.bounces_auto else self.bounces,
+            bounce_threshold=_decimal(self.bounce_threshold),
             backend=self.backend,
             reemission=self.reemission,
             memory_budget_bytes=int(self.memory_budget_gb * 1e9) if self.memory_budget_gb > 0.0 else None,
         )
+
+
+def _decimal(value: float) -> float:
+    """A float property as the artist typed it: Blender keeps single precision (0.01 reads back
+    as 0.0099999998), the engine's settings and cache keys get the decimal."""
+    return float(f"{value:.6g}")
 
 
 CLASSES = (LPV_SceneSettings,)

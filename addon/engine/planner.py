@@ -124,7 +124,7 @@ def plan(scene: SceneData, settings: Settings, backend: str = "cpu") -> Plan:
 
     lower, upper, auto_margin, bounds_decision = _bounds(scene, settings, planes)
     decisions.append(bounds_decision)
-    grid, resolution_decision = _grid(lower, upper, auto_margin, scene, settings, backend)
+    grid, resolution_decision = grid_decision(lower, upper, auto_margin, scene, settings, backend)
     decisions.append(resolution_decision)
     resolved = dataclasses.replace(settings, bounds=(tuple(grid.origin), tuple(grid.upper)), resolution=grid.dims)
 
@@ -429,7 +429,9 @@ def nothing_lit_message(scene: SceneData) -> str:
 # --- resolution ----------------------------------------------------------------------------------
 
 
-def _grid(lower, upper, auto_margin: bool, scene: SceneData, settings: Settings, backend: str):
+def grid_decision(lower, upper, auto_margin: bool, scene: SceneData, settings: Settings, backend: str):
+    """The grid over [lower, upper] (plus a margin cell per axis for automatic bounds) from the
+    resolution, or the cell size within the memory budget; with its Decision."""
     margin = 1 if auto_margin else 0
     if settings.cell_size is None:
         grid = grid_for((lower, upper), None if auto_margin else (lower, upper), settings.resolution)

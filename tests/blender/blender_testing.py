@@ -88,9 +88,13 @@ def snapshot(directory=None, scene=None) -> dict:
         "objects": {o.name: (o.data.name if o.data else None, [c.name for c in o.users_collection]) for o in bpy.data.objects},
         "volumes": sorted(v.name for v in bpy.data.volumes),
     }
-    if directory is not None and os.path.isdir(directory):
+    if directory is not None:
+        # Files only: the engine's stage cache (a folder inside the output folder, made when the
+        # engine runs) is a cache that any bake, failed or not, may fill.
+        names = sorted(os.listdir(directory)) if os.path.isdir(directory) else []
         state["files"] = {
-            name: hashlib.sha256(open(os.path.join(directory, name), "rb").read()).hexdigest() for name in sorted(os.listdir(directory))
+            name: hashlib.sha256(open(os.path.join(directory, name), "rb").read()).hexdigest()
+            for name in names if os.path.isfile(os.path.join(directory, name))
         }
     if scene is not None:
         state["scene_props"] = {k: _plain(v) for k, v in scene.items() if k != "lpv"}

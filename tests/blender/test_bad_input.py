@@ -78,6 +78,7 @@ def scene(tmp_path):
     current.lpv.output_dir = str(tmp_path / "lpv") + os.sep
     for key, value in SMALL.items():
         setattr(current.lpv, key, value)
+    current.lpv.rsm_size_auto = False  # SMALL's shadow map size, the same whatever the suns
     current.lpv.backend = "cpu"
     yield current
     addon.unregister()

@@ -41,7 +41,10 @@ def test_blender_bench_quick(tmp_path):
         assert positive(r["median_wall_s"]) and positive(r["bytes_exr"]) and positive(r["bytes_vdb"]), r
         assert set(r["median_parts_s"]) == set(WRITEBACK_PARTS)
         # Every part but the remainder is a measured call; the remainder may be ~0 but never far below.
-        assert all(positive(r["median_parts_s"][p]) for p in WRITEBACK_PARTS if p != "other"), r["median_parts_s"]
+        # A re-bake on the same grid keeps the node group: then it costs nothing.
+        assert r["node_group_reused"] is True and r["median_parts_s"]["node group"] == 0.0
+        assert all(positive(r["median_parts_s"][p]) for p in WRITEBACK_PARTS if p not in ("other", "node group")), r["median_parts_s"]
+        assert 0.0 < r["median_preview_step_wall_s"]
         assert math.isfinite(r["median_parts_s"]["other"]) and r["median_parts_s"]["other"] > -1e-3
     backends = {r["backend"] for r in report["preview"]}
     assert "cpu" in backends and ("gpu" in backends or report["skipped"]), report["skipped"]

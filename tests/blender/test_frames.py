@@ -24,6 +24,7 @@ def small_scene(build, tmp_path, animated_sun=True):
     scene = bpy.context.scene
     scene.lpv.output_dir = str(tmp_path / "lpv") + "/"
     scene.lpv.resolution, scene.lpv.iterations, scene.lpv.rsm_size = SMALL.values()
+    scene.lpv.rsm_size_auto = False  # SMALL's shadow map size, not the planner's
     scene.lpv.backend = "cpu"
     scene.frame_start, scene.frame_end = 1, 3
     floor = build.mesh_object("Floor", [(-2, -2, 0), (2, -2, 0), (2, 2, 0), (-2, 2, 0)], [(0, 1, 2, 3)])
@@ -105,6 +106,7 @@ def test_static_scene_bakes_once_and_reuses(build, tmp_path):
 
 def test_moving_object_keeps_one_grid(build, tmp_path):
     scene = small_scene(build, tmp_path, animated_sun=False)
+    scene.lpv.bounds_mode = "SCENE"  # the box of every triangle, frame by frame
     block = bpy.data.objects["Block"]
     for frame, x in ((1, 0.5), (2, 2.5), (3, 2.5)):  # moves out past the floor at frame 2, then stays
         block.location.x = x

@@ -28,6 +28,8 @@ def sample(tmp_path):
     scene.lpv.resolution = 16
     scene.lpv.iterations = 12
     scene.lpv.rsm_size = 256
+    scene.lpv.rsm_size_auto = False  # these numbers are what runs, not the planner's
+    scene.lpv.converge = False
     scene.lpv.bounds_mode = "OBJECT"
     scene.lpv.bounds_object = bpy.data.objects["LPV Bounds"]
     yield scene
@@ -120,7 +122,10 @@ def test_quality_presets_set_the_measured_settings(sample):
 
     scene = sample
     for name, values in PRESETS.items():
+        scene.lpv.rsm_size_auto, scene.lpv.converge = True, True
         assert bpy.ops.lpv.apply_preset(preset=name) == {"FINISHED"}
+        assert not scene.lpv.rsm_size_auto and not scene.lpv.converge
         assert {k: getattr(scene.lpv, k) for k in values} == values
     engine = scene.lpv.to_engine_settings(None)
     assert (engine.resolution, engine.iterations, engine.rsm_size) == tuple(PRESETS["final"].values())
+    assert engine.converge_fraction == 0.0  # a preset is a fixed bake: every iteration runs

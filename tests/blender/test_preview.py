@@ -9,6 +9,7 @@ sleeping for the interval it returns, as Blender's timer loop would."""
 from __future__ import annotations
 
 import json
+import os
 import time
 from types import SimpleNamespace
 
@@ -38,6 +39,7 @@ def sample(tmp_path, monkeypatch):
     lpv = scene.lpv
     lpv.output_dir = str(tmp_path / "lpv") + "/"
     lpv.resolution, lpv.iterations, lpv.rsm_size = 8, 8, 64
+    lpv.rsm_size_auto, lpv.converge = False, False  # the steps' numbers are what runs
     lpv.preview_resolution, lpv.preview_iterations, lpv.preview_rsm_size = 4, 2, 32
     lpv.bounds_mode = "OBJECT"
     lpv.bounds_object = bpy.data.objects["LPV Bounds"]
@@ -153,6 +155,22 @@ def test_sun_rotation_rebakes_and_unrelated_changes_do_not(sample, engine_calls)
     assert state.pending and state.state == "waiting"
     drain()
     assert engine_calls == STEPS and state.history == STEPS * 2
+
+
+def test_only_the_last_refinement_step_writes_the_vdb(sample, monkeypatch):
+    written = []
+    write_back = writeback.write_back
+
+    def recording(*args, **kwargs):
+        report = write_back(*args, **kwargs)
+        written.append((report["volume_written"], report["node_group_reused"]))
+        return report
+
+    monkeypatch.setattr(writeback, "write_back", recording)
+    enable_and_settle(sample)
+    assert [volume for volume, _ in written] == [False] * (len(STEPS) - 1) + [True]
+    data = bpy.data.objects[writeback.VOLUME_OBJECT_NAME].data
+    assert os.path.isfile(bpy.path.abspath(data.filepath))  # the last step's VDB is in place
 
 
 def test_light_changes_that_mark_the_scene_dirty(sample):
@@ -369,11 +387,14 @@ class _RecordingLayout:
     def _child(self, *args, **kwargs):
         return _RecordingLayout(self.props)
 
-    row = column = box = _child
+    row = column = box = split = _child
 
     def prop(self, data, name, **kwargs):
         assert name in data.bl_rna.properties, name
         self.props.append(name)
+
+    def separator(self, **kwargs):
+        pass
 
     def operator(self, idname, **kwargs):
         assert hasattr(getattr(bpy.ops, idname.split(".")[0]), idname.split(".")[1]), idname

@@ -4,6 +4,8 @@ import bpy
 import pytest
 
 import addon
+from addon.blender import panels
+from addon.engine.settings import PLANNED
 
 OPERATORS = ("LPV_OT_bake", "LPV_OT_clear")
 PANELS = ("LPV_PT_render", "LPV_PT_view3d", "LPV_PT_object")
@@ -27,10 +29,12 @@ def test_register_unregister_register(clean):
         assert all(registered(n) for n in OPERATORS + PANELS)
         assert hasattr(bpy.ops.lpv, "bake") and hasattr(bpy.ops.lpv, "clear")
         scene = bpy.context.scene
-        assert scene.lpv.resolution == 32 and scene.lpv.output_dir == "//lpv/"
+        assert scene.lpv.output_dir == "//lpv/"
+        assert (scene.lpv.resolution, scene.lpv.iterations) == (PLANNED["resolution"], PLANNED["iterations"])
+        assert all(registered(c.bl_idname) for c in panels.SUB_PANEL_CLASSES)
         assert bpy.types.Object.bl_rna.properties.get("lpv_exclude") is not None
         addon.unregister()
-        assert not any(registered(n) for n in OPERATORS + PANELS)
+        assert not any(registered(n) for n in OPERATORS + PANELS + tuple(c.bl_idname for c in panels.SUB_PANEL_CLASSES))
         assert not hasattr(bpy.types.Scene, "lpv") and not hasattr(bpy.types.Object, "lpv_exclude")
     addon.register()  # left registered for the fixture's unregister
 
@@ -46,7 +50,8 @@ def test_every_property_speaks_to_the_artist(clean):
 def test_settings_reach_the_engine(clean):
     addon.register()
     lpv = bpy.context.scene.lpv
-    lpv.resolution, lpv.iterations, lpv.rsm_size, lpv.occlusion, lpv.backend = 20, 7, 256, False, "cpu"
+    lpv.resolution, lpv.iterations, lpv.rsm_size, lpv.occlusion, lpv.backend = 20, 7, 256, "OFF", "cpu"
+    lpv.rsm_size_auto = False
     settings = lpv.to_engine_settings(((0, 0, 0), (1, 2, 3)))
     assert (settings.resolution, settings.iterations, settings.rsm_size, settings.occlusion, settings.backend) == (20, 7, 256, False, "cpu")
     assert settings.bounds == ((0.0, 0.0, 0.0), (1.0, 2.0, 3.0))
