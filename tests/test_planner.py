@@ -132,12 +132,12 @@ def test_no_sun_strength_or_nothing_that_faces_anything_is_refused():
 
 def test_cell_size_sets_the_grid_and_a_small_budget_coarsens_it():
     scene = ground_and_box(4.0)
-    plan = planner.plan(scene, planned(cell_size=0.25))
+    plan = planner.plan(scene, planned(cell_size=0.25, cascades=1))
     assert plan.grid.cell_size <= 0.25 + 1e-9 and max(plan.grid.dims) == 4.0 / 0.25 + 1
     assert "from the cell size" in decision(plan, "resolution")["reason"]
-    fine = planner.plan(scene, planned(cell_size=0.05))
+    fine = planner.plan(scene, planned(cell_size=0.05, cascades=1))  # one grid: 81 cells across
     need = estimate_bake_bytes(fine.grid, fine.settings, scene, "cpu")["peak"]
-    coarse = planner.plan(scene, planned(cell_size=0.05, memory_budget_bytes=need // 4))
+    coarse = planner.plan(scene, planned(cell_size=0.05, cascades=1, memory_budget_bytes=need // 4))
     assert coarse.grid.cell_size > 0.05 and "coarsened" in decision(coarse, "resolution")["reason"]
     assert estimate_bake_bytes(coarse.grid, coarse.settings, scene, "cpu")["peak"] <= need // 4
 

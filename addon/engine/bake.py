@@ -91,6 +91,8 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache) -
 
     with stage("plan"):
         the_plan = planner.plan(scene, settings, backend.name)
+    if the_plan.levels:
+        return _bake_cascades(backend, reason, scene, settings, the_plan, seconds["plan"], progress, should_cancel, cache)
     settings, grid = the_plan.settings, the_plan.grid
     # Before anything is allocated: refuse a bake that cannot fit (memory.BakeTooLarge).
     estimate = memory.check_budget(grid, settings, scene, backend.name)
@@ -102,9 +104,10 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache) -
         hit = cache.load("volume", volume_key)
         if hit is not None:
             stats = json.loads(str(hit["stats"]))
+            hit = LightVolume.from_arrays(hit, "the stage cache")
             stats.update(reused=["volume"], seconds={"plan": seconds["plan"], "total": seconds["plan"]}, backend_reason=reason,
                          plan=the_plan.to_json() + stats.get("plan", [])[len(the_plan.decisions):])
-            return LightVolume(grid, hit["intensity_sh"], stats)
+            return LightVolume(grid, hit.intensity_sh, stats)
 
     live = []  # GPU objects to release whatever happens
     try:
@@ -203,8 +206,46 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache) -
     }
     volume = LightVolume(grid, accumulated, stats)
     if cache is not None:
-        cache.store("volume", volume_key, {"intensity_sh": volume.intensity_sh, "stats": np.array(json.dumps(stats))})
+        cache.store("volume", volume_key, volume.to_arrays())
     return volume
+
+
+def _bake_cascades(backend, reason, scene, settings, the_plan, plan_seconds, progress, should_cancel, cache) -> LightVolume:
+    """Each cascade level (planner.cascade_grids) baked as a grid of its own, finest first, with
+    the same settings otherwise (its shadow map, occlusion and iterations decided for it); the
+    finest level's volume carries the coarser ones in `cascades`."""
+    volumes = []
+    count = len(the_plan.levels)
+    for k, grid in enumerate(the_plan.levels):
+        level_settings = dataclasses.replace(settings, bounds=(tuple(grid.origin), tuple(grid.upper)), resolution=grid.dims,
+                                             cell_size=None, cascades=1, focus_planes=None)
+
+        def level_progress(stage_name: str, fraction: float, k=k) -> None:
+            if progress is not None:
+                progress(stage_name, (k + fraction) / count)
+
+        volume = _bake_on(backend, reason, scene, level_settings, level_progress, should_cancel, cache)
+        if volume.grid.dims != grid.dims or not np.allclose(volume.grid.origin + (volume.grid.cell_size,), grid.origin + (grid.cell_size,), rtol=1e-9, atol=1e-9 * grid.cell_size):
+            raise AssertionError(f"cascade level {k} baked on {volume.grid}, planned {grid}")
+        volumes.append(volume)
+    finest = volumes[0]
+    level_stats = [dict(v.stats) for v in volumes]
+    stats = dict(level_stats[0])
+    stats["plan"] = the_plan.to_json() + [d for d in level_stats[0]["plan"] if d["decision"] not in ("bounds", "resolution", "cascades")]
+    stats["levels"] = [{"grid": s["grid"], "cells": s["cells"], "iterations": s["iterations"], "rsm_size": s["rsm_size"],
+                        "occlusion": s["occlusion"], "bounces": s["bounces"], "seconds": s["seconds"], "reused": s["reused"],
+                        "memory_estimate_bytes": s["memory_estimate_bytes"], "plan": s["plan"]} for s in level_stats]
+    stats["cells"] = sum(s["cells"] for s in level_stats)
+    stats["seconds"] = {"plan": plan_seconds, "levels": [s["seconds"]["total"] for s in level_stats],
+                        "total": plan_seconds + sum(s["seconds"]["total"] for s in level_stats)}
+    stats["reused"] = sorted({r for s in level_stats for r in s["reused"]})
+    # The levels bake one after another: the peak is the largest level's, plus the finished volumes.
+    stats["memory_estimate_bytes"] = max(s["memory_estimate_bytes"] for s in level_stats) + sum(v.intensity_sh.nbytes for v in volumes[:-1])
+    for volume in volumes:
+        volume.stats = {}
+    finest.stats = stats
+    finest.cascades = volumes[1:]
+    return finest
 
 
 def _more_bounces(backend, scene, grid, settings, first, propagate_bounce, stage, the_plan):

@@ -52,6 +52,35 @@ def interpolate(volume: np.ndarray, grid: Grid, positions: np.ndarray) -> np.nda
     return out.reshape(-1, 3, 4)
 
 
+def cascade_faces(grid: Grid, outer: Grid) -> list[tuple[int, int]]:
+    """The faces (axis, side: -1 low, +1 high) of a cascade level that count for its weight: those
+    the next coarser level `outer` reaches beyond by more than one of its own cells. A face where
+    the level was cut by the bounds has the coarser level only a snapping margin beyond it (no
+    surface lies there), and a point near it keeps the finer level."""
+    faces = []
+    for axis in range(3):
+        if grid.origin[axis] - outer.origin[axis] > outer.cell_size * (1.0 + 1e-6):
+            faces.append((axis, -1))
+        if outer.upper[axis] - grid.upper[axis] > outer.cell_size * (1.0 + 1e-6):
+            faces.append((axis, +1))
+    return faces
+
+
+def cascade_weight(grid: Grid, outer: Grid, points: np.ndarray) -> np.ndarray:
+    """How much a cascade level counts at points (N, 3), in [0, 1], against the next coarser level
+    `outer`: d = the distance to the nearest of the level's counting faces (cascade_faces), in its
+    cells; 0 for d <= 1, 1 for d >= 2, linear between (1 with no counting face). Within a cell of
+    such a face the level's interpolation clamps to its edge cells and misses what the coarser
+    level sees beyond it, so the coarser level is read there; the ramp over the next cell hides the
+    seam. The node group computes the same (writeback.py)."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    d = np.full(len(p), np.inf)
+    for axis, side in cascade_faces(grid, outer):
+        face = grid.upper[axis] if side > 0 else grid.origin[axis]
+        d = np.minimum(d, side * (face - p[:, axis]))
+    return np.clip(d / grid.cell_size - 1.0, 0.0, 1.0)
+
+
 def irradiance_cpu(volume: np.ndarray, grid: Grid, points, normals) -> np.ndarray:
     p, n = _check_points(points, normals)
     a = interpolate(volume, grid, p + 0.5 * grid.cell_size * n)

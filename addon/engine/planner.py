@@ -106,6 +106,7 @@ class Plan:
     settings: Settings
     grid: Grid
     decisions: list[Decision] = field(default_factory=list)
+    levels: list[Grid] = field(default_factory=list)  # cascade levels, finest first; [] for one grid
 
     def decide(self, name: str, value: Any, reason: str, automatic: bool) -> None:
         self.decisions.append(Decision(name, value, reason, automatic))
@@ -124,8 +125,17 @@ def plan(scene: SceneData, settings: Settings, backend: str = "cpu") -> Plan:
 
     lower, upper, auto_margin, bounds_decision = _bounds(scene, settings, planes)
     decisions.append(bounds_decision)
+    levels, cascade_decision = cascade_decision_for(lower, upper, auto_margin, settings)
+    if len(levels) > 1:
+        decisions.append(cascade_decision)
+        # Each level is then baked as a grid of its own (bake.py), with its own shadow map,
+        # occlusion and iterations decisions.
+        first = levels[0]
+        resolved = dataclasses.replace(settings, bounds=(tuple(first.origin), tuple(first.upper)), resolution=first.dims, cell_size=None)
+        return Plan(resolved, first, decisions, levels)
     grid, resolution_decision = grid_decision(lower, upper, auto_margin, scene, settings, backend)
     decisions.append(resolution_decision)
+    decisions.append(cascade_decision)
     resolved = dataclasses.replace(settings, bounds=(tuple(grid.origin), tuple(grid.upper)), resolution=grid.dims)
 
     if settings.rsm_size == AUTO:
@@ -458,6 +468,72 @@ def grid_decision(lower, upper, auto_margin: bool, scene: SceneData, settings: S
         reason = (f"the cell size {asked:.3g} m needs more than the memory budget ({budget / 1e9:.2g} GB): "
                   f"coarsened to {grid.cell_size:.3g} m")
     return grid, Decision("resolution", list(grid.dims), reason, True)
+
+
+def cascade_decision_for(lower, upper, auto_margin: bool, settings: Settings) -> tuple[list[Grid], Decision]:
+    """The cascade levels (finest first; [] for one grid) and the Decision."""
+    n = settings.resolution if isinstance(settings.resolution, int) else max(settings.resolution)
+    extent = float(np.max(np.asarray(upper) - np.asarray(lower)))
+    wanted = settings.cascades
+    if wanted == 1:
+        return [], Decision("cascades", 1, "one grid (set in the settings)", False)
+    if wanted == AUTO:
+        if settings.cell_size is None:
+            return [], Decision("cascades", 1, "one grid: the resolution spreads over the bounds (cascades need a cell size)", True)
+        needed = extent / settings.cell_size
+        if needed <= n:
+            return [], Decision("cascades", 1, f"one grid: the bounds need {math.ceil(needed)} cells of {settings.cell_size:.3g} m, "
+                                                f"no more than the {n} of a level", True)
+        count = 1 + math.ceil(math.log2(needed / n) - 1e-9)
+        cell = settings.cell_size
+    else:
+        count = int(wanted)
+        # The coarsest level must span the bounds with its n cells; each finer one halves the cell.
+        # A cell size finer than that allows is coarsened (the reason gives the cells used).
+        cell = max(settings.cell_size or 0.0, extent / n / 2 ** (count - 1))
+    if n < 4:
+        raise ValueError("cascades need a resolution of at least 4 cells per level")
+    centre = focus_centre(lower, upper, settings.focus_planes)
+    levels = cascade_grids(lower, upper, centre, n, cell, count, auto_margin)
+    reason = (f"{count} nested levels of {n} cells around ({', '.join(f'{c:.3g}' for c in centre)}), cells "
+              + ", ".join(f"{g.cell_size:.3g}" for g in levels) + " m" + (" (set in the settings)" if wanted != AUTO else
+              f": the bounds span {extent:.3g} m, {extent / cell:.0f} cells of {cell:.3g} m"))
+    return levels, Decision("cascades", count, reason, wanted == AUTO)
+
+
+def focus_centre(lower, upper, focus_planes) -> np.ndarray:
+    """Where the finest cascade level is centred: the middle of the focus region (the camera's
+    view within the bounds) where one is given, else the middle of the bounds."""
+    lower, upper = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
+    if focus_planes is not None:
+        box = focus_box(np.asarray(focus_planes, dtype=np.float64), lower, upper)
+        if box is not None:
+            return 0.5 * (box[0] + box[1])
+    return 0.5 * (lower + upper)
+
+
+def cascade_grids(lower, upper, centre, n: int, cell: float, count: int, margin: bool = True) -> list[Grid]:
+    """`count` nested grids, finest first. Level k has cells of cell * 2^k; its box is the cube of
+    n cells around `centre`, its corner snapped down to a multiple of its cell (so a moving centre
+    changes a level only when it crosses one of that level's cells, and the cells of every level
+    stay at fixed world positions: no flicker), clipped to the bounds (grown by a cell with
+    `margin`, snapped outwards to the level's cells); the coarsest level is that whole box. Level k holds level k-1: its cube is twice as
+    wide around the same centre and, for n >= 4, the snapping moves either by less than the
+    difference; a coarser snap of the bounds is wider."""
+    lower, upper, centre = (np.asarray(v, dtype=np.float64) for v in (lower, upper, centre))
+    grids = []
+    for k in range(count):
+        h = cell * 2.0**k
+        lo = np.floor((centre - 0.5 * n * h) / h) * h
+        hi = lo + n * h
+        pad = h if margin else 0.0
+        bound_lo = np.floor((lower - pad) / h + 1e-9) * h
+        bound_hi = np.ceil((upper + pad) / h - 1e-9) * h
+        # The coarsest level covers the whole bounds, wherever the centre is.
+        lo, hi = (bound_lo, bound_hi) if k == count - 1 else (np.maximum(lo, bound_lo), np.minimum(hi, bound_hi))
+        dims = tuple(max(1, int(round((b - a) / h))) for a, b in zip(lo, hi))
+        grids.append(Grid(tuple(float(v) for v in lo), float(h), dims))
+    return grids
 
 
 def auto_rsm_size(grid: Grid, scene: SceneData) -> int:

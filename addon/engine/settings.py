@@ -39,6 +39,7 @@ PLANNED = {
     "converge_fraction": 0.01,
     "bounces": AUTO,
     "bounds_rule": "lit",
+    "cascades": AUTO,  # only with a cell size: as many levels as the bounds need
 }
 
 
@@ -65,6 +66,10 @@ class Settings:
     the next one's flux, measured before it is propagated, is at least bounce_threshold of the flux
     baked so far (at most planner.MAX_AUTO_BOUNCES).
     bounce_threshold: see bounces.
+    cascades: nested grids (Kaplanyan & Dachsbacher 2010): level 0 has `resolution` cells along
+    each axis around the centre of the focus (or of the bounds), each further level twice the cell
+    size, every level snapped to its own cells; 1: one grid over the bounds; 'auto': as many as
+    the bounds need at `cell_size` (one grid without a cell size). planner.cascade_grids.
     backend: 'gpu' (moderngl compute), 'cpu' (numpy), or 'auto' (gpu where an OpenGL 4.3 context
     can be created, else cpu, with the reason in the bake's stats).
     reemission: how light that crossed a cell face travels on: 'directional' (the light that crossed,
@@ -89,6 +94,7 @@ class Settings:
     converge_fraction: float = 0.0
     bounces: Union[int, str] = 1
     bounce_threshold: float = 0.02
+    cascades: Union[int, str] = 1
 
     def __post_init__(self) -> None:
         res = np.asarray(self.resolution).reshape(-1)
@@ -102,6 +108,8 @@ class Settings:
             raise ValueError(f"occlusion must be True, False or 'auto', got {self.occlusion!r}")
         if self.bounces != AUTO and (int(self.bounces) != self.bounces or int(self.bounces) < 1):
             raise ValueError("bounces must be a positive integer or 'auto'")
+        if self.cascades != AUTO and (int(self.cascades) != self.cascades or not 1 <= int(self.cascades) <= 16):
+            raise ValueError("cascades must be an integer from 1 to 16 or 'auto'")
         if self.bounds_rule not in BOUNDS_RULES:
             raise ValueError(f"bounds_rule must be one of {BOUNDS_RULES}, got {self.bounds_rule!r}")
         if self.cell_size is not None and not (np.isfinite(self.cell_size) and float(self.cell_size) > 0.0):
@@ -138,5 +146,7 @@ class Settings:
             object.__setattr__(self, "rsm_size", int(self.rsm_size))
         if self.bounces != AUTO:
             object.__setattr__(self, "bounces", int(self.bounces))
+        if self.cascades != AUTO:
+            object.__setattr__(self, "cascades", int(self.cascades))
         if self.cell_size is not None:
             object.__setattr__(self, "cell_size", float(self.cell_size))

@@ -36,45 +36,82 @@ def write_atomically(path, data: bytes) -> None:
 class LightVolume:
     """grid: the cells; intensity_sh: float32 (3 colours, 4 SH coefficients, nz, ny, nx), the
     radiant intensity (W/sr) accumulated over the injected light and every propagation step;
-    stats: what the bake did (backend and why, seconds per stage, flux bookkeeping)."""
+    stats: what the bake did (backend and why, seconds per stage, flux bookkeeping).
+    cascades: the coarser levels of a cascaded bake (planner.cascade_grids), each a LightVolume
+    whose box holds the one before it, twice its cell size; this volume is the finest level. A
+    point reads the finest level it lies well inside of (lookup.cascade_weight blends each level
+    with the next coarser one over the second cell inside the level's faces that the coarser
+    level reaches beyond)."""
 
     grid: Grid
     intensity_sh: np.ndarray
     stats: dict = field(default_factory=dict)
+    cascades: list = field(default_factory=list)
 
     def __post_init__(self) -> None:
         expected = (3, 4) + self.grid.shape_zyx
         if self.intensity_sh.shape != expected:
             raise ValueError(f"intensity_sh must have shape {expected}, got {self.intensity_sh.shape}")
 
-    def irradiance(self, points, normals, backend: str = "cpu") -> np.ndarray:
-        """Indirect irradiance (W/m^2, float32 (N, 3)) at points (N, 3) with unit normals (N, 3)."""
-        if backend == "cpu":
-            return lookup.irradiance_cpu(self.intensity_sh, self.grid, points, normals)
-        from .backends import select_backend
+    @property
+    def levels(self) -> list["LightVolume"]:
+        """Finest first: this volume, then its cascades."""
+        return [self] + list(self.cascades)
 
-        chosen, _ = select_backend(backend)
-        return chosen.irradiance(self.intensity_sh, self.grid, points, normals)
+    def irradiance(self, points, normals, backend: str = "cpu") -> np.ndarray:
+        """Indirect irradiance (W/m^2, float32 (N, 3)) at points (N, 3) with unit normals (N, 3);
+        with cascades, the levels blended by lookup.cascade_weight (finest first)."""
+        if backend == "cpu":
+            level_irradiance = [lookup.irradiance_cpu(v.intensity_sh, v.grid, points, normals) for v in self.levels]
+        else:
+            from .backends import select_backend
+
+            chosen, _ = select_backend(backend)
+            level_irradiance = [chosen.irradiance(v.intensity_sh, v.grid, points, normals) for v in self.levels]
+        if len(level_irradiance) == 1:
+            return level_irradiance[0]
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        out = level_irradiance[-1].astype(np.float64)
+        levels = self.levels
+        for k in range(len(levels) - 2, -1, -1):  # coarse to fine
+            w = lookup.cascade_weight(levels[k].grid, levels[k + 1].grid, p)[:, None]
+            out = w * level_irradiance[k] + (1.0 - w) * out
+        return out.astype(np.float32)
+
+    def to_arrays(self) -> dict:
+        """The volume as named arrays (save, the stage cache): every level's SH and grid."""
+        arrays = {"format_version": np.array(FORMAT_VERSION), "stats": np.array(json.dumps(self.stats)),
+                  "levels": np.array(len(self.levels))}
+        for k, level in enumerate(self.levels):
+            suffix = "" if k == 0 else f"_{k}"
+            arrays["intensity_sh" + suffix] = level.intensity_sh
+            arrays["grid" + suffix] = np.array(json.dumps(level.grid.to_json()))
+        return arrays
+
+    @staticmethod
+    def from_arrays(data, where: str = "the arrays") -> "LightVolume":
+        version = int(data["format_version"])
+        if version != FORMAT_VERSION:
+            raise ValueError(f"{where}: light volume format {version}, this version reads {FORMAT_VERSION}")
+        count = int(data["levels"]) if "levels" in data else 1
+        levels = []
+        for k in range(count):
+            suffix = "" if k == 0 else f"_{k}"
+            grid = Grid.from_json(json.loads(str(data["grid" + suffix])))
+            levels.append(LightVolume(grid, np.array(data["intensity_sh" + suffix], copy=True)))
+        finest = levels[0]
+        finest.stats = json.loads(str(data["stats"]))
+        finest.cascades = levels[1:]
+        return finest
 
     def save(self, path) -> None:
         """Write an .npz file (lossless). The file appears whole or not at all: it is written to a
         temporary name beside the target and renamed."""
-        path = Path(path)
         buffer = io.BytesIO()
-        np.savez(
-            buffer,
-            format_version=np.array(FORMAT_VERSION),
-            intensity_sh=self.intensity_sh,
-            grid=np.array(json.dumps(self.grid.to_json())),
-            stats=np.array(json.dumps(self.stats)),
-        )
-        write_atomically(path, buffer.getvalue())
+        np.savez(buffer, **self.to_arrays())
+        write_atomically(Path(path), buffer.getvalue())
 
     @staticmethod
     def load(path) -> "LightVolume":
         with np.load(path, allow_pickle=False) as data:
-            version = int(data["format_version"])
-            if version != FORMAT_VERSION:
-                raise ValueError(f"{path}: light volume format {version}, this version reads {FORMAT_VERSION}")
-            grid = Grid.from_json(json.loads(str(data["grid"])))
-            return LightVolume(grid, data["intensity_sh"].copy(), json.loads(str(data["stats"])))
+            return LightVolume.from_arrays({name: data[name] for name in data.files}, str(path))
