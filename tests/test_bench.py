@@ -40,3 +40,12 @@ def test_scaling_smoke(tmp_path):
     for axis in ("grid", "rsm", "triangles"):
         fit = report["exponents"][axis]["cpu"]
         assert all(math.isfinite(fit[stage]) for stage in ("rsm", "inject", "geometry", "propagate", "total")), fit
+
+
+def test_cascades_smoke():
+    cmd = [sys.executable, "-m", "addon.engine.bench", "--cascades", "--cascade-cells", "8", "--backends", "cpu"]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    # 200 m at a 0.1 m finest cell with 8 cells per level: 1 + ceil(log2(2000 / 8)) = 9 levels.
+    assert "cascades, cpu: 9 levels of up to 8^3 cells" in done.stdout, done.stdout
+    assert "level 8:" in done.stdout and "peak resident set" in done.stdout

@@ -42,6 +42,14 @@ def test_a_scene_far_larger_than_the_cell_gets_nested_snapped_levels():
     assert planner.plan(scene, cascaded(cascades=1)).levels == []
 
 
+def test_the_finest_level_follows_the_cascade_centre():
+    scene = ground_and_box(60.0)
+    at_camera = planner.plan(scene, cascaded(cascade_centre=(10.0, -5.0, 1.7)))
+    fine = at_camera.levels[0]
+    assert np.all(np.asarray(fine.origin) <= [10.0, -5.0, 1.7]) and np.all(np.asarray(fine.upper) >= [10.0, -5.0, 1.0])
+    assert planner.plan(scene, cascaded()).levels[0].origin != fine.origin
+
+
 def test_moving_the_centre_moves_a_level_by_whole_cells_only():
     lo, hi = np.array([-30.0, -30.0, 0.0]), np.array([30.0, 30.0, 1.0])
     base = planner.cascade_grids(lo, hi, np.array([0.0, 0.0, 0.5]), 16, 0.1, 4)

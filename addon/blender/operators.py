@@ -180,6 +180,7 @@ def planned_properties() -> dict:
         "rsm_size_auto": PLANNED["rsm_size"] == AUTO,
         "occlusion": {AUTO: "AUTO", True: "ON", False: "OFF"}[PLANNED["occlusion"]],
         "bounces_auto": PLANNED["bounces"] == AUTO,
+        "cascades_auto": PLANNED["cascades"] == AUTO,
         "bounce_threshold": Settings.bounce_threshold,  # the dataclass default
     }
 
@@ -216,7 +217,7 @@ class LPV_OT_apply_preset(bpy.types.Operator):
             # runs (no automatic shadow map size, every iteration propagated, the geometry volume
             # built, one bounce).
             values = {**PRESETS[self.preset], "use_cell_size": False, "rsm_size_auto": False, "converge": False,
-                      "occlusion": "ON", "bounces_auto": False, "bounces": 1}
+                      "occlusion": "ON", "bounces_auto": False, "bounces": 1, "cascades_auto": False, "cascades": 1}
         for name, value in values.items():
             setattr(settings, name, value)
         self.report({"INFO"}, f"LPV preset {self.preset}: " + ", ".join(f"{k} {v}" for k, v in values.items()))

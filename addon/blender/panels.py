@@ -56,8 +56,14 @@ def draw_volume(layout, context) -> None:
     col.prop(settings, "use_cell_size")
     if settings.use_cell_size:
         col.prop(settings, "cell_size")
+        col.prop(settings, "cascades_auto")
+        if not settings.cascades_auto:
+            col.prop(settings, "cascades")
+        col.prop(settings, "resolution", text="Cells per Level")
     else:
         col.prop(settings, "resolution")
+        if not settings.cascades_auto:
+            col.prop(settings, "cascades")
 
 
 def draw_simulation(layout, context) -> None:

@@ -13,7 +13,10 @@ converged (iterations is then the cap). Every such decision has a switch here th
     rsm_size_auto, rsm_size          Settings.rsm_size 'auto' or the int
     occlusion 'AUTO' / 'ON' / 'OFF'  Settings.occlusion 'auto' / True / False
     converge, converge_fraction      Settings.converge_fraction (0 when converge is off)
-    bounces_auto, bounces            Settings.bounces 'auto' or the int; bounce_threshold as is"""
+    bounces_auto, bounces            Settings.bounces 'auto' or the int; bounce_threshold as is
+    cascades_auto, cascades          Settings.cascades 'auto' or the int (with a cell size: nested
+                                     levels of `resolution` cells when the bounds need more),
+                                     centred on the active camera (Settings.cascade_centre)"""
 
 from __future__ import annotations
 
@@ -143,6 +146,18 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
         min=1,
         max=8,
     )
+    cascades_auto: BoolProperty(
+        name="Auto Cascades",
+        description="With Use Cell Size: nested grids, each twice the cell size, when the bounds need more cells than Resolution at the Cell Size",
+        default=PLANNED["cascades"] == AUTO,
+    )
+    cascades: IntProperty(
+        name="Cascades",
+        description="Nested grids without Auto Cascades (1: one grid over the bounds); each level has Resolution cells and twice the cell size of the one inside it",
+        default=1,
+        min=1,
+        max=16,
+    )
     bounce_threshold: FloatProperty(
         name="Bounce Threshold",
         description="With Auto Bounces: a bounce is added only while its light is at least this fraction of the light baked so far",
@@ -232,6 +247,14 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
             from . import pipeline
 
             focus_planes = pipeline.camera_focus_planes(self.id_data, depsgraph)
+        # Cascades are centred on the camera (the finest cells where the view starts); only where
+        # cascades can happen, so that a camera move re-bakes nothing otherwise.
+        cascade_centre = None
+        camera = self.id_data.camera
+        may_cascade = (self.use_cell_size and self.cascades_auto) or (not self.cascades_auto and self.cascades > 1)
+        if may_cascade and camera is not None:
+            evaluated = camera.evaluated_get(depsgraph) if depsgraph is not None else camera
+            cascade_centre = tuple(float(v) for v in evaluated.matrix_world.translation)
         return Settings(
             resolution=self.resolution,
             cell_size=_decimal(self.cell_size) if self.use_cell_size else None,
@@ -244,6 +267,8 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
             occlusion=OCCLUSION_TO_ENGINE[self.occlusion],
             bounces=AUTO if self.bounces_auto else self.bounces,
             bounce_threshold=_decimal(self.bounce_threshold),
+            cascades=AUTO if self.cascades_auto else self.cascades,
+            cascade_centre=cascade_centre,
             backend=self.backend,
             reemission=self.reemission,
             memory_budget_bytes=int(self.memory_budget_gb * 1e9) if self.memory_budget_gb > 0.0 else None,

@@ -218,7 +218,7 @@ def _bake_cascades(backend, reason, scene, settings, the_plan, plan_seconds, pro
     count = len(the_plan.levels)
     for k, grid in enumerate(the_plan.levels):
         level_settings = dataclasses.replace(settings, bounds=(tuple(grid.origin), tuple(grid.upper)), resolution=grid.dims,
-                                             cell_size=None, cascades=1, focus_planes=None)
+                                             cell_size=None, cascades=1, focus_planes=None, cascade_centre=None)
 
         def level_progress(stage_name: str, fraction: float, k=k) -> None:
             if progress is not None:

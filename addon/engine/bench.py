@@ -875,6 +875,48 @@ def run_scaling(args) -> int:
     return 0
 
 
+def town_scene(side: float = 200.0, towers: int = 60, seed: int = 1) -> SceneData:
+    """A ground of `side` metres with `towers` boxes 4-12 m wide and 5-100 m tall: an extent far
+    larger than a 0.1 m cell, in every axis."""
+    rng = np.random.default_rng(seed)
+    parts = [subdivided_quad((-side / 2, -side / 2, 0.0), (side, 0.0, 0.0), (0.0, side, 0.0), 8)]
+    for _ in range(towers):
+        width = rng.uniform(4.0, 12.0, 2)
+        corner = rng.uniform(-side / 2 + 12.0, side / 2 - 12.0, 2)
+        parts += box_without_bottom((corner[0], corner[1], 0.0), (width[0], width[1], rng.uniform(5.0, 100.0)), 1)
+    tris = np.concatenate(parts).astype(np.float32)
+    return SceneData(tris, np.asarray(HEIGHTFIELD_ALBEDO, dtype=np.float32), Sun(direction=SUN_DIRECTION, irradiance=SUN_IRRADIANCE))
+
+
+def run_cascades(args) -> int:
+    """--cascades: one cascaded bake per backend (planner.cascade_grids: as many levels as the town
+    needs at a 0.1 m finest cell), each in this process with its peak resident set reset before."""
+    from .bake import bake
+    from .settings import Settings
+
+    cells = args.cascade_cells
+    scene = town_scene()
+    for name in args.backends:
+        settings = Settings(resolution=cells, cell_size=0.1, cascades="auto", iterations=8, rsm_size="auto",
+                            occlusion=True, backend=name)
+        before = current_rss()
+        reset = reset_peak_rss()
+        start = time.perf_counter()
+        volume = bake(scene, settings)
+        wall = time.perf_counter() - start
+        peak = peak_rss_since_reset() if reset else peak_rss()
+        stats = volume.stats
+        print(f"cascades, {name}: {len(volume.levels)} levels of up to {cells}^3 cells "
+              f"({stats['cells'] / 1e6:.2f} M cells), {len(scene.triangles)} triangles, {wall:.1f} s; "
+              f"peak resident set {_mb(peak)} MB (growth {_mb(peak - before if peak and before else None)} MB), "
+              f"estimate {_mb(stats['memory_estimate_bytes'])} MB", flush=True)
+        for k, level in enumerate(stats["levels"]):
+            g = level["grid"]
+            print(f"  level {k}: {'x'.join(map(str, g['dims']))} cells of {g['cell_size']:.3g} m, "
+                  f"{level['seconds']['total']:.1f} s, RSM {level['rsm_size']}^2, estimate {_mb(level['memory_estimate_bytes'])} MB", flush=True)
+    return 0
+
+
 def parse_args(argv=None):
     parser = argparse.ArgumentParser(prog="python -m addon.engine.bench", description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help=f"grids {list(QUICK_GRIDS)}, {QUICK_REPEATS} repeats (a smoke run)")
@@ -888,6 +930,10 @@ def parse_args(argv=None):
                         help="whole bakes along grid size, RSM size and triangle count, one subprocess per point, with "
                              f"growth exponents (default {SCALING_REPEATS} repeats; --grids replaces the grid axis)")
     parser.add_argument("--scaling-point", metavar="SPEC", help=argparse.SUPPRESS)  # one point, in its subprocess
+    parser.add_argument("--cascades", action="store_true",
+                        help="one cascaded bake of a 200 m town (levels of --cascade-cells cells, 0.1 m finest cell, "
+                             "8 iterations) per backend: levels, seconds and peak memory against the estimate")
+    parser.add_argument("--cascade-cells", type=int, default=128, help="cells per cascade level and axis (default 128)")
     args = parser.parse_args(argv)
     args.backends = [b.strip() for b in args.backends.split(",") if b.strip()]
     unknown = set(args.backends) - {"cpu", "gpu"}
@@ -911,6 +957,8 @@ def main(argv=None) -> int:
         return 0
     if args.scaling:
         return run_scaling(args)
+    if args.cascades:
+        return run_cascades(args)
     started = time.perf_counter()
     scene, bounds = bench_scene()
     backends = []

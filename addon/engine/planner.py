@@ -493,7 +493,8 @@ def cascade_decision_for(lower, upper, auto_margin: bool, settings: Settings) ->
         cell = max(settings.cell_size or 0.0, extent / n / 2 ** (count - 1))
     if n < 4:
         raise ValueError("cascades need a resolution of at least 4 cells per level")
-    centre = focus_centre(lower, upper, settings.focus_planes)
+    centre = (np.clip(np.asarray(settings.cascade_centre), lower, upper) if settings.cascade_centre is not None
+              else focus_centre(lower, upper, settings.focus_planes))
     levels = cascade_grids(lower, upper, centre, n, cell, count, auto_margin)
     reason = (f"{count} nested levels of {n} cells around ({', '.join(f'{c:.3g}' for c in centre)}), cells "
               + ", ".join(f"{g.cell_size:.3g}" for g in levels) + " m" + (" (set in the settings)" if wanted != AUTO else

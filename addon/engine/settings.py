@@ -70,6 +70,8 @@ class Settings:
     each axis around the centre of the focus (or of the bounds), each further level twice the cell
     size, every level snapped to its own cells; 1: one grid over the bounds; 'auto': as many as
     the bounds need at `cell_size` (one grid without a cell size). planner.cascade_grids.
+    cascade_centre: where the finest level is centred (the add-on passes the camera's position);
+    None: the middle of the focus region, else of the bounds.
     backend: 'gpu' (moderngl compute), 'cpu' (numpy), or 'auto' (gpu where an OpenGL 4.3 context
     can be created, else cpu, with the reason in the bake's stats).
     reemission: how light that crossed a cell face travels on: 'directional' (the light that crossed,
@@ -95,6 +97,7 @@ class Settings:
     bounces: Union[int, str] = 1
     bounce_threshold: float = 0.02
     cascades: Union[int, str] = 1
+    cascade_centre: Optional[tuple] = None
 
     def __post_init__(self) -> None:
         res = np.asarray(self.resolution).reshape(-1)
@@ -119,6 +122,11 @@ class Settings:
             if not (np.isfinite(value) and 0.0 <= value < 1.0):
                 raise ValueError(f"{name} must be in [0, 1)")
             object.__setattr__(self, name, value)
+        if self.cascade_centre is not None:
+            centre = np.asarray(self.cascade_centre, dtype=np.float64).reshape(-1)
+            if centre.shape != (3,) or not np.all(np.isfinite(centre)):
+                raise ValueError("cascade_centre must be a finite (x, y, z) or None")
+            object.__setattr__(self, "cascade_centre", tuple(map(float, centre)))
         if self.focus_planes is not None:
             planes = np.asarray(self.focus_planes, dtype=np.float64)
             if planes.ndim != 2 or planes.shape[1] != 4 or len(planes) == 0 or not np.all(np.isfinite(planes)):

@@ -98,6 +98,13 @@ def test_each_planner_property_maps_to_its_engine_setting(blender):
     assert lpv.to_engine_settings().rsm_size == AUTO
     lpv.bounces_auto, lpv.bounces = False, 3
     assert lpv.to_engine_settings().bounces == 3
+    lpv.cascades_auto, lpv.cascades = False, 4
+    assert lpv.to_engine_settings().cascades == 4
+    assert lpv.to_engine_settings().cascade_centre is None or bpy.context.scene.camera is not None
+    lpv.cascades_auto = True
+    assert lpv.to_engine_settings().cascades == AUTO
+    lpv.use_cell_size = False
+    assert lpv.to_engine_settings().cascade_centre is None  # no cell size: one grid, the camera does not matter
     lpv.bounces_auto, lpv.bounce_threshold = True, 0.05
     settings = lpv.to_engine_settings()
     assert settings.bounces == AUTO and settings.bounce_threshold == pytest.approx(0.05)
