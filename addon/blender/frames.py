@@ -14,8 +14,9 @@ keys give the same volume, so a frame whose key equals one baked earlier in the 
 that LightVolume (no engine run) and only its files are written. Keys survive the call in
 scene["lpv_frame_keys"] (JSON, {frame: key}): a frame whose stored key still matches, that is still
 in the node group's sequence and whose files are on disk is kept as it is (nothing written); a
-frame whose key matches another frame's stored key is read back from that frame's EXR files and
-written again. Below all that, the engine's own stage cache (pipeline.cache_directory, beside the
+frame whose key matches another frame's stored key is read back from that frame's EXR files (every
+cascade level; the frame's JSON sidecar lists the levels, writeback.frame_levels) and written
+again. Below all that, the engine's own stage cache (pipeline.cache_directory, beside the
 output files) gives back a finished volume whose inputs it has seen, in any session, even when the
 scene's stored keys are gone, and the stages a frame shares with an earlier one (a moving sun
 keeps the geometry volume): the frame's entry lists them ("reused_stages").
@@ -202,6 +203,14 @@ def engine_grid(settings: Settings, scene) -> Grid:
     return planner.grid_decision(lower, upper, False, scene, settings, _engine_backend_name(settings))[0]
 
 
+def engine_levels(settings: Settings, scene) -> list[Grid]:
+    """The grids of every level the engine bakes for explicit `settings.bounds`, finest first (as
+    planner.plan decides them: planner.cascade_decision_for, else the one engine_grid)."""
+    lower, upper = (np.asarray(b, dtype=np.float64) for b in settings.bounds)
+    levels, _ = planner.cascade_decision_for(lower, upper, False, settings)
+    return levels if len(levels) > 1 else [engine_grid(settings, scene)]
+
+
 def frame_region(scene, settings: Settings) -> tuple[np.ndarray, np.ndarray, dict]:
     """What automatic bounds cover at one frame, before the grid's margin: (lower, upper, the
     plan's bounds decision as JSON). Raises planner.NothingToBake (Lit Surfaces: the planner's
@@ -297,6 +306,8 @@ class BakeRun:
         self.grid_decisions: dict[int, list[dict]] = {}  # per frame: the plan decisions made here
         self.nothing: dict[int, str] = {}  # frames the planner found nothing to bake in, and why
         self._sizing: Optional[dict] = None  # what the sequence grid was sized with (_sizing)
+        self.cascade_bounds: Optional[tuple] = None  # cascades: the explicit bounds every frame plans its levels in
+        self.cascade_centre: Optional[tuple] = None  # cascades: the finest level's centre for the whole run
         self._object_names: list[str] = []  # of the last frame read: a frame without light keeps their materials' light
         # Frames with nothing to bake get a black volume (module docstring); a one-frame bake raises.
         self.black_when_nothing = len(self.frames) > 1
@@ -351,6 +362,24 @@ class BakeRun:
             first = min(self.nothing)
             raise planner.NothingToBake(f"nothing to bake on frames {_ranges(sorted(self.nothing))} "
                                         f"(frame {first}: {self.nothing[first]})")
+        # Cascades: every frame bakes the same levels, planned from the union box (grown by the
+        # finest cell, the margin that keeps surfaces on its faces inside) with the camera where it
+        # is at the first frame, so that the sequence keeps one set of grids.
+        if settings.cell_size is not None and settings.cascades != 1:
+            centre = self.cascade_centre = settings.cascade_centre
+            bounds = (tuple(lower - settings.cell_size), tuple(upper + settings.cell_size))
+            levels, decision = planner.cascade_decision_for(
+                bounds[0], bounds[1], False, dataclasses.replace(settings, bounds=bounds, cascade_centre=centre))
+            if len(levels) > 1:
+                self.cascade_bounds, self.grid = bounds, levels[0]
+                self.bounds = (tuple(self.grid.origin), tuple(self.grid.upper))
+                for frame in self.grid_frames:
+                    region = dict(regions[frame][2]) if frame in regions else {"decision": "bounds", "automatic": False,
+                                                                                "reason": "nothing to bake at this frame"}
+                    region["value"] = [list(bounds[0]), list(bounds[1])]
+                    region["reason"] += f"; the union over frames {_ranges(self.grid_frames)}, one set of cascade levels"
+                    self.grid_decisions[frame] = [region, decision.to_json()]
+                return
         sizing = self._sizing = _sizing(settings)
         stored = _stored_json(self.scene, BOUNDS_PROPERTY, None)
         others = sorted(set(_sequence_frames()) - set(self.frames))
@@ -385,7 +414,11 @@ class BakeRun:
     def _prepare_frame(self, frame: int) -> pipeline.BakeJob:
         """The frame's job, with the sequence's grid as explicit bounds and cell counts."""
         job = pipeline.prepare(self.scene, _go_to(self.scene, frame, self.force_frame_set), self.overrides or None)
-        if self.grid is not None and job.settings.bounds is None:
+        if self.cascade_bounds is not None and job.settings.bounds is None:
+            job.settings = dataclasses.replace(job.settings, bounds=self.cascade_bounds, focus_planes=None,
+                                               cascade_centre=self.cascade_centre)
+            job.decisions = self.grid_decisions.get(frame, [])
+        elif self.grid is not None and job.settings.bounds is None:
             # The frame's focus planes went into the sequence's bounds; with bounds given the engine
             # does not read them, and they must not make a camera move a different key.
             job.settings = dataclasses.replace(job.settings, bounds=self.bounds, resolution=tuple(self.grid.dims),
@@ -551,33 +584,50 @@ class BakeRun:
         return self.keys.get(frame) == key and frame in _sequence_frames() and self._files_exist(frame)
 
     def _files_exist(self, frame: int) -> bool:
+        """Whether every file of the frame is on disk: every level's atlases (the levels its
+        sidecar, writeback.levels_file_name, lists), the sidecar itself and the OpenVDB file. A
+        frame without a readable sidecar counts as missing: its levels are unknown."""
         directory = writeback.output_directory(self.scene)
+        levels = writeback.frame_levels(directory, frame)
+        if levels is None:
+            return False
         data = writeback._existing(bpy.data.volumes, writeback.VOLUME_OBJECT_NAME)
         generation = int(data.get("lpv_generation", 0)) if data is not None else 0
-        names = writeback.frame_file_names(frame, generation)
-        return all(os.path.isfile(os.path.join(directory, name)) for name in names.values())
+        paths = [path for level in levels for path in level.paths.values()]
+        paths.append(os.path.join(directory, writeback.vdb_file_name(frame, generation)))
+        return all(os.path.isfile(path) for path in paths)
 
     def _read_back(self, frame: int, job: pipeline.BakeJob) -> Optional[LightVolume]:
-        """The volume of an earlier bake of `frame` from its EXR files (radiance SH back to
-        intensity SH), for a frame whose key is the same."""
+        """The volume of an earlier bake of `frame` from its files, every cascade level (radiance
+        SH back to intensity SH), for a frame whose key is the same. The levels, their grids and
+        atlas layouts come from the frame's sidecar (writeback.frame_levels), written in the same
+        transaction as its atlases, so they describe the files whatever the node group says now.
+        They must still be the levels these settings bake (engine_levels): files written since
+        under the same key by something that does not store keys (the live preview, at its own
+        resolution) are then not taken for the bake."""
         settings = job.settings
         try:
-            grid = engine_grid(settings, job.extraction.scene)
-            layout = writeback.AtlasLayout.for_grid(grid)
             directory = writeback.output_directory(self.scene)
-            names = writeback.frame_file_names(frame, 0)
-            atlases = [writeback.read_exr(os.path.join(directory, names[c])) for c in writeback.COLOURS]
-            if any(a.shape != (layout.height, layout.width, 4) for a in atlases):
-                return None
-            radiance = writeback.volume_from_atlas(atlases, layout)
-            intensity = (radiance.astype(np.float64) / lookup.irradiance_scale(grid)).astype(np.float32)
+            levels = writeback.frame_levels(directory, frame)
+            if levels is None:
+                raise ValueError("its levels file is missing or unreadable")
+            expected = engine_levels(settings, job.extraction.scene)
+            if len(levels) != len(expected) or not all(writeback.same_grid(a.grid, b) for a, b in zip(levels, expected)):
+                raise ValueError(f"its files hold {len(levels)} level(s) on other grids than the {len(expected)} these settings bake")
+            volumes = []
+            for level in levels:
+                radiance = writeback.read_level_radiance(level)
+                intensity = (radiance.astype(np.float64) / lookup.irradiance_scale(level.grid)).astype(np.float32)
+                volumes.append(LightVolume(level.grid, intensity))
         except Exception as exc:  # unreadable files: bake instead
             log.warning("LPV: could not read back frame %d (%s); baking it", frame, exc)
             return None
-        stats = {"backend": "files", "device": f"read back from frame {frame}", "grid": grid.to_json(),
-                 "cells": grid.cell_count, "iterations": settings.iterations, "rsm_size": settings.rsm_size,
-                 "seconds": {"total": 0.0}}
-        return LightVolume(grid, intensity, stats)
+        finest = volumes[0]
+        finest.cascades = volumes[1:]
+        finest.stats = {"backend": "files", "device": f"read back from frame {frame}", "grid": finest.grid.to_json(),
+                        "cells": finest.grid.cell_count, "levels": len(volumes),
+                        "iterations": settings.iterations, "rsm_size": settings.rsm_size, "seconds": {"total": 0.0}}
+        return finest
 
     def _finish_run(self) -> None:
         _active.discard(id(self))

@@ -561,10 +561,7 @@ def _refresh_viewport() -> None:
     EXR files are rewritten in place under the same names) is reloaded, and every image is tagged
     for the depsgraph. Finally the 3D views are tagged for a redraw, which the timer alone does
     not cause."""
-    for name in writeback.IMAGE_NAMES.values():
-        image = bpy.data.images.get(name)
-        if image is None:
-            continue
+    for image in [i for i in bpy.data.images if writeback._is_ours(i)]:  # every cascade level's
         if image.has_data:
             image.reload()
         image.update_tag()

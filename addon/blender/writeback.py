@@ -2,8 +2,13 @@
 material insertions that add the indirect light, and the "LPV Volume" object.
 
 Files (one set per frame, in scene.lpv.output_dir):
-    lpv_r_0001.exr, lpv_g_0001.exr, lpv_b_0001.exr   one RGBA float atlas per colour
-    lpv_volume_0001.vdb                               OpenVDB float grids for the Volume object
+    lpv_r_0001.exr, lpv_g_0001.exr, lpv_b_0001.exr   one RGBA float atlas per colour (level 0)
+    lpv_r_l1_0001.exr, lpv_g_l1_0001.exr, ...         the same for cascade level k >= 1 (tag lk)
+    lpv_levels_0001.json                              the frame's levels: grid, atlas, files
+    lpv_volume_g1_0001.vdb                            OpenVDB float grids for the Volume object
+The level tag comes before the frame number, which stays the last digits of the name (Blender's
+image sequences replace those). The JSON sidecar (levels_record) is what frames.py reads a frame
+back from (frame_levels): the number of levels, each level's grid and atlas layout, its files.
 
 Atlas layout. There is no 3D image node, so the nz z-slices of the grid are tiles of a 2D image,
 `columns` tiles per row, tile s at column s % columns, row s // columns (rows counted from the
@@ -29,6 +34,20 @@ values are O(radiance) whatever the cell size, and the node group evaluates
 which is exactly lookup.irradiance_cpu. The scale, the grid and the atlas layout are stored on the
 node group as custom properties (prefix "lpv_") and as the defaults of its constant nodes.
 
+Cascades. A LightVolume with cascades (volume.levels: the finest level first, each coarser one's
+box holding the one before it with twice its cell size) is written level by level: level k gets
+its own three atlases and images ("LPV Radiance R", level k >= 1 "LPV Radiance R L1", ...) and its
+own copy of the irradiance sub-tree in the node group (_level_irradiance, level 0's nodes named
+as without cascades, level k's prefixed "Lk "). The group then blends the levels as
+LightVolume.irradiance does: starting from the coarsest level's E, for each finer level k
+    E = w_k E_k + (1 - w_k) E,   w_k = clamp(d_k - 1, 0, 1)
+d_k being the distance from the shading position to the nearest face of level k's box that level
+k + 1 reaches beyond (lookup.cascade_faces), in level k's cells (lookup.cascade_weight;
+_cascade_weight builds it from math nodes). The group records every level's grid ("lpv_levels")
+and its signature holds them all, so another cascade set rebuilds it (and restarts the sequence).
+The OpenVDB file and the Volume object show level 0 only: they are a display aid, the lighting is
+in the images.
+
 Transactions. write_back writes every file under a temporary name first, then moves the frame's
 old files aside and renames the new ones into place, then builds new datablocks under temporary
 names and only at the very end swaps them in for the old ones (ID.user_remap). If anything fails,
@@ -41,6 +60,7 @@ import json
 import logging
 import math
 import os
+import re
 import time
 from dataclasses import asdict, dataclass
 from typing import Callable, Optional
@@ -62,7 +82,8 @@ MARKER = "lpv_writeback"
 NODE_PREFIX = "LPV "
 
 COLOURS = ("r", "g", "b")
-IMAGE_NAMES = {c: f"LPV Radiance {c.upper()}" for c in COLOURS}
+IMAGE_NAMES = {c: f"LPV Radiance {c.upper()}" for c in COLOURS}  # level 0's images
+LEVEL_PROPERTY = "lpv_level"  # on every image: the cascade level it holds
 # (engine SH index, atlas channel): RGB = band 1 in xyz order, A = band 0 (see module docstring).
 SH_TO_CHANNEL = ((3, 0), (1, 1), (2, 2), (0, 3))
 SH_GRID_NAMES = ("Y00", "Y1-1", "Y10", "Y11")
@@ -161,8 +182,25 @@ def output_directory(scene) -> str:
     return bpy.path.abspath(configured)
 
 
-def frame_file_names(frame: int, generation: int) -> dict[str, str]:
-    names = {c: f"lpv_{c}_{frame:04d}.exr" for c in COLOURS}
+def level_file_names(frame: int, level: int) -> dict[str, str]:
+    """The atlas names of one level of a frame, by colour: level 0 "lpv_r_0001.exr", level k >= 1
+    "lpv_r_lk_0001.exr"."""
+    tag = "" if level == 0 else f"l{level}_"
+    return {c: f"lpv_{c}_{tag}{frame:04d}.exr" for c in COLOURS}
+
+
+def levels_file_name(frame: int) -> str:
+    """The frame's sidecar: its levels' grids, atlas layouts and files (levels_record)."""
+    return f"lpv_levels_{frame:04d}.json"
+
+
+def frame_file_names(frame: int, generation: int, levels: int = 1) -> dict[str, str]:
+    """Every file of a frame: level 0's atlases under "r", "g", "b", level k's under "r_lk",
+    "g_lk", "b_lk", the sidecar under "levels", the OpenVDB file under "volume"."""
+    names = dict(level_file_names(frame, 0))
+    for level in range(1, levels):
+        names.update({f"{c}_l{level}": name for c, name in level_file_names(frame, level).items()})
+    names["levels"] = levels_file_name(frame)
     names["volume"] = vdb_file_name(frame, generation)
     return names
 
@@ -209,6 +247,68 @@ def read_exr(path: str) -> np.ndarray:
 
     with OpenEXR.File(path) as exr:
         return np.ascontiguousarray(exr.channels()["RGBA"].pixels[::-1], dtype=np.float32)
+
+
+LEVELS_FORMAT = 1
+
+
+def levels_record(frame: int, levels: list) -> dict:
+    """The sidecar of a frame written with `levels` (LightVolume levels, finest first)."""
+    entries = []
+    for k, level in enumerate(levels):
+        layout = AtlasLayout.for_grid(level.grid)
+        entries.append({"level": k, "grid": level.grid.to_json(),
+                        "atlas": {**asdict(layout), "width": layout.width, "height": layout.height},
+                        "radiance_scale": lookup.irradiance_scale(level.grid), "files": level_file_names(frame, k)})
+    return {"format": LEVELS_FORMAT, "frame": int(frame), "levels": entries}
+
+
+def write_levels_file(path: str, record: dict) -> None:
+    with open(path, "w", encoding="utf-8") as f:
+        json.dump(record, f, indent=1)
+
+
+@dataclass(frozen=True)
+class FrameLevel:
+    """One level of a frame on disk, as its sidecar describes it: paths by colour."""
+
+    grid: Grid
+    layout: AtlasLayout
+    paths: dict
+
+
+def frame_levels(directory: str, frame: int) -> Optional[list[FrameLevel]]:
+    """The levels of the frame's files (finest first) from its sidecar; None when the sidecar is
+    missing, unreadable or not this format (a frame written before sidecars: its levels are
+    unknown, so it counts as not on disk)."""
+    try:
+        with open(os.path.join(directory, levels_file_name(frame)), encoding="utf-8") as f:
+            record = json.load(f)
+        if record.get("format") != LEVELS_FORMAT or int(record.get("frame")) != int(frame) or not record["levels"]:
+            return None
+        levels = []
+        for k, entry in enumerate(record["levels"]):
+            grid = Grid.from_json(entry["grid"])
+            layout = AtlasLayout.for_grid(grid)
+            if int(entry["level"]) != k or {key: int(entry["atlas"][key]) for key in asdict(layout)} != asdict(layout):
+                return None
+            paths = {c: os.path.join(directory, os.path.basename(entry["files"][c])) for c in COLOURS}
+            levels.append(FrameLevel(grid, layout, paths))
+        return levels
+    except (OSError, ValueError, TypeError, KeyError, AttributeError):
+        return None
+
+
+def read_level_radiance(level: FrameLevel) -> np.ndarray:
+    """A level's radiance SH (3, 4, nz, ny, nx) from its three atlases; ValueError when a file
+    does not have the level's atlas size."""
+    atlases = [read_exr(level.paths[c]) for c in COLOURS]
+    expected = (level.layout.height, level.layout.width, 4)
+    for colour, atlas in zip(COLOURS, atlases):
+        if atlas.shape != expected:
+            raise ValueError(f"{level.paths[colour]} is {atlas.shape[1]} x {atlas.shape[0]}, the level's atlas is "
+                             f"{expected[1]} x {expected[0]}")
+    return volume_from_atlas(atlases, level.layout)
 
 
 def _import_openvdb():
@@ -486,9 +586,126 @@ def _bilinear(build: _NodeBuilder, textures: list, fraction_x, fraction_y, name:
     return result
 
 
-def _build_node_group(name: str, grid: Grid, layout: AtlasLayout, images: dict, frames: SequenceFrames, intensity: float):
+@dataclass(frozen=True)
+class GroupLevel:
+    """What the node group reads one level from: its grid, atlas layout and images by colour."""
+
+    grid: Grid
+    layout: AtlasLayout
+    images: dict
+
+
+def _level_tag(level: int) -> str:
+    """The prefix of a level's node labels: none for level 0 (its nodes are named as in a group
+    without cascades), "L1 ", "L2 ", ... for the coarser levels."""
+    return "" if level == 0 else f"L{level} "
+
+
+def _level_irradiance(build: _NodeBuilder, level: int, source: GroupLevel, position, normal, frames: SequenceFrames):
+    """The irradiance sub-tree of one level, lookup.irradiance_cpu on its grid: the position moved
+    half of this level's cell along the normal, trilinear between cell centres (clamped to the
+    edge cells) from 'Closest' texels of the level's atlases, E = max(0, 0.886227 L00 - 1.023327
+    (L1 . n)) per colour. Returns E (before the intensity) as a vector socket, one colour per
+    component."""
+    tag = _level_tag(level)
+    grid, layout = source.grid, source.layout
+    # Cell coordinates with cell centres on integers, clamped to the edge cells like the engine.
+    h = grid.cell_size
+    lookup_point = build.vector_math("MULTIPLY_ADD", normal, (0.5 * h,) * 3, position, label=f"{tag}Half Cell Along Normal")
+    cell = build.vector_math(
+        "MULTIPLY_ADD", lookup_point, (1.0 / h,) * 3, tuple(-o / h - 0.5 for o in grid.origin), label=f"{tag}Grid Origin"
+    )
+    cell = build.vector_math("MAXIMUM", cell, (0.0, 0.0, 0.0), label=f"{tag}Clamp Low")
+    cell = build.vector_math("MINIMUM", cell, tuple(float(n - 1) for n in grid.dims), label=f"{tag}Grid Dims")
+    cell_x, cell_y, cell_z = build.separate(cell, f"{tag}Cell")[:3]
+
+    # Bilinear filtering inside a slice is done here, from four 'Closest' texels, rather than by
+    # 'Linear' image sampling: EEVEE samples 'Linear' images with mipmaps chosen from screen-space
+    # UV derivatives, and the UV jumps by a tile where the lower slice changes, so pixels along
+    # every slice boundary would read a blurred mip level (seams of tens of percent, measured).
+    cell_xy = build.combine(cell_x, cell_y, 0.0, f"{tag}Cell XY")
+    texel_xy = build.vector_math("FLOOR", cell_xy, label=f"{tag}Texel XY")
+    fraction_x, fraction_y = build.separate(
+        build.vector_math("SUBTRACT", cell_xy, texel_xy, label=f"{tag}Texel Fraction"), f"{tag}Fraction"
+    )[:2]
+
+    # The two nearest slices and the fraction between them (lookup.interpolate's i0, i1, f).
+    nz = grid.dims[2]
+    lower = build.math("MINIMUM", build.math("FLOOR", cell_z, label=f"{tag}Floor Z"), float(max(nz - 2, 0)), label=f"{tag}Lower Slice")
+    upper = build.math("MINIMUM", build.math("ADD", lower, 1.0, label=f"{tag}Next Slice"), float(nz - 1), label=f"{tag}Upper Slice")
+    fraction = build.math("SUBTRACT", cell_z, lower, label=f"{tag}Slice Fraction")
+    slice_uvs = {
+        which: _corner_uvs(build, _tile_texel(build, index, texel_xy, layout, f"{tag}{which}"), layout, f"{tag}{which}")
+        for which, index in (("Lower", lower), ("Upper", upper))
+    }
+
+    irradiance = []
+    for colour in COLOURS:
+        name = colour.upper()
+        per_slice = []
+        for which, uvs in slice_uvs.items():
+            textures = []
+            for (dx, dy), uv in zip(TEXEL_CORNERS, uvs):
+                texture = build.add(
+                    "ShaderNodeTexImage", f"{tag}{which} {name} {dx}{dy}", {"Vector": uv}, interpolation="Closest", extension="EXTEND"
+                )
+                texture.image = source.images[colour]
+                _apply_to_image_user(texture.image_user, frames)
+                textures.append(texture)
+            per_slice.append(_bilinear(build, textures, fraction_x, fraction_y, f"{tag}{which} {name}"))
+        (band1_lower, band0_lower), (band1_upper, band0_upper) = per_slice
+        band1 = build.mix("VECTOR", fraction, band1_lower, band1_upper, f"{tag}Band 1 {name}")
+        band0 = build.mix("FLOAT", fraction, band0_lower, band0_upper, f"{tag}Band 0 {name}")
+        # E = 0.886227 L00 - 1.023327 (L1 . n), clamped at 0 (sh.py derives both constants).
+        band1_term = build.vector_math("DOT_PRODUCT", band1, normal, label=f"{tag}Band 1 . N {name}")
+        band0_term = build.math("MULTIPLY", band0, sh.COSINE_LOBE_BAND0, label=f"{tag}Band 0 Lobe {name}")
+        value = build.math("MULTIPLY_ADD", band1_term, -sh.COSINE_LOBE_BAND1, band0_term, label=f"{tag}Irradiance {name}")
+        irradiance.append(build.math("MAXIMUM", value, 0.0, label=f"{tag}Clamp {name}"))
+    return build.combine(*irradiance, f"{tag}Irradiance")
+
+
+# The distance, in cells, that a face which does not count for the weight reads as: far beyond the
+# ramp (the weight clamps to 1), as lookup.cascade_weight's infinity does.
+FAR_CELLS = 1.0e6
+
+
+def _cascade_weight(build: _NodeBuilder, level: int, grid: Grid, outer: Grid, position):
+    """lookup.cascade_weight against the next coarser level `outer`: w = clamp(d - 1, 0, 1), d the
+    distance from `position` to the nearest of the level's faces that `outer` reaches beyond
+    (lookup.cascade_faces), in the level's cells. Each axis gets its distance above the low face
+    and below the high face as one vector each; a face that does not count reads FAR_CELLS (its
+    scale 0 and offset FAR_CELLS), so the same nodes serve every set of faces."""
+    tag = _level_tag(level)
+    h = grid.cell_size
+    faces = set(lookup.cascade_faces(grid, outer))
+    low_scale = tuple(1.0 / h if (axis, -1) in faces else 0.0 for axis in range(3))
+    low_offset = tuple(-grid.origin[axis] / h if (axis, -1) in faces else FAR_CELLS for axis in range(3))
+    high_scale = tuple(-1.0 / h if (axis, +1) in faces else 0.0 for axis in range(3))
+    high_offset = tuple(grid.upper[axis] / h if (axis, +1) in faces else FAR_CELLS for axis in range(3))
+    above_low = build.vector_math("MULTIPLY_ADD", position, low_scale, low_offset, label=f"{tag}Cells Above Low Faces")
+    below_high = build.vector_math("MULTIPLY_ADD", position, high_scale, high_offset, label=f"{tag}Cells Below High Faces")
+    nearest = build.vector_math("MINIMUM", above_low, below_high, label=f"{tag}Nearest Face Per Axis")
+    x, y, z = build.separate(nearest, f"{tag}Face Distances")[:3]
+    distance = build.math("MINIMUM", build.math("MINIMUM", x, y, label=f"{tag}Nearest Face XY"), z, label=f"{tag}Nearest Face")
+    return build.add("ShaderNodeMath", f"{tag}Cascade Weight", {0: distance, 1: -1.0}, operation="ADD", use_clamp=True).outputs[0]
+
+
+def _build_node_group(name: str, levels: list[GroupLevel], frames: SequenceFrames, intensity: float):
+    """The "LPV Indirect" group over `levels` (finest first; one level without cascades): each
+    level's _level_irradiance, blended from the coarsest level in by _cascade_weight, times the
+    intensity. A failure part way removes the half-built group (write_back's undo log only sees
+    the finished one)."""
     tree = bpy.data.node_groups.new(name, "ShaderNodeTree")
     tree[MARKER] = True
+    try:
+        _fill_node_group(tree, levels, frames, intensity)
+    except BaseException:
+        bpy.data.node_groups.remove(tree)
+        raise
+    return tree
+
+
+def _fill_node_group(tree, levels: list[GroupLevel], frames: SequenceFrames, intensity: float) -> None:
     normal_socket = tree.interface.new_socket("Normal", in_out="INPUT", socket_type="NodeSocketVector")
     normal_socket.hide_value = True
     normal_socket.default_value = (0.0, 0.0, 0.0)
@@ -499,82 +716,54 @@ def _build_node_group(name: str, grid: Grid, layout: AtlasLayout, images: dict, 
     build = _NodeBuilder(tree)
     group_input = build.add("NodeGroupInput", "Group Input")
     geometry = build.add("ShaderNodeNewGeometry", "Geometry")
+    position = geometry.outputs["Position"]
 
     # An unconnected group input reads its default (0, 0, 0): use the geometry normal then.
     given = group_input.outputs["Normal"]
     is_given = build.math("GREATER_THAN", build.vector_math("LENGTH", given, label="Normal Length"), 1e-6, label="Normal Given")
     normal = build.mix("VECTOR", is_given, geometry.outputs["Normal"], build.vector_math("NORMALIZE", given, label="Normalize"), "Normal")
 
-    # Cell coordinates with cell centres on integers, clamped to the edge cells like the engine.
-    h = grid.cell_size
-    lookup_point = build.vector_math("MULTIPLY_ADD", normal, (0.5 * h,) * 3, geometry.outputs["Position"], label="Half Cell Along Normal")
-    cell = build.vector_math(
-        "MULTIPLY_ADD", lookup_point, (1.0 / h,) * 3, tuple(-o / h - 0.5 for o in grid.origin), label="Grid Origin"
-    )
-    cell = build.vector_math("MAXIMUM", cell, (0.0, 0.0, 0.0), label="Clamp Low")
-    cell = build.vector_math("MINIMUM", cell, tuple(float(n - 1) for n in grid.dims), label="Grid Dims")
-    cell_x, cell_y, cell_z = build.separate(cell, "Cell")[:3]
-
-    # Bilinear filtering inside a slice is done here, from four 'Closest' texels, rather than by
-    # 'Linear' image sampling: EEVEE samples 'Linear' images with mipmaps chosen from screen-space
-    # UV derivatives, and the UV jumps by a tile where the lower slice changes, so pixels along
-    # every slice boundary would read a blurred mip level (seams of tens of percent, measured).
-    cell_xy = build.combine(cell_x, cell_y, 0.0, "Cell XY")
-    texel_xy = build.vector_math("FLOOR", cell_xy, label="Texel XY")
-    fraction_x, fraction_y = build.separate(build.vector_math("SUBTRACT", cell_xy, texel_xy, label="Texel Fraction"), "Fraction")[:2]
-
-    # The two nearest slices and the fraction between them (lookup.interpolate's i0, i1, f).
-    nz = grid.dims[2]
-    lower = build.math("MINIMUM", build.math("FLOOR", cell_z, label="Floor Z"), float(max(nz - 2, 0)), label="Lower Slice")
-    upper = build.math("MINIMUM", build.math("ADD", lower, 1.0, label="Next Slice"), float(nz - 1), label="Upper Slice")
-    fraction = build.math("SUBTRACT", cell_z, lower, label="Slice Fraction")
-    slice_uvs = {
-        which: _corner_uvs(build, _tile_texel(build, index, texel_xy, layout, which), layout, which)
-        for which, index in (("Lower", lower), ("Upper", upper))
-    }
+    per_level = [_level_irradiance(build, k, level, position, normal, frames) for k, level in enumerate(levels)]
+    irradiance = per_level[-1]
+    for k in reversed(range(len(levels) - 1)):  # coarse to fine: E = w_k E_k + (1 - w_k) E
+        weight = _cascade_weight(build, k, levels[k].grid, levels[k + 1].grid, position)
+        irradiance = build.mix("VECTOR", weight, irradiance, per_level[k], f"{_level_tag(k)}Cascade Blend")
 
     intensity_node = build.add("ShaderNodeValue", "Intensity")
     intensity_node.outputs[0].default_value = intensity
-    irradiance = []
-    for colour in COLOURS:
-        per_slice = []
-        for which, uvs in slice_uvs.items():
-            textures = []
-            for (dx, dy), uv in zip(TEXEL_CORNERS, uvs):
-                texture = build.add(
-                    "ShaderNodeTexImage", f"{which} {colour.upper()} {dx}{dy}", {"Vector": uv}, interpolation="Closest", extension="EXTEND"
-                )
-                texture.image = images[colour]
-                _apply_to_image_user(texture.image_user, frames)
-                textures.append(texture)
-            per_slice.append(_bilinear(build, textures, fraction_x, fraction_y, f"{which} {colour.upper()}"))
-        (band1_lower, band0_lower), (band1_upper, band0_upper) = per_slice
-        band1 = build.mix("VECTOR", fraction, band1_lower, band1_upper, f"Band 1 {colour.upper()}")
-        band0 = build.mix("FLOAT", fraction, band0_lower, band0_upper, f"Band 0 {colour.upper()}")
-        # E = 0.886227 L00 - 1.023327 (L1 . n), clamped at 0 (sh.py derives both constants).
-        band1_term = build.vector_math("DOT_PRODUCT", band1, normal, label=f"Band 1 . N {colour.upper()}")
-        band0_term = build.math("MULTIPLY", band0, sh.COSINE_LOBE_BAND0, label=f"Band 0 Lobe {colour.upper()}")
-        value = build.math("MULTIPLY_ADD", band1_term, -sh.COSINE_LOBE_BAND1, band0_term, label=f"Irradiance {colour.upper()}")
-        value = build.math("MAXIMUM", value, 0.0, label=f"Clamp {colour.upper()}")
-        irradiance.append(build.math("MULTIPLY", value, intensity_node.outputs[0], label=f"Intensity {colour.upper()}"))
-    group_output = build.add("NodeGroupOutput", "Group Output", {"Irradiance": build.combine(*irradiance, "Irradiance")})
+    scaled = build.add("ShaderNodeVectorMath", "Times Intensity", {0: irradiance, "Scale": intensity_node.outputs[0]}, operation="SCALE")
+    group_output = build.add("NodeGroupOutput", "Group Output", {"Irradiance": scaled.outputs["Vector"]})
     group_output.is_active_output = True
 
+    grid, layout = levels[0].grid, levels[0].layout
     tree["lpv_grid_origin"] = list(grid.origin)
     tree["lpv_cell_size"] = grid.cell_size
     tree["lpv_dims"] = list(grid.dims)
     tree["lpv_atlas"] = json.dumps({**asdict(layout), "width": layout.width, "height": layout.height, "gutter": 1})
     tree["lpv_channels"] = "RGB = band 1 (Y11 x, Y1-1 y, Y10 z), A = band 0 (Y00)"
     tree["lpv_radiance_scale"] = lookup.irradiance_scale(grid)  # file value = intensity SH * this
-    return tree
+    # Every level, finest first (level 0 repeats the properties above): the grids a sequence shares.
+    tree["lpv_level_count"] = len(levels)
+    tree["lpv_levels"] = json.dumps([
+        {"level": k, "grid": level.grid.to_json(),
+         "atlas": {**asdict(level.layout), "width": level.layout.width, "height": level.layout.height, "gutter": 1},
+         "radiance_scale": lookup.irradiance_scale(level.grid),
+         "images": [level.images[c].name.removesuffix(PENDING_SUFFIX) for c in COLOURS],
+         # (axis, side) of the faces the weight against the next level measures from; none for the coarsest
+         "blend_faces": [list(f) for f in lookup.cascade_faces(level.grid, levels[k + 1].grid)] if k + 1 < len(levels) else []}
+        for k, level in enumerate(levels)
+    ])
 
 
 # Bump when _build_node_group changes what it builds: a group with another signature is rebuilt.
-NODE_GROUP_VERSION = 1
+NODE_GROUP_VERSION = 2  # 2: cascade levels, the intensity as one vector scale
 
 
-def _group_signature(grid: Grid, layout: AtlasLayout, frames: list[int], intensity: float) -> str:
-    return json.dumps({"version": NODE_GROUP_VERSION, "grid": grid.to_json(), "layout": asdict(layout),
+def _group_signature(levels: list[GroupLevel], frames: list[int], intensity: float) -> str:
+    """Everything the node group is a function of: every level's grid and atlas layout, the
+    sequence's frames and the intensity (not the light: that is in the images)."""
+    return json.dumps({"version": NODE_GROUP_VERSION,
+                       "levels": [{"grid": level.grid.to_json(), "layout": asdict(level.layout)} for level in levels],
                        "frames": [int(f) for f in frames], "intensity": float(intensity)}, sort_keys=True)
 
 
@@ -582,13 +771,26 @@ def _group_frames(group) -> list[int]:
     return [int(f) for f in group.get("lpv_frames", [])] if group is not None else []
 
 
-def _same_grid(group, grid: Grid) -> bool:
-    return (
-        group is not None
-        and list(group.get("lpv_dims", [])) == list(grid.dims)
-        and np.allclose(list(group.get("lpv_grid_origin", [])), grid.origin)
-        and math.isclose(group.get("lpv_cell_size", 0.0), grid.cell_size)
-    )
+def group_grids(group) -> list[Grid]:
+    """The grids of every level the node group reads (finest first); [] without a group. A group
+    from before cascades records level 0 only."""
+    if group is None:
+        return []
+    if "lpv_levels" in group:
+        return [Grid.from_json(entry["grid"]) for entry in json.loads(group["lpv_levels"])]
+    if "lpv_dims" in group:
+        return [Grid(tuple(group["lpv_grid_origin"]), float(group["lpv_cell_size"]), tuple(int(n) for n in group["lpv_dims"]))]
+    return []
+
+
+def same_grid(a: Grid, b: Grid) -> bool:
+    return list(a.dims) == list(b.dims) and np.allclose(a.origin, b.origin) and math.isclose(a.cell_size, b.cell_size)
+
+
+def _same_grids(group, grids: list[Grid]) -> bool:
+    """Whether the group reads exactly these levels (a sequence shares every level's grid)."""
+    recorded = group_grids(group)
+    return len(recorded) == len(grids) and all(same_grid(a, b) for a, b in zip(recorded, grids))
 
 
 # --- material insertion ------------------------------------------------------------------------
@@ -758,10 +960,16 @@ def _materials_of(object_names) -> list:
 # --- datablocks --------------------------------------------------------------------------------
 
 
-def _load_image(name: str, path: str):
+def image_name(colour: str, level: int) -> str:
+    """Level 0: "LPV Radiance R" (IMAGE_NAMES); level k >= 1: "LPV Radiance R Lk"."""
+    return IMAGE_NAMES[colour] if level == 0 else f"{IMAGE_NAMES[colour]} L{level}"
+
+
+def _load_image(name: str, path: str, level: int = 0):
     image = bpy.data.images.load(path, check_existing=False)
     image.name = name
     image[MARKER] = True
+    image[LEVEL_PROPERTY] = level
     image.source = "SEQUENCE"
     image.colorspace_settings.name = "Non-Color"
     image.alpha_mode = "CHANNEL_PACKED"
@@ -802,30 +1010,35 @@ def _existing(collection, name: str):
 
 
 def write_back(scene, volume, frame: int, object_names: list[str], write_volume: bool = True) -> dict:
-    """Write the frame's files and (re)create the datablocks that show the volume; see the module
-    docstring. Returns a report: files, image names, node group, volume object, materials.
-    write_volume=False leaves the OpenVDB file and the Volume object as they are (the live
-    preview's intermediate steps: the VDB is the display aid that costs most to write, and the
-    lighting is in the images)."""
+    """Write the frame's files and (re)create the datablocks that show the volume (every cascade
+    level of it); see the module docstring. Returns a report: files, image names, node group,
+    volume object, materials, levels. write_volume=False leaves the OpenVDB file and the Volume
+    object as they are (the live preview's intermediate steps: the VDB is the display aid that
+    costs most to write, and the lighting is in the images)."""
     started = time.perf_counter()
+    levels = list(getattr(volume, "levels", [volume]))
     grid = volume.grid
-    layout = AtlasLayout.for_grid(grid)
-    radiance = radiance_sh(volume)
-    if not np.all(np.isfinite(radiance)):
+    layouts = [AtlasLayout.for_grid(level.grid) for level in levels]
+    radiances = [radiance_sh(level) for level in levels]
+    if not all(np.all(np.isfinite(radiance)) for radiance in radiances):
         raise ValueError("the light volume holds NaN or infinite values")
     settings = getattr(scene, "lpv", None)
     intensity = float(settings.intensity) if settings is not None else 1.0
 
     old_group = _existing(bpy.data.node_groups, NODE_GROUP_NAME)
-    # A sequence shares one grid: the node group decodes every frame's atlas the same way.
-    frames_baked = sorted(set((_group_frames(old_group) if _same_grid(old_group, grid) else []) + [int(frame)]))
+    # A sequence shares its grids (every level's): the node group decodes every frame's atlases
+    # the same way. Another grid or another cascade set restarts the sequence.
+    same_levels = _same_grids(old_group, [level.grid for level in levels])
+    frames_baked = sorted(set((_group_frames(old_group) if same_levels else []) + [int(frame)]))
     frames = SequenceFrames.for_frames(frames_baked)
 
     directory = output_directory(scene)
     old_volume_data = _existing(bpy.data.volumes, VOLUME_OBJECT_NAME)
     old_generation = int(old_volume_data.get("lpv_generation", 0)) if old_volume_data is not None else 0
     generation = old_generation + 1 if write_volume else old_generation
-    paths = {key: os.path.join(directory, name) for key, name in frame_file_names(frame, generation).items()}
+    names = frame_file_names(frame, generation, len(levels))
+    paths = {key: os.path.join(directory, name) for key, name in names.items()}
+    level_paths = [{c: os.path.join(directory, name) for c, name in level_file_names(frame, k).items()} for k in range(len(levels))]
 
     files = _StagedFiles()
     undo = _UndoLog()
@@ -833,10 +1046,12 @@ def write_back(scene, volume, frame: int, object_names: list[str], write_volume:
         grid_names: list[str] = []
         try:
             files.make_directory(directory)
-            for colour, atlas in zip(COLOURS, atlas_from_volume(radiance, layout)):
-                files.stage(paths[colour], lambda tmp, atlas=atlas: write_exr(tmp, atlas))
-            if write_volume:
-                files.stage(paths["volume"], lambda tmp: grid_names.extend(write_vdb(tmp, radiance, grid)))
+            for k, (radiance, layout) in enumerate(zip(radiances, layouts)):
+                for colour, atlas in zip(COLOURS, atlas_from_volume(radiance, layout)):
+                    files.stage(level_paths[k][colour], lambda tmp, atlas=atlas: write_exr(tmp, atlas))
+            files.stage(paths["levels"], lambda tmp: write_levels_file(tmp, levels_record(frame, levels)))
+            if write_volume:  # level 0 only: a display aid
+                files.stage(paths["volume"], lambda tmp: grid_names.extend(write_vdb(tmp, radiances[0], grid)))
             files.place()
             # The other frames of the sequence move to this generation's names; this frame's old
             # file goes once the new one is in use.
@@ -844,24 +1059,30 @@ def write_back(scene, volume, frame: int, object_names: list[str], write_volume:
                 old_path = os.path.join(directory, vdb_file_name(other, old_generation))
                 if other != frame and os.path.exists(old_path):
                     files.move(old_path, os.path.join(directory, vdb_file_name(other, generation)))
+            # Atlases of deeper levels an earlier bake of this frame wrote go with the new files.
+            for path in _extra_level_files(directory, frame, len(levels)):
+                files.delete_on_commit(path)
         except OSError as exc:  # missing, read-only or full: say which folder, in one line
             raise _output_error(directory, exc) from exc
         if write_volume:
             files.delete_on_commit(os.path.join(directory, vdb_file_name(frame, old_generation)))
 
-        images = {}
-        for colour in COLOURS:
-            images[colour] = _load_image(IMAGE_NAMES[colour] + PENDING_SUFFIX, paths[colour])
-            undo.push(lambda image=images[colour]: bpy.data.images.remove(image))
-        # The node group is a function of the grid, the atlas layout, the sequence's frames and the
-        # intensity, not of the light: when those are unchanged (a re-bake of the same frame, every
-        # step of the live preview) the old group is kept and only its images are swapped below.
-        signature = _group_signature(grid, layout, frames_baked, intensity)
+        images: list[dict] = []
+        for k in range(len(levels)):
+            images.append({})
+            for colour in COLOURS:
+                image = images[k][colour] = _load_image(image_name(colour, k) + PENDING_SUFFIX, level_paths[k][colour], k)
+                undo.push(lambda image=image: bpy.data.images.remove(image))
+        group_levels = [GroupLevel(level.grid, layout, level_images) for level, layout, level_images in zip(levels, layouts, images)]
+        # The node group is a function of the grids, the atlas layouts, the sequence's frames and
+        # the intensity, not of the light: when those are unchanged (a re-bake of the same frame,
+        # every step of the live preview) the old group is kept and only its images are swapped.
+        signature = _group_signature(group_levels, frames_baked, intensity)
         reuse_group = old_group is not None and old_group.get("lpv_signature") == signature
         if reuse_group:
             group = old_group
         else:
-            group = _build_node_group(NODE_GROUP_NAME + PENDING_SUFFIX, grid, layout, images, frames, intensity)
+            group = _build_node_group(NODE_GROUP_NAME + PENDING_SUFFIX, group_levels, frames, intensity)
             undo.push(lambda: bpy.data.node_groups.remove(group))
             group["lpv_frames"] = frames_baked
             group["lpv_signature"] = signature
@@ -906,8 +1127,14 @@ def write_back(scene, volume, frame: int, object_names: list[str], write_volume:
             _replace(displaced_data, volume_data, VOLUME_OBJECT_NAME, bpy.data.volumes)
         if not reuse_group:
             _replace(old_group, group, NODE_GROUP_NAME, bpy.data.node_groups)
-        for colour in COLOURS:  # a kept group's image nodes follow the remap to the new images
-            _replace(_existing(bpy.data.images, IMAGE_NAMES[colour]), images[colour], IMAGE_NAMES[colour], bpy.data.images)
+        for k, level_images in enumerate(images):  # a kept group's image nodes follow the remap
+            for colour, image in level_images.items():
+                final = image_name(colour, k)
+                _replace(_existing(bpy.data.images, final), image, final, bpy.data.images)
+        # Images of levels this volume does not have (a deeper cascade set baked before): the old
+        # group that read them is gone (another level count never keeps the group).
+        for image in [i for i in bpy.data.images if _is_ours(i) and int(i.get(LEVEL_PROPERTY, 0)) >= len(levels)]:
+            bpy.data.images.remove(image)
     except BaseException:
         undo.rollback()
         files.rollback()
@@ -918,23 +1145,39 @@ def write_back(scene, volume, frame: int, object_names: list[str], write_volume:
         "frame": int(frame),
         "frames_in_sequence": frames_baked,
         "output_dir": directory,
-        "files": {"exr": [paths[c] for c in COLOURS], "vdb": paths["volume"] if write_volume else None},
+        "files": {"exr": [paths[c] for c in COLOURS], "vdb": paths["volume"] if write_volume else None,
+                  "exr_levels": [[level_paths[k][c] for c in COLOURS] for k in range(len(levels))],
+                  "levels": paths["levels"]},
         "volume_written": write_volume,
-        "images": [IMAGE_NAMES[c] for c in COLOURS],
+        "levels": len(levels),
+        "images": [image_name(c, k) for k in range(len(levels)) for c in COLOURS],
         "node_group": NODE_GROUP_NAME,
         "node_group_reused": reuse_group,
         "volume_object": VOLUME_OBJECT_NAME,
         "vdb_grids": grid_names,
-        "atlas": {**asdict(layout), "width": layout.width, "height": layout.height},
+        "atlas": {**asdict(layouts[0]), "width": layouts[0].width, "height": layouts[0].height},
+        "level_atlases": [{**asdict(layout), "width": layout.width, "height": layout.height} for layout in layouts],
         "materials": touched,
         "materials_skipped": skipped,
         "seconds": time.perf_counter() - started,
     }
 
 
+def _extra_level_files(directory: str, frame: int, levels: int) -> list[str]:
+    """This frame's atlases of levels >= `levels` in the folder (a deeper bake of the frame)."""
+    pattern = re.compile("lpv_[" + "".join(COLOURS) + r"]_l(\d+)_" + re.escape(f"{frame:04d}") + r"\.exr")
+    found = []
+    for name in sorted(os.listdir(directory)):
+        match = pattern.fullmatch(name)
+        if match and int(match.group(1)) >= levels:
+            found.append(os.path.join(directory, name))
+    return found
+
+
 def clear(scene) -> dict:
     """Undo every write_back: remove the inserted nodes (restoring the Surface links), the node
-    group, the images, the Volume object and its data. Files on disk are kept."""
+    group, the images (every cascade level's), the Volume object and its data. Files on disk are
+    kept."""
     started = time.perf_counter()
     materials = [m.name for m in bpy.data.materials if _remove_from_material(m)]
     removed = {"materials": materials}

@@ -469,3 +469,21 @@ def test_limit_to_camera_leaves_out_what_is_behind_the_camera(registered, build,
     assert origin[1] <= 9.0 and origin[1] + cell * dims[1] >= 15.0  # the front lot is all in
     bounds = next(d for d in report["plan"] if d["decision"] == "bounds")
     assert bounds["automatic"] and bounds["value"][0][1] >= 0.0
+
+
+def test_a_cascaded_sequence_bakes_every_frame_on_one_set_of_levels(build, tmp_path):
+    """Use Cell Size over a floor far wider than Resolution cells of it: nested levels centred on
+    the camera; a rotating sun bakes each frame, and every frame keeps the same levels, so all of
+    them stay in the sequence."""
+    scene = small_scene(build, tmp_path)
+    add_camera(scene, location=(0.5, -1.5, 1.0))
+    scene.lpv.use_cell_size, scene.lpv.cell_size, scene.lpv.cascades_auto = True, 0.125, True
+    scene.lpv.bounds_mode = "SCENE"
+    rotating_sun(scene)
+    report = frames.bake_frames(scene, [1, 2, 3])
+    assert actions(report) == ["baked"] * 3
+    # 4 m of floor at 0.125 m is 32 cells; 8 per level: 1 + log2(32 / 8) = 3 levels (plus the margin).
+    assert report["write_back"]["levels"] >= 3 and report["write_back"]["frames_in_sequence"] == [1, 2, 3]
+    cascade = next(d for d in report["plan"] if d["decision"] == "cascades")
+    assert cascade["value"] == report["write_back"]["levels"] and "around (0.5, -1.5" in cascade["reason"]
+    assert frames.bake_frames(scene, [1, 2, 3])["totals"]["kept"] == 3  # nothing changed: every level up to date

@@ -1,9 +1,12 @@
 """Write-back into Blender: EXR atlases, the "LPV Indirect" node group, material insertion, the
-Volume object, clear() and the all-or-nothing behaviour. The key test renders the node group in
-Cycles and EEVEE and compares it with LightVolume.irradiance at the same points."""
+Volume object, clear() and the all-or-nothing behaviour, for single volumes and cascaded ones. The
+key tests render the node group in Cycles and EEVEE and compare it with LightVolume.irradiance at
+the same points."""
 
 from __future__ import annotations
 
+import concurrent.futures
+import dataclasses
 import json
 import math
 import os
@@ -13,9 +16,9 @@ import numpy as np
 import pytest
 from mathutils import Vector  # ships with bpy
 
-from addon.blender import properties, writeback
-from addon.engine import LightVolume, sh
-from addon.engine.grid import Grid
+from addon.blender import frames, properties, writeback
+from addon.engine import LightVolume, lookup, sh
+from addon.engine.grid import Grid, make_grid
 from blender_testing import render_to_array, snapshot
 
 # nx != ny != nz, several z slices, an origin off the integers.
@@ -52,6 +55,43 @@ def smooth_volume(grid: Grid = GRID, seed: int = 0, scale: float = 1.0) -> Light
             radiance[colour, k] = 0.23 * radiance[colour, 0] * wave()
     intensity = radiance * grid.cell_size**2 / sh.MEAN_INVERSE_PROJECTED_AREA
     return LightVolume(grid, intensity.astype(np.float32))
+
+
+# The finest level of the cascaded test volumes: small enough that the camera's shading points
+# (PLANES below) fall inside it, in its blend band and outside it, and likewise for level 1.
+CASCADE_GRID = Grid(origin=(-0.425, -0.5, 0.1), cell_size=0.0625, dims=(20, 16, 12))
+LEVEL_SCALES = (0.8, 1.3, 0.6)  # each level's light differs, so a wrong blend shows
+
+
+def coarser_grid(grid: Grid, keep_floor: bool = False) -> Grid:
+    """The next cascade level: twice the box about the same centre, twice the cell size. With
+    keep_floor its box starts at the same height (a face cut by the bounds: the coarser level does
+    not reach below it, and that face does not count for the finer level's weight)."""
+    lower, upper = np.array(grid.origin), np.array(grid.upper)
+    centre, size = 0.5 * (lower + upper), upper - lower
+    coarser = make_grid(centre - size, centre + size, tuple(grid.dims))
+    if keep_floor:
+        coarser = Grid((coarser.origin[0], coarser.origin[1], grid.origin[2]), coarser.cell_size, coarser.dims)
+    return coarser
+
+
+def cascaded_volume(count: int, seed: int = 0, grid: Grid = CASCADE_GRID) -> LightVolume:
+    """`count` levels from `grid` out, each with its own smooth light; with three levels, level 1
+    keeps level 0's floor (so one of level 0's faces does not count)."""
+    grids = [grid]
+    for k in range(1, count):
+        grids.append(coarser_grid(grids[-1], keep_floor=(count == 3 and k == 1)))
+    return volume_on(grids, seed)
+
+
+def volume_on(grids: list[Grid], seed: int = 0) -> LightVolume:
+    """A volume with a level on each grid (finest first), each with its own smooth light."""
+    levels = [smooth_volume(g, seed=seed + 10 * k, scale=LEVEL_SCALES[k % len(LEVEL_SCALES)]) for k, g in enumerate(grids)]
+    return LightVolume(grids[0], levels[0].intensity_sh, cascades=levels[1:])
+
+
+def volume_with_levels(count: int, seed: int = 0) -> LightVolume:
+    return cascaded_volume(count, seed) if count > 1 else smooth_volume(CASCADE_GRID, seed=seed)
 
 
 def quad_object(name: str, corners, material=None):
@@ -157,10 +197,10 @@ def test_exr_files_load_as_rgba_float_images(scene):
     assert group["lpv_cell_size"] == volume.grid.cell_size
 
 
-def _evaluated_file_frame(scene, frame: int) -> int:
+def _evaluated_file_frame(scene, frame: int, node: str = "Lower R 00") -> int:
     scene.frame_set(frame)
     group = bpy.data.node_groups[writeback.NODE_GROUP_NAME].evaluated_get(bpy.context.evaluated_depsgraph_get())
-    return group.nodes[writeback.NODE_PREFIX + "Lower R 00"].image_user.frame_current
+    return group.nodes[writeback.NODE_PREFIX + node].image_user.frame_current
 
 
 def test_image_sequence_follows_frames(scene):
@@ -403,19 +443,41 @@ def _fail_on_call(monkeypatch, name: str, call: int):
     monkeypatch.setattr(writeback, name, failing)
 
 
-@pytest.mark.parametrize("failing", [("_insert_into_material", 2), ("_load_volume_data", 1), ("write_vdb", 1)])
-def test_failure_leaves_everything_as_it_was(scene, monkeypatch, failing):
+# (levels of the failing write-back, the function that fails, on which call). Cascaded volumes
+# fail in a coarser level's atlas, its sidecar entry, its image and its part of the node group.
+FAILURES = [
+    (1, "_insert_into_material", 2),
+    (1, "_load_volume_data", 1),
+    (1, "write_vdb", 1),
+    (2, "write_exr", 5),  # level 1's green atlas
+    (3, "write_exr", 9),  # level 2's blue atlas, the last one
+    (2, "write_levels_file", 1),
+    (2, "_load_image", 6),  # level 1's blue image
+    (3, "_level_irradiance", 3),  # level 2's sub-tree of the node group
+    (3, "_cascade_weight", 2),  # level 1's blend weight
+    (2, "_insert_into_material", 2),
+    (3, "_load_volume_data", 1),
+]
+GROUP_BUILDING = {"_level_irradiance", "_cascade_weight"}  # not called when the group is kept
+
+
+@pytest.mark.parametrize("levels, failing, call", FAILURES, ids=[f"{n}-levels-{f}-{c}" for n, f, c in FAILURES])
+def test_failure_leaves_everything_as_it_was(scene, monkeypatch, levels, failing, call):
+    """With nothing baked, after a bake with as many levels and after one with another number of
+    levels: the failed write-back leaves every file and datablock as it was."""
     names = insertion_scene()
     directory = writeback.output_directory(scene)
-    for first_bake in (True, False):
+    for earlier in (None, levels, 3 if levels == 1 else 1):
+        if earlier is not None:  # bake for real, then fail a re-bake of the same frame
+            writeback.write_back(scene, volume_with_levels(earlier), 1, names)
+            if earlier == levels and failing in GROUP_BUILDING:
+                continue  # the same grids keep the node group: nothing is built that could fail
         before = snapshot(directory)
         with monkeypatch.context() as patch:
-            _fail_on_call(patch, *failing)
+            _fail_on_call(patch, failing, call)
             with pytest.raises(InjectedFailure):
-                writeback.write_back(scene, smooth_volume(seed=5), 1, names)
-        assert snapshot(directory) == before, f"first bake: {first_bake}"
-        if first_bake:  # now bake for real, and fail a re-bake of the same frame
-            writeback.write_back(scene, smooth_volume(), 1, names)
+                writeback.write_back(scene, volume_with_levels(levels, seed=5), 1, names)
+        assert snapshot(directory) == before, f"after a bake with {earlier} levels"
 
 
 def test_volume_object_matches_bake_bounds(scene):
@@ -440,3 +502,180 @@ def test_volume_object_matches_bake_bounds(scene):
         voxel_box = np.array([[-0.5, -0.5, -0.5, 1.0], [*(n - 0.5 for n in grid.dims), 1.0]])
         world_box = (index_to_world @ voxel_box.T).T[:, :3]
         np.testing.assert_allclose(world_box, [lower, upper], atol=1e-6)
+
+
+# --- cascades ----------------------------------------------------------------------------------
+
+
+def _weights_from_every_face(grid: Grid, points: np.ndarray) -> np.ndarray:
+    """The blend weight if every face of the level counted (what lookup.cascade_weight is not
+    where the coarser level shares a face)."""
+    lower, upper = np.asarray(grid.origin), np.asarray(grid.upper)
+    distance = np.minimum(points - lower, upper - points).min(axis=1) / grid.cell_size
+    return np.clip(distance - 1.0, 0.0, 1.0)
+
+
+@pytest.mark.parametrize("engine", ["CYCLES", "BLENDER_EEVEE"])
+@pytest.mark.parametrize("count", [2, 3])
+def test_cascaded_node_group_irradiance_matches_engine(scene, tmp_path, engine, count):
+    """The node group blends the levels as LightVolume.irradiance does, at points inside each finer
+    level, in its blend band and outside it (three levels: level 1 shares level 0's floor, so that
+    face of level 0 does not count)."""
+    volume = cascaded_volume(count)
+    scene.lpv.intensity = 1.25
+    report = writeback.write_back(scene, volume, 1, [])
+    assert report["levels"] == count and len(report["files"]["exr_levels"]) == count
+    group = bpy.data.node_groups[writeback.NODE_GROUP_NAME]
+    assert group["lpv_level_count"] == count
+    assert all(writeback.same_grid(a, b.grid) for a, b in zip(writeback.group_grids(group), volume.levels))
+    material = _emission_material("Irradiance Only", group)
+    build_render_scene(scene, lambda index: material)
+    rendered, seconds = render_to_array(scene, engine, str(tmp_path / f"render_{engine}_{count}.exr"))
+    points, normals, pixels, _ = shading_points()
+    expected = 1.25 * volume.irradiance(points, normals).astype(np.float64)
+    got = rendered[pixels[:, 0], pixels[:, 1]]
+    # The blend shows: the finest level alone is far from the blended light.
+    finest_only = 1.25 * LightVolume(volume.grid, volume.intensity_sh).irradiance(points, normals).astype(np.float64)
+    assert _max_relative_error(finest_only, expected) > 0.2
+    lines = []
+    for k, (level, outer) in enumerate(zip(volume.levels, volume.levels[1:])):
+        weight = lookup.cascade_weight(level.grid, outer.grid, points)
+        kinds = {"inside": weight == 1.0, "blend band": (weight > 0.0) & (weight < 1.0), "outside": weight == 0.0}
+        if count == 3 and k == 0:  # where the shared floor would have lowered the weight
+            kinds["by the shared floor"] = _weights_from_every_face(level.grid, points) < weight - 0.05
+        for kind, where in kinds.items():
+            assert where.sum() >= 3, f"level {k}: only {where.sum()} points {kind}"
+            lines.append(f"level {k} {kind} ({where.sum()} points): {_max_relative_error(got[where], expected[where]):.2e}")
+    error = _max_relative_error(got, expected)
+    print(f"\n{engine}, {count} levels: {len(points)} points, max relative error {error:.2e}, render {seconds:.2f} s; "
+          + "; ".join(lines))
+    assert error < RENDER_TOLERANCE
+    assert np.all(rendered[:, 0] == 0.0)
+
+
+def test_a_cascaded_rebake_keeps_the_node_group_and_shows_every_levels_new_light(scene, tmp_path):
+    writeback.write_back(scene, cascaded_volume(3), 1, [])
+    group = bpy.data.node_groups[writeback.NODE_GROUP_NAME]
+    second_volume = cascaded_volume(3, seed=4)
+    assert writeback.write_back(scene, second_volume, 1, [])["node_group_reused"] is True
+    assert bpy.data.node_groups[writeback.NODE_GROUP_NAME].as_pointer() == group.as_pointer()
+    material = _emission_material("Irradiance Only", group)
+    build_render_scene(scene, lambda index: material)
+    rendered, _ = render_to_array(scene, "CYCLES", str(tmp_path / "render.exr"))
+    points, normals, pixels, _ = shading_points()
+    error = _max_relative_error(rendered[pixels[:, 0], pixels[:, 1]], second_volume.irradiance(points, normals).astype(np.float64))
+    print(f"\nkept group, new light in 3 levels (Cycles): max relative error {error:.2e}")
+    assert error < RENDER_TOLERANCE
+
+
+def _our_images() -> list[str]:
+    return sorted(i.name for i in bpy.data.images if writeback._is_ours(i))
+
+
+def _level_image_names(count: int) -> list[str]:
+    return sorted(writeback.image_name(c, k) for k in range(count) for c in writeback.COLOURS)
+
+
+def test_levels_replace_cleanly_and_clear_removes_every_level(scene):
+    """Single level, two, three and back to one: each write-back leaves exactly its levels' images
+    (no leftover level datablocks), one node group reading them, the frame's files for its levels
+    only; a changed cascade set restarts the sequence; clear() removes every level's datablocks."""
+    names = insertion_scene()
+    before = snapshot()
+    directory = writeback.output_directory(scene)
+    for frame in (1, 2):
+        assert writeback.write_back(scene, volume_with_levels(1, seed=frame), frame, names)["frames_in_sequence"][-1] == frame
+    inserted = {m: _inserted_nodes(bpy.data.materials[m]) for m in ("Plain", "Textured", "Mixed")}
+    for count, frame, sequence in ((2, 2, [2]), (2, 3, [2, 3]), (3, 3, [3]), (1, 3, [3]), (3, 3, [3])):
+        report = writeback.write_back(scene, volume_with_levels(count, seed=frame), frame, names)
+        assert (report["levels"], report["frames_in_sequence"], report["node_group_reused"]) == (count, sequence, False)
+        assert report["images"] == [writeback.image_name(c, k) for k in range(count) for c in writeback.COLOURS]
+        assert [g.name for g in bpy.data.node_groups] == [writeback.NODE_GROUP_NAME]
+        group = bpy.data.node_groups[writeback.NODE_GROUP_NAME]
+        assert sorted(i.name for i in bpy.data.images) == _our_images() == _level_image_names(count)
+        textures = [n for n in group.nodes if n.bl_idname == "ShaderNodeTexImage"]
+        assert len(textures) == 24 * count
+        assert sorted({n.image.name for n in textures}) == _level_image_names(count)
+        assert group["lpv_level_count"] == count and len(writeback.group_grids(group)) == count
+        for k in range(count):
+            for colour, path in writeback.level_file_names(frame, k).items():
+                image = bpy.data.images[writeback.image_name(colour, k)]
+                assert image[writeback.LEVEL_PROPERTY] == k and image.users > 0
+                assert bpy.path.abspath(image.filepath) == os.path.join(directory, path)
+        # The frame's atlases are its levels' (deeper levels of an earlier bake of it are gone).
+        on_disk = {n for n in os.listdir(directory) if n.endswith(f"_{frame:04d}.exr")}
+        assert on_disk == {name for k in range(count) for name in writeback.level_file_names(frame, k).values()}
+        assert len(writeback.frame_levels(directory, frame)) == count
+        if sequence == [2, 3]:  # every level's images follow the sequence
+            assert [_evaluated_file_frame(scene, f, "L1 Lower G 11") for f in (2, 3, 9)] == [2, 3, 3]
+    assert {m: _inserted_nodes(bpy.data.materials[m]) for m in inserted} == inserted
+    cleared = writeback.clear(scene)
+    assert sorted(cleared["images"]) == _level_image_names(3)
+    assert snapshot() == before
+    assert not [i for i in bpy.data.images if writeback._is_ours(i) or i.name.startswith("LPV")]
+
+
+def _frames_scene(scene):
+    """A floor and a block under a sun, Manual bounds: every frame has the same key."""
+    scene.lpv.bounds_mode = "MANUAL"
+    scene.lpv.bounds_min, scene.lpv.bounds_max = (-2.0, -2.0, -0.25), (2.0, 2.0, 1.5)
+    scene.lpv.resolution = 12
+    floor = quad_object("Floor", [(-2, -2, 0), (2, -2, 0), (2, 2, 0), (-2, 2, 0)], principled_material("White", (0.8, 0.8, 0.8, 1.0)))
+    block = quad_object("Wall", [(0.5, -1, 0), (0.5, 1, 0), (0.5, 1, 1), (0.5, -1, 1)], principled_material("Red", (0.8, 0.2, 0.1, 1.0)))
+    sun = bpy.data.objects.new("Sun", bpy.data.lights.new("Sun", type="SUN"))
+    sun.data.energy = 3.0
+    sun.rotation_euler = (math.radians(30.0), 0.0, 0.0)
+    scene.collection.objects.link(sun)
+    return floor, block
+
+
+def test_frames_read_back_a_cascaded_frame_with_every_level(scene, monkeypatch):
+    """frames.py reuses a frame with the same key from its files: every level (from the frame's
+    sidecar) comes back, and a frame missing one level's file is not on disk. The engine is
+    replaced by one that returns smooth light on the three levels the planner decides."""
+    _frames_scene(scene)
+    baked = []
+
+    def cascaded_engine(job, progress=None, should_cancel=None):
+        grids = frames.engine_levels(job.settings, job.extraction.scene)
+        assert len(grids) == 3
+        volume = volume_on(grids, seed=len(baked))
+        baked.append(volume)
+        future = concurrent.futures.Future()
+        future.set_result(volume)
+        return future
+
+    monkeypatch.setattr(frames.pipeline, "run_engine", cascaded_engine)
+    three = {"cascades": 3}
+    first = frames.bake_frames(scene, [1], three)
+    assert [e["action"] for e in first["frames"]] == ["baked"] and first["write_back"]["levels"] == 3
+    later = frames.bake_frames(scene, [2], three)  # a later call: frame 2 is read back from frame 1's files
+    assert [(e["action"], e.get("from_frame")) for e in later["frames"]] == [("reused", 1)] and len(baked) == 1
+    assert later["write_back"]["levels"] == 3
+    directory = writeback.output_directory(scene)
+    one, two = writeback.frame_levels(directory, 1), writeback.frame_levels(directory, 2)
+    assert len(one) == len(two) == 3
+    for a, b in zip(one, two):
+        assert writeback.same_grid(a.grid, b.grid)
+        np.testing.assert_allclose(writeback.read_level_radiance(b), writeback.read_level_radiance(a), rtol=1e-6, atol=1e-12)
+
+    # The read-back volume itself: every level's grid and SH.
+    run = frames.BakeRun(scene, [2], three)
+    job = run._prepare_frame(2)
+    back = run._read_back(1, job)
+    assert len(back.levels) == 3 and back.stats["levels"] == 3
+    for read, written in zip(back.levels, baked[0].levels):
+        assert writeback.same_grid(read.grid, written.grid)
+        np.testing.assert_allclose(read.intensity_sh, written.intensity_sh, rtol=1e-5, atol=1e-12)
+    # Files on other grids than the settings bake (another resolution, or one level) are not taken.
+    for other in ({"resolution": 10}, {"cascades": 1}, {"cascades": 2}):
+        assert run._read_back(1, dataclasses.replace(job, settings=dataclasses.replace(job.settings, **other))) is None
+
+    assert frames.bake_frames(scene, [1, 2], three)["summary"] == "2 frames: 0 baked, 0 reused, 2 already up to date"
+    # Without one level's file the frame is not on disk: it is written again (from frame 2).
+    missing = one[2].paths["b"]
+    os.remove(missing)
+    assert run._files_exist(2) and not run._files_exist(1)
+    again = frames.bake_frames(scene, [1], three)
+    assert [(e["action"], e.get("from_frame")) for e in again["frames"]] == [("reused", 2)] and len(baked) == 1
+    assert os.path.isfile(missing) and run._files_exist(1)
