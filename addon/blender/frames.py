@@ -331,6 +331,7 @@ class BakeRun:
         regions: dict[int, tuple] = {}
         boxes = []
         settings = scene = None
+        centres: dict = {}
         for frame in self.grid_frames:
             self._check_cancel()
             try:
@@ -341,6 +342,7 @@ class BakeRun:
                 self.nothing[frame] = str(exc)
                 continue
             settings, scene = job.settings, job.extraction.scene
+            centres.setdefault("first", settings.cascade_centre)  # the first grid frame's camera
             self._object_names = job.extraction.object_names
             boxes.append(scene.bounds())
             try:
@@ -364,9 +366,10 @@ class BakeRun:
                                         f"(frame {first}: {self.nothing[first]})")
         # Cascades: every frame bakes the same levels, planned from the union box (grown by the
         # finest cell, the margin that keeps surfaces on its faces inside) with the camera where it
-        # is at the first frame, so that the sequence keeps one set of grids.
+        # is at the first grid frame (the scene's first frame by default, the same on every machine
+        # of a farm that splits the range), so that the sequence keeps one set of grids.
         if settings.cell_size is not None and settings.cascades != 1:
-            centre = self.cascade_centre = settings.cascade_centre
+            centre = self.cascade_centre = centres.get("first")
             bounds = (tuple(lower - settings.cell_size), tuple(upper + settings.cell_size))
             levels, decision = planner.cascade_decision_for(
                 bounds[0], bounds[1], False, dataclasses.replace(settings, bounds=bounds, cascade_centre=centre))
