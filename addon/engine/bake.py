@@ -115,8 +115,9 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache) -
         light = cache.load("light", light_key) if cache is not None else None
         if light is not None:
             reused.append("light")
+            injected_sh = light["injected"]
             with stage("inject"):
-                injected = backend.upload_grid(light["injected"])
+                injected = backend.upload_grid(injected_sh)
                 live.append(injected)
             flux_outside, texel_sizes = light["flux_outside"], [float(t) for t in light["texel_sizes"]]
         else:
@@ -132,10 +133,12 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache) -
                 injected, flux_outside = backend.inject(rsms, grid)
                 live.append(injected)
                 backend.release(*rsms)
+            # Read once (on the CPU backend it is the array itself): the cache and the check below.
+            injected_sh = backend.read_grid(injected, grid, 4)
             if cache is not None:
-                cache.store("light", light_key, {"injected": backend.read_grid(injected, grid, 4),
-                                                 "flux_outside": np.asarray(flux_outside), "texel_sizes": np.asarray(texel_sizes)})
-        if float(np.sum(flux_outside)) + float(np.sum(backend.read_grid(injected, grid, 4)[:, 0])) == 0.0:
+                cache.store("light", light_key, {"injected": injected_sh, "flux_outside": np.asarray(flux_outside),
+                                                 "texel_sizes": np.asarray(texel_sizes)})
+        if float(np.sum(flux_outside)) + float(np.sum(injected_sh[:, 0])) == 0.0:
             raise planner.NothingToBake(planner.nothing_lit_message(scene))
         transmittance = None
         if settings.occlusion:

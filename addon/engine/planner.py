@@ -327,8 +327,8 @@ def lit_groups(scene: SceneData, planes: PlaneGroups) -> dict[int, np.ndarray]:
 
 def lit_bounds(scene: SceneData, planes: PlaneGroups, focus_planes=None):
     """(lower, upper, lit sender planes, pairs) of the 'lit' rule (module docstring), or None when
-    no plane with albedo > 0 is lit. pairs == 0: nothing lit faces a receiver (the box is then
-    that of the lit planes)."""
+    no plane with albedo > 0 is lit. pairs == 0: nothing lit faces a receiver (no box: _bounds
+    refuses the bake)."""
     G = planes.count
     size = np.max(planes.upper - planes.lower, axis=1)
     reach = REACH_FACTOR * size
@@ -349,8 +349,6 @@ def lit_bounds(scene: SceneData, planes: PlaneGroups, focus_planes=None):
     tolerance = SIDE_TOLERANCE * planes.scale
     region_lo = np.full(3, np.inf)
     region_hi = np.full(3, -np.inf)
-    lit_lo = np.full(3, np.inf)
-    lit_hi = np.full(3, -np.inf)
     senders_seen: set[int] = set()
     pairs = 0
     for k, groups in lit_groups(scene, planes).items():
@@ -359,8 +357,6 @@ def lit_bounds(scene: SceneData, planes: PlaneGroups, focus_planes=None):
         if len(groups) == 0:
             continue
         senders_seen.update(int(g) for g in groups)
-        lit_lo = np.minimum(lit_lo, planes.lower[groups].min(axis=0))
-        lit_hi = np.maximum(lit_hi, planes.upper[groups].max(axis=0))
         # The lit side: the plane's normal turned against the sun's travel direction.
         facing = planes.normal[groups] @ sun
         side = np.where(facing > 0.0, -1.0, 1.0)
@@ -397,8 +393,6 @@ def lit_bounds(scene: SceneData, planes: PlaneGroups, focus_planes=None):
                     region_hi = np.maximum(region_hi, hi[ok].max(axis=0))
     if not senders_seen:
         return None
-    if pairs == 0:
-        return lit_lo, lit_hi, len(senders_seen), 0
     return region_lo, region_hi, len(senders_seen), pairs
 
 
