@@ -31,6 +31,7 @@ import bpy
 import numpy as np
 
 from ..engine import SceneData, SceneError, Sun
+from ..engine.planner import NothingToBake
 from . import writeback
 
 DEFAULT_ALBEDO = (0.8, 0.8, 0.8)
@@ -109,8 +110,8 @@ def extract(depsgraph: bpy.types.Depsgraph) -> Extraction:
         raise SceneError("Nothing to bake: no visible mesh objects")
     if not suns:
         if warnings.has(DARK_SUN):
-            raise SceneError("Every sun lamp has strength 0 (or a black colour): nothing to bounce")
-        raise SceneError("The scene has no sun lamp: add a Sun light to bake bounce light")
+            raise NothingToBake("Every sun lamp has strength 0 (or a black colour): nothing to bounce")
+        raise NothingToBake("The scene has no sun lamp: add a Sun light to bake bounce light")
     return Extraction(
         scene=SceneData(triangles, albedo, sun=suns),
         object_names=geometry.object_names(),

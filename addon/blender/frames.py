@@ -223,15 +223,10 @@ def frame_region(scene, settings: Settings) -> tuple[np.ndarray, np.ndarray, dic
     return lower, upper, decision.to_json()
 
 
-# What extract.extract raises for a frame without light (its sun keyed to strength 0, or hidden).
-# These are SceneErrors, not planner.NothingToBake: matched by their opening words.
-NO_LIGHT_MESSAGES = ("Every sun lamp has strength 0", "The scene has no sun lamp")
-
-
 def no_light(exc: BaseException) -> bool:
-    """Whether a bake failed because the frame has no light to bounce (NothingToBake, or the
-    extraction found no sun with any strength)."""
-    return isinstance(exc, planner.NothingToBake) or (isinstance(exc, SceneError) and str(exc).startswith(NO_LIGHT_MESSAGES))
+    """Whether a bake failed because the frame has no light to bounce: planner.NothingToBake, which
+    the planner raises and extract.extract too (no sun lamp, or none with any strength)."""
+    return isinstance(exc, planner.NothingToBake)
 
 
 def empty_volume(grid: Grid, message: str) -> LightVolume:
