@@ -56,7 +56,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
-import hashlib
 import json
 import logging
 import os
@@ -69,7 +68,7 @@ import numpy as np
 from bpy.app.handlers import persistent
 
 from ..engine import BakeCancelled, LightVolume, Settings, lookup, planner
-from ..engine.cache import code_fingerprint
+from ..engine.cache import content_key
 from ..engine.grid import Grid, grid_for
 from ..engine.scene import SceneError
 from ..engine.volume import FORMAT_VERSION
@@ -121,20 +120,13 @@ def frame_list(scene) -> list[int]:
 
 def frame_key(extraction: extract.Extraction, settings: Settings) -> str:
     """Content hash of one frame's engine inputs: triangles, albedo, suns, every Settings field
-    (bounds included), the volume format version and the engine's code."""
-    digest = hashlib.sha256()
-    digest.update(f"lpv-frame-key {KEY_VERSION} format {FORMAT_VERSION} engine {code_fingerprint()}\n".encode())
+    (bounds included), the volume format version and the engine's code (engine.cache.content_key)."""
     scene = extraction.scene
-    for name, array in (("triangles", scene.triangles), ("albedo", scene.albedo)):
-        array = np.ascontiguousarray(array, dtype=np.float32)
-        digest.update(f"{name} {array.shape}\n".encode())
-        digest.update(array.tobytes())
-    for sun in scene.suns:
-        digest.update(np.asarray(sun.direction + sun.irradiance, dtype=np.float64).tobytes())
     fields = dataclasses.asdict(settings)
     fields.pop("memory_budget_bytes", None)  # decides whether a bake may run, not what it computes
-    digest.update(json.dumps(fields, sort_keys=True, default=list).encode())
-    return digest.hexdigest()
+    return content_key("frame", {"key_version": KEY_VERSION, "format": FORMAT_VERSION},
+                       np.ascontiguousarray(scene.triangles, dtype=np.float32), np.ascontiguousarray(scene.albedo, dtype=np.float32),
+                       scene.sun_parameters(), fields)
 
 
 # --- one grid for the sequence -------------------------------------------------------------------
@@ -669,8 +661,7 @@ class BakeRun:
 
 def _no_light_key(message: str, grid: Grid) -> str:
     """The key of a frame without light: its black volume depends on nothing but the grid."""
-    text = f"lpv-no-light {KEY_VERSION} {code_fingerprint()} {message} {json.dumps(grid.to_json(), sort_keys=True)}"
-    return hashlib.sha256(text.encode()).hexdigest()
+    return content_key("no-light", {"key_version": KEY_VERSION, "message": message}, grid.to_json())
 
 
 def _sizing(settings: Settings) -> dict:

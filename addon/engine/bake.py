@@ -60,10 +60,6 @@ def _is_gl_error(exc: Exception) -> bool:
     return type(exc).__module__.lstrip("_").startswith(("moderngl", "glcontext")) or "GL" in type(exc).__name__
 
 
-def _suns_array(scene: SceneData) -> np.ndarray:
-    return np.asarray([s.direction + s.irradiance for s in scene.suns], dtype=np.float64)
-
-
 def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache) -> LightVolume:
     seconds: dict[str, float] = {}
     # Progress weights: propagation dominates; the rest share what is left.
@@ -97,7 +93,7 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache) -
     # Before anything is allocated: refuse a bake that cannot fit (memory.BakeTooLarge).
     estimate = memory.check_budget(grid, settings, scene, backend.name)
     reused: list[str] = []
-    triangles, albedo, suns, grid_json = scene.triangles, scene.albedo, _suns_array(scene), grid.to_json()
+    triangles, albedo, suns, grid_json = scene.triangles, scene.albedo, scene.sun_parameters(), grid.to_json()
     result_fields = {k: v for k, v in dataclasses.asdict(settings).items() if k not in ("memory_budget_bytes", "backend")}
     volume_key = content_key("volume", triangles, albedo, suns, grid_json, result_fields, backend.name)
     if cache is not None:

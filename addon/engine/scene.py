@@ -80,6 +80,10 @@ class SceneData:
         self.albedo = albedo
         self.suns = suns
 
+    def sun_parameters(self) -> np.ndarray:
+        """(S, 6) float64: each sun's direction and irradiance, what content hashes of a bake read."""
+        return np.asarray([s.direction + s.irradiance for s in self.suns], dtype=np.float64)
+
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Axis-aligned bounds (min, max) of all triangles, float64 (copies: callers may change
         them). Kept for as long as `triangles` is the same array: the planner and the stages ask
