@@ -49,3 +49,26 @@ def test_cascades_smoke():
     # 200 m at a 0.1 m finest cell with 8 cells per level: 1 + ceil(log2(2000 / 8)) = 9 levels.
     assert "cascades, cpu: 9 levels of up to 8^3 cells" in done.stdout, done.stdout
     assert "level 8:" in done.stdout and "peak resident set" in done.stdout
+
+
+def test_kernel_bench_reports_every_kernel(tmp_path, gpu):
+    # The GPU kernels' benchmark: every kernel at every grid, with finite, positive figures; the
+    # tiled kernels do the buffer kernel's arithmetic in the same order (bit-identical here), the
+    # 16-bit ones are within the bound tests/test_propagation.py holds them to.
+    report_path = tmp_path / "kernels.json"
+    cmd = [sys.executable, "-m", "addon.engine.bench_kernels", "--grids", "8,12", "--repeats", "1", "--iterations", "3",
+           "--json", str(report_path)]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    assert "copy bandwidth measured now" in done.stdout and "of copy" in done.stdout
+    report = json.loads(report_path.read_text())
+    assert report["info"]["copy_gbps"] > 0
+    rows = {(r["grid"], r["kernel"]): r for r in report["results"]}
+    assert set(rows) == {(n, k) for n in (8, 12) for k in ("buffer", "tiled", "buffer-half", "tiled-half")}
+    for (n, kernel), r in rows.items():
+        assert r["cells"] == n**3
+        for key in ("step_ms", "cell_iterations_per_s", "gb_per_s", "fraction_of_copy"):
+            assert math.isfinite(r[key]) and r[key] > 0, (n, kernel, key, r[key])
+        assert r["bytes_per_cell_step"] == (229.5 if kernel.endswith("-half") else 277.5)
+        bound = 1e-2 if kernel.endswith("-half") else 1e-6
+        assert 0.0 <= r["max_relative_difference_to_buffer"] < bound, (n, kernel, r["max_relative_difference_to_buffer"])

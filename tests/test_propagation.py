@@ -135,6 +135,39 @@ def test_gpu_propagation_matches_cpu(cpu, gpu, occlusion, reemission):
         np.testing.assert_allclose(getattr(got, name), getattr(expected, name), rtol=1e-3, atol=1e-6, err_msg=name)
 
 
+# 16-bit states round each value by up to 2^-11 (4.9e-4) relative per step. Over 6 steps, against
+# numpy (this test's cases, measured when it was written): accumulated 7.4e-4, last step 2.9e-3,
+# reported fluxes 7.7e-5 worst; the float32 kernels 4.3e-7, 2.4e-6, 2.1e-7. The bounds leave ~3x.
+HALF_CELL_TOLERANCE = 1e-2
+HALF_FLUX_TOLERANCE = 2e-3
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e-7, 1e7])
+@pytest.mark.parametrize("kernel", ["tiled", "buffer-half", "tiled-half"])
+@pytest.mark.parametrize("occlusion", [False, True])
+def test_every_gpu_kernel_matches_cpu(cpu, gpu, kernel, occlusion, scale):
+    # 6 x 7 x 9 cells: not a multiple of the 4^3 work group, so partial groups and tiles that
+    # reach past the grid are exercised; magnitudes far from 1 test the 16-bit state's scaling.
+    from addon.engine.backends import GpuBackend
+
+    if kernel.endswith("-half") is False and scale != 1.0:
+        pytest.skip("float32 kernels do not scale the state")
+    variant = GpuBackend(gpu.gpu, propagation_kernel=kernel)
+    injected = random_state(11, dims=(6, 7, 9)) * np.float32(scale)
+    nz, ny, nx = injected.shape[2:]
+    grid = make_grid((0, 0, 0), (nx, ny, nz), (nx, ny, nz))
+    transmittance = random_transmittance(5, (nz, ny, nx), lowest=0.3) if occlusion else None
+    expected = cpu.propagate(injected, transmittance, grid, 6)
+    buffers = [gpu.upload_grid(t) for t in transmittance] if occlusion else None
+    got = variant.propagate(variant.upload_grid(injected), buffers, grid, 6)
+    half = kernel.endswith("-half")
+    cell_tolerance, flux_tolerance = (HALF_CELL_TOLERANCE, HALF_FLUX_TOLERANCE) if half else (1e-3, 1e-3)
+    assert relative_cell_difference(expected.accumulated, got.accumulated) < cell_tolerance
+    assert relative_cell_difference(expected.final, got.final) < cell_tolerance
+    for name in ("flux_injected", "flux_occluded", "flux_left_grid", "flux_redistributed"):
+        np.testing.assert_allclose(getattr(got, name), getattr(expected, name), rtol=flux_tolerance, atol=1e-6 * scale, err_msg=name)
+
+
 from hypothesis import given, settings as hypothesis_settings, strategies as st  # noqa: E402
 
 

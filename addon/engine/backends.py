@@ -63,9 +63,10 @@ class CpuBackend:
 class GpuBackend:
     name = "gpu"
 
-    def __init__(self, gpu):
+    def __init__(self, gpu, propagation_kernel: str = propagate.DEFAULT_GPU_KERNEL):
         self.gpu = gpu
         self.device = gpu.describe()
+        self.propagation_kernel = propagation_kernel  # propagate.GPU_KERNELS
 
     def render_rsm(self, tris, view):
         return rsm.render_rsm_gpu(self.gpu, tris, view)
@@ -80,8 +81,10 @@ class GpuBackend:
         return occlusion.face_transmittance_gpu(self.gpu, blocking_buffer, grid)
 
     def propagate(self, injected_buffer, transmittance, grid: Grid, iterations: int, reemission: str = settings.DEFAULT_REEMISSION, progress=None, *, converge_fraction: float = 0.0):
-        injected_flux = propagate.total_flux(self.read_grid(injected_buffer, grid, 4))
-        run = propagate.PropagationGpu(self.gpu, grid, injected_buffer, transmittance, reemission)
+        injected_sh = self.read_grid(injected_buffer, grid, 4)
+        injected_flux = propagate.total_flux(injected_sh)
+        run = propagate.PropagationGpu(self.gpu, grid, injected_buffer, transmittance, reemission, self.propagation_kernel,
+                                       injected_peak=float(np.abs(injected_sh).max(initial=0.0)))
         try:
             run.run(iterations, progress, converge_fraction)
             return run.read(injected_flux)

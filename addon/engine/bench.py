@@ -66,26 +66,31 @@ FLOAT64 = 8
 MB = 1e6
 
 # --- memory traffic model of one propagation step ---------------------------------------------
-# Bytes one cell moves per step, the figure the GB/s columns divide by. Ideal caching: a cell's
-# state is counted once, although the normalise pass and 6 gathering neighbours all read it.
-STEP_TRAFFIC = (
-    ("read the 12-float state", 12 * FLOAT32),
-    ("normalise pass: write the 3-float outflow scale", 3 * FLOAT32),
-    ("step pass: read the 3-float outflow scale", 3 * FLOAT32),
-    ("write the 12-float new state", 12 * FLOAT32),
-    ("read + write the 12-float accumulated volume", 2 * 12 * FLOAT32),
-    ("read + write the 3-float redistributed counter", 2 * 3 * FLOAT32),
-    ("read + write the 3-float occluded counter", 2 * 3 * FLOAT32),
-)
-OCCLUSION_TRAFFIC = (("read 15 transmittance floats (5 per face, 3 face arrays)", 15 * FLOAT32),)
+# Bytes one cell moves per step on the GPU (propagate.comp, one dispatch per step), the figure the
+# GB/s columns divide by. Ideal caching: a cell's state is counted once, although up to 6 gathering
+# neighbours read it. A '-half' kernel stores the state between steps as 16-bit floats.
+STATE_VALUES = 12
+REPORT_FLOATS_PER_GROUP = 12  # propagate.PropagationGpu.REPORT_STRIDE, read + written per group of 64 cells
 
 
-def step_traffic(occlusion_on: bool) -> tuple[tuple[str, int], ...]:
-    return STEP_TRAFFIC + (OCCLUSION_TRAFFIC if occlusion_on else ())
+def step_traffic(occlusion_on: bool, half_state: bool = False) -> tuple[tuple[str, float], ...]:
+    state = STATE_VALUES * (2 if half_state else FLOAT32)
+    kind = "16-bit" if half_state else "float32"
+    parts = (
+        (f"read the 12-value {kind} state", state),
+        ("read the 3-float outflow scale", 3 * FLOAT32),
+        (f"write the 12-value {kind} new state", state),
+        ("write the new state's 3-float outflow scale", 3 * FLOAT32),
+        ("read + write the 12-float accumulated volume", 2 * STATE_VALUES * FLOAT32),
+        ("read + write the work group's report (12 floats per 64 cells)", 2 * REPORT_FLOATS_PER_GROUP * FLOAT32 / 64),
+    )
+    if occlusion_on:
+        parts += (("read 15 transmittance floats (5 per face, 3 face arrays)", 15 * FLOAT32),)
+    return parts
 
 
-def bytes_per_cell_step(occlusion_on: bool) -> int:
-    return sum(nbytes for _, nbytes in step_traffic(occlusion_on))
+def bytes_per_cell_step(occlusion_on: bool, half_state: bool = False) -> float:
+    return sum(nbytes for _, nbytes in step_traffic(occlusion_on, half_state))
 
 
 # --- the main arrays, per backend -------------------------------------------------------------
@@ -103,8 +108,7 @@ GPU_ARRAYS = (
     ArraySpec("state, ping (the injected buffer)", 12, FLOAT32, "cell"),
     ArraySpec("state, pong", 12, FLOAT32, "cell"),
     ArraySpec("accumulated volume", 12, FLOAT32, "cell"),
-    ArraySpec("outflow scale", 3, FLOAT32, "cell"),
-    ArraySpec("redistributed + occluded counters", 6, FLOAT32, "cell"),
+    ArraySpec("outflow scales (read + written)", 6, FLOAT32, "cell"),
     ArraySpec("face transmittance", 5, FLOAT32, "face"),
     ArraySpec("injection fixed-point sums (inject only)", 12, 8, "cell"),
     ArraySpec("geometry fixed-point sums (geometry only)", 6, 8, "corner"),
@@ -531,9 +535,9 @@ def print_header(args, scene: SceneData, renderer: str) -> dict:
     print("stage times are wall clock; GPU work is finished (ctx.finish) before each timer starts and stops;")
     print("propagate = backend.propagate as a bake calls it (with the per-step progress callback; the GPU backend")
     print("  reads back the injected flux before and the results after the steps); step = one steady-state step")
-    print(f"propagation traffic model, bytes per cell per step ({bytes_per_cell_step(OCCLUSION)} B in all):")
+    print(f"propagation traffic model, bytes per cell per step ({bytes_per_cell_step(OCCLUSION):g} B in all):")
     for what, nbytes in traffic:
-        print(f"  {nbytes:4d} B  {what}")
+        print(f"  {nbytes:6.1f} B  {what}")
     print("  Mcell*it/s = cells x iterations / median time; GB/s = that x the bytes per cell per step", flush=True)
     return info
 

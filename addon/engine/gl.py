@@ -75,10 +75,14 @@ class GpuContext:
             )
         return self._programs[key]
 
-    def compute(self, name: str):
-        key = (name,)
+    def compute(self, name: str, defines: tuple[str, ...] = ()):
+        """The compute shader `name`, compiled once per set of `defines` (each becomes a
+        `#define` line after the #version line: variants of one source, not copies)."""
+        key = (name,) + tuple(defines)
         if key not in self._programs:
-            self._programs[key] = self.ctx.compute_shader(load_shader_source(name))
+            version, _, body = load_shader_source(name).partition("\n")
+            lines = [version] + [f"#define {d}" for d in defines] + [body]
+            self._programs[key] = self.ctx.compute_shader("\n".join(lines))
         return self._programs[key]
 
     def describe(self) -> str:

@@ -116,8 +116,9 @@ def estimate_bake_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> di
     out["injected_volume"] = 48 * C
     out["state_volumes"] = 48 * C if backend == "cpu" else 2 * 48 * C  # GPU: ping-pong pair
     # The accumulated volume: float64 on the CPU (96 B per cell), float32 on the GPU, plus the GPU's
-    # per-cell scale, redistributed and occluded counters (3 floats each).
-    out["accumulated_volume"] = 96 * C if backend == "cpu" else 48 * C + 36 * C
+    # two per-cell outflow scales (3 floats each: the state read, the state written) and its
+    # per-work-group report (12 floats per 64 cells).
+    out["accumulated_volume"] = 96 * C if backend == "cpu" else 48 * C + 24 * C + 48 * (C // 64 + 1)
     if occlusion:
         # occlusion.prepare_triangles: float64 vertices, edges, normals and areas: ~300 B per
         # triangle; geometry_volume_cpu: the corner sums (float64 6 per corner), and per sample in a
@@ -134,8 +135,9 @@ def estimate_bake_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> di
     # (float64 3, twice), the face fluxes of one direction (float64 (3, C, 5), 120 B) with the
     # clamp's and the scale's temporaries and tensordot's copies (4 more of that size), the
     # re-emitted lobes (float64 (3, C, 4)): ~800 B per cell. On the GPU: the readback of the
-    # accumulated and final volumes (float32 48 B per cell each, and their copies).
-    out["propagation_temporaries"] = 800 * C if backend == "cpu" else 4 * 48 * C
+    # injected volume (kept while propagating, for its flux and peak), and of the accumulated and
+    # final volumes (float32 48 B per cell each, and their copies).
+    out["propagation_temporaries"] = 800 * C if backend == "cpu" else 5 * 48 * C
     if backend == "cpu" and getattr(settings, "reemission", "") == "directional":
         # Its per-direction extras: the positive-flux mask (bool (3, C, 5)), the face weights and
         # their product with the transmittance (float64 (3, 5, C), twice), the source copy and

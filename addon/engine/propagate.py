@@ -367,75 +367,141 @@ def _face_uniforms(prog, reemission: str) -> None:
         prog["transmittance_index"].write(FACES.transmittance_index.astype(np.int32).tobytes())
 
 
-class PropagationGpu:
-    """Ping-pong SSBOs on the GPU. Buffers (binding points in propagate*.comp):
-    0 source state, 1 destination state, 2 accumulated, 3 outflow scale, 4 redistributed (per cell),
-    5 occluded (per cell), 6-8 transmittance of the x, y, z faces."""
+# Variants of the step kernel (propagate.comp), the same maths: 'buffer' reads each source cell
+# from the storage buffer for each of its (up to 6) destinations; 'tiled' loads a work group's
+# cells and their face neighbours into shared memory once. Which is faster depends on the device's
+# caches: the benchmark times both (python -m addon.engine.bench --kernels).
+# A '-half' kernel keeps the states between steps as 16-bit floats (the accumulated volume and
+# the injected state stay float32): half the bytes of the state's read and write per step, at a
+# relative rounding of 2^-11 per value and step (tests/test_propagation.py bounds the difference).
+GPU_KERNELS = {
+    "buffer": (),
+    "tiled": ("SOURCE_TILE",),
+    "buffer-half": ("HALF_STATE",),
+    "tiled-half": ("SOURCE_TILE", "HALF_STATE"),
+}
+DEFAULT_GPU_KERNEL = "buffer"
+HALF_STATE_PEAK = 2.0**8  # where a '-half' kernel puts the injected state's largest magnitude
 
-    def __init__(self, gpu, grid: Grid, injected_buffer, transmittance_buffers: Optional[list], reemission: str = settings.DEFAULT_REEMISSION):
+
+def half_state_scale(peak: float) -> float:
+    """The power of two that brings `peak` to at most HALF_STATE_PEAK (16-bit floats reach 65504,
+    so later states may grow 256-fold before the kernel clamps; below, 16-bit normals reach
+    6e-5, 2^-22 of the peak). Exact to multiply and divide by."""
+    if not peak > 0.0 or not math.isfinite(peak):
+        return 1.0
+    return 2.0 ** max(-120, min(120, math.floor(math.log2(HALF_STATE_PEAK / peak))))
+
+
+class PropagationGpu:
+    """Ping-pong SSBOs on the GPU, one dispatch per step (propagate.comp; propagate_normalise.comp
+    once, for the injected state). Buffers (binding points): 0 source state, 1 destination state,
+    2 accumulated, 3 outflow scales (two halves: the state read, the state written), 4 per-work-group
+    report (occluded, redistributed, and the last state's clamp excess and band 0; layout in
+    propagate_common.glsl), 5-7 transmittance of the x, y, z faces. Eight storage blocks: the
+    minimum every OpenGL 4.3 implementation offers a compute shader."""
+
+    REPORT_STRIDE = 12  # floats per work group (propagate_common.glsl)
+
+    def __init__(self, gpu, grid: Grid, injected_buffer, transmittance_buffers: Optional[list], reemission: str = settings.DEFAULT_REEMISSION,
+                 kernel: str = DEFAULT_GPU_KERNEL, injected_peak: float = 0.0):
+        """injected_peak: the injected state's largest magnitude, which a '-half' kernel scales by.
+        The injected buffer becomes one of the two state buffers: it is overwritten and released."""
+        if kernel not in GPU_KERNELS:
+            raise ValueError(f"unknown propagation kernel {kernel!r}: one of {sorted(GPU_KERNELS)}")
+        self.kernel = kernel
+        defines = GPU_KERNELS[kernel]
+        self.half = "HALF_STATE" in defines
+        self.state_scale = half_state_scale(injected_peak) if self.half else 1.0
         ctx = gpu.ctx
         self.gpu = gpu
         self.grid = grid
         cells = grid.cell_count
         nbytes = 12 * 4 * cells
         self.state = injected_buffer
-        self.spare = ctx.buffer(reserve=nbytes)
+        self.spare = ctx.buffer(reserve=nbytes // 2 if self.half else nbytes)
         self.accumulated = ctx.buffer(reserve=nbytes)
         ctx.copy_buffer(self.accumulated, self.state)
-        self.scale = ctx.buffer(reserve=3 * 4 * cells)
-        self.redistributed = ctx.buffer(reserve=3 * 4 * cells)
-        self.occluded = ctx.buffer(reserve=3 * 4 * cells)
-        self.redistributed.clear()
-        self.occluded.clear()
+        self.scales = ctx.buffer(reserve=2 * 3 * 4 * cells)
+        self.groups = dispatch_size(grid.dims)
+        self.report = ctx.buffer(reserve=self.REPORT_STRIDE * 4 * int(np.prod(self.groups)))
+        self.report.clear()
+        self.scale_half = 0  # which half of `scales` holds the current state's outflow scale
         self.occlusion = transmittance_buffers is not None
         if self.occlusion:
             self.transmittance = transmittance_buffers
         else:
             dummy = ctx.buffer(reserve=16)
             self.transmittance = [dummy, dummy, dummy]
-        self.norm_prog = gpu.compute("propagate_normalise.comp")
-        self.step_prog = gpu.compute("propagate.comp")
+        self.norm_prog = gpu.compute("propagate_normalise.comp", tuple(d for d in defines if d == "HALF_STATE"))
+        self.step_prog = gpu.compute("propagate.comp", defines)
         for prog in (self.norm_prog, self.step_prog):
             prog["grid_dims"].value = grid.dims
             _face_uniforms(prog, reemission)
+            if "state_scale" in prog:
+                prog["state_scale"].value = self.state_scale
         self.step_prog["use_occlusion"].value = int(self.occlusion)
         self.iterations_run = 0
         self.step_flux: list[float] = []
+        self._set_scale_halves(self.norm_prog)
+        self.state.bind_to_storage_buffer(0)
+        self.spare.bind_to_storage_buffer(1)
+        self.scales.bind_to_storage_buffer(3)
+        self.report.bind_to_storage_buffer(4)
+        self.norm_prog.run(*self.groups)
+        ctx.memory_barrier()
+        if self.half:  # the pass wrote the 16-bit state 0 into `spare`; the injected buffer is free
+            self.state, self.spare = self.spare, self.state
+
+    def _set_scale_halves(self, prog) -> None:
+        half = 3 * self.grid.cell_count
+        if "scale_read" in prog:
+            prog["scale_read"].value = self.scale_half * half
+        prog["scale_write"].value = (self.scale_half if prog is self.norm_prog else 1 - self.scale_half) * half
+
+    def _report(self) -> np.ndarray:
+        return np.frombuffer(self.report.read(), dtype=np.float32).reshape(-1, self.REPORT_STRIDE).astype(np.float64)
 
     def band0_flux(self, buffer) -> float:
         """Flux (W, summed over colours) of a state buffer from its band 0 alone: in the planar
-        layout (3 colours, 4 coefficients, nz, ny, nx) colour c's band 0 is one contiguous slice,
-        a quarter of what a full read would move."""
+        layout colour c's band 0 is one contiguous slice, a quarter of a full read."""
         cells = self.grid.cell_count
         band0 = [np.frombuffer(buffer.read(size=4 * cells, offset=4 * (4 * c) * cells), dtype=np.float32) for c in range(3)]
         return float(total_flux(np.stack(band0)[:, None]).sum())
 
+    def pending_flux(self) -> float:
+        """Flux (W, summed over colours) of the state written last, from the work groups' band 0
+        sums: REPORT_STRIDE floats per 64 cells instead of the state itself."""
+        return float(self._report()[:, 11].sum()) * sh.FLUX_PER_BAND0
+
     def run(self, iterations: int, progress=None, converge_fraction: float = 0.0) -> None:
         """At most `iterations` more steps. With converge_fraction > 0 every step's flux is read
-        back (band 0 only; the read waits for the step) and `converged` decides, as on the CPU."""
-        groups = dispatch_size(self.grid.dims)
+        back (the work groups' sums; the read waits for the step) and `converged` decides, as on
+        the CPU."""
         measure = converge_fraction > 0.0
-        # The accumulated buffer holds the injected state and every step so far: the sum starts there.
-        accumulated_flux = self.band0_flux(self.accumulated) if measure else 0.0
+        # The accumulated buffer holds the injected state and every step so far: the sum starts
+        # there. Before the first step that is the injected state, whose flux the work groups hold.
+        accumulated_flux = 0.0
+        if measure:
+            accumulated_flux = self.pending_flux() if self.iterations_run == 0 else self.band0_flux(self.accumulated)
         previous = None
+        self.accumulated.bind_to_storage_buffer(2)
+        self.scales.bind_to_storage_buffer(3)
+        self.report.bind_to_storage_buffer(4)
+        for axis, buf in enumerate(self.transmittance):
+            buf.bind_to_storage_buffer(5 + axis)
         for k in range(iterations):
             self.state.bind_to_storage_buffer(0)
-            self.scale.bind_to_storage_buffer(3)
-            self.redistributed.bind_to_storage_buffer(4)
-            self.norm_prog.run(*groups)
-            self.gpu.ctx.memory_barrier()
             self.spare.bind_to_storage_buffer(1)
-            self.accumulated.bind_to_storage_buffer(2)
-            self.occluded.bind_to_storage_buffer(5)
-            for axis, buf in enumerate(self.transmittance):
-                buf.bind_to_storage_buffer(6 + axis)
-            self.step_prog.run(*groups)
+            self._set_scale_halves(self.step_prog)
+            self.step_prog.run(*self.groups)
             self.gpu.ctx.memory_barrier()
             self.state, self.spare = self.spare, self.state
+            self.scale_half = 1 - self.scale_half
             self.iterations_run += 1
             stop = False
             if measure:
-                flux = self.band0_flux(self.state)
+                flux = self.pending_flux()
                 self.step_flux.append(flux)
                 accumulated_flux += flux
                 stop = converged(previous, flux, accumulated_flux, converge_fraction)
@@ -453,9 +519,15 @@ class PropagationGpu:
         def grid_array(buf, k):
             return np.frombuffer(buf.read(), dtype=np.float32).reshape(3, k, nz, ny, nx)
 
-        final = grid_array(self.state, 4).copy()
-        occluded = grid_array(self.occluded, 1).astype(np.float64).sum(axis=(1, 2, 3, 4))
-        redistributed = grid_array(self.redistributed, 1).astype(np.float64).sum(axis=(1, 2, 3, 4))
+        if self.half:  # uint (colour * 2 + pair) * cells + cell holds coefficients 2 pair, 2 pair + 1
+            halves = np.frombuffer(self.state.read(size=24 * self.grid.cell_count), dtype=np.float16)
+            final = (halves.reshape(3, 2, -1, 2).transpose(0, 1, 3, 2).reshape(3, 4, nz, ny, nx).astype(np.float32)
+                     / np.float32(self.state_scale))
+        else:
+            final = grid_array(self.state, 4).copy()
+        report = self._report()
+        occluded = report[:, 0:3].sum(axis=0)
+        redistributed = report[:, 4:7].sum(axis=0)
         # Every step conserves flux up to occlusion and the grid's boundary (tests prove it on the
         # CPU path, which counts the outflow face by face), so what left is the remainder.
         left = injected_flux - total_flux(final) - occluded
@@ -463,5 +535,5 @@ class PropagationGpu:
         return Propagation(accumulated, injected_flux, final, occluded, left, redistributed, self.iterations_run, list(self.step_flux))
 
     def release(self) -> None:
-        for buf in (self.state, self.spare, self.accumulated, self.scale, self.redistributed, self.occluded):
+        for buf in (self.state, self.spare, self.accumulated, self.scales, self.report):
             buf.release()
