@@ -82,9 +82,10 @@ class GpuBackend:
 
     def propagate(self, injected_buffer, transmittance, grid: Grid, iterations: int, reemission: str = settings.DEFAULT_REEMISSION, progress=None, *, converge_fraction: float = 0.0):
         injected_sh = self.read_grid(injected_buffer, grid, 4)
-        injected_flux = propagate.total_flux(injected_sh)
+        injected_flux, injected_peak = propagate.total_flux(injected_sh), float(np.abs(injected_sh).max(initial=0.0))
+        del injected_sh  # not held while propagating (48 B per cell)
         run = propagate.PropagationGpu(self.gpu, grid, injected_buffer, transmittance, reemission, self.propagation_kernel,
-                                       injected_peak=float(np.abs(injected_sh).max(initial=0.0)))
+                                       injected_peak=injected_peak)
         try:
             run.run(iterations, progress, converge_fraction)
             return run.read(injected_flux)

@@ -135,9 +135,9 @@ def estimate_bake_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> di
     # (float64 3, twice), the face fluxes of one direction (float64 (3, C, 5), 120 B) with the
     # clamp's and the scale's temporaries and tensordot's copies (4 more of that size), the
     # re-emitted lobes (float64 (3, C, 4)): ~800 B per cell. On the GPU: the readback of the
-    # injected volume (kept while propagating, for its flux and peak), and of the accumulated and
-    # final volumes (float32 48 B per cell each, and their copies).
-    out["propagation_temporaries"] = 800 * C if backend == "cpu" else 5 * 48 * C
+    # accumulated and final volumes (float32 48 B per cell each, and their copies); the injected
+    # volume's readback before the steps (for its flux and peak) is gone by then.
+    out["propagation_temporaries"] = 800 * C if backend == "cpu" else 4 * 48 * C
     if backend == "cpu" and getattr(settings, "reemission", "") == "directional":
         # Its per-direction extras: the positive-flux mask (bool (3, C, 5)), the face weights and
         # their product with the transmittance (float64 (3, 5, C), twice), the source copy and
