@@ -233,10 +233,10 @@ def bench_extraction(triangles: int, instances: int, repeats: int) -> list[dict]
 
 # writeback's module functions timed while write_back runs, and the part each belongs to.
 WRITEBACK_PARTS = (
-    ("radiance_sh", "radiance"),  # intensity SH -> radiance SH (float64)
+    ("radiance_sh", "radiance"),  # intensity SH -> radiance SH (float32)
     ("atlas_from_volume", "atlas"),  # the three RGBA atlases with gutters
-    ("write_exr", "exr"),  # three ZIP-compressed EXR files
-    ("write_vdb", "vdb"),  # the 13 OpenVDB grids and their file
+    ("write_exr", "exr"),  # three uncompressed EXR files
+    ("write_vdb", "vdb"),  # the 13 OpenVDB grids' file (writeback._VdbWriter, uncompressed)
     ("_load_image", "images"),  # three image datablocks
     ("_build_node_group", "node group"),  # the LPV Indirect group, node by node
     ("_load_volume_data", "volume"),  # the Volume datablock (loads the VDB file)
@@ -323,7 +323,7 @@ def bench_writeback(grids, repeats: int) -> list[dict]:
         for n in grids:
             scene, names = writeback_scene(os.path.join(folder, f"{n}"))
             volume = synthetic_volume(n)
-            writeback.write_back(scene, volume, 1, names)  # untimed: first-use costs (openvdb import, ...)
+            writeback.write_back(scene, volume, 1, names)  # untimed: first-use costs (OpenEXR import, ...)
             runs = []
             for _ in range(repeats):
                 parts: dict = {}

@@ -504,6 +504,60 @@ def test_volume_object_matches_bake_bounds(scene):
         np.testing.assert_allclose(world_box, [lower, upper], atol=1e-6)
 
 
+def _vdb_metadata(openvdb, path: str, name: str) -> dict:
+    return next(dict(g.metadata) for g in openvdb.readAllGridMetadata(path) if g.name == name)
+
+
+# 130 > 128 cells along x: two 4-level VDB nodes; 5 and 9: leaves only partly inside the grid.
+@pytest.mark.parametrize("dims", [(8, 16, 8), (130, 5, 9)])
+def test_vdb_file_holds_the_radiance_sh(scene, tmp_path, dims):
+    """The VDB file (writeback._VdbWriter, not openvdb.write) read back with Blender's bundled
+    openvdb: every grid holds its colour and SH coefficient of the radiance SH at voxel (i, j, k)
+    = cell (i, j, k) bit for bit, 'density' the luminance of L00 * Y00, and a grid has the
+    topology, transform and metadata that openvdb.write gives the same values (compression
+    aside)."""
+    grid = Grid((-1.0, 0.5, -0.25), 0.2, dims)
+    volume = smooth_volume(grid)
+    report = writeback.write_back(scene, volume, 1, [])
+    path = report["files"]["vdb"]
+    radiance = writeback.radiance_sh(volume)
+    openvdb = writeback._import_openvdb()
+    grids = {g.name: g for g in openvdb.readAll(path)[0]}
+    assert sorted(grids) == sorted(report["vdb_grids"]) and len(grids) == 13
+
+    expected = {f"{colour}_{coefficient}": radiance[c, k] for c, colour in enumerate(writeback.COLOURS)
+                for k, coefficient in enumerate(writeback.SH_GRID_NAMES)}
+    for name, values in expected.items():
+        read = np.full(dims, np.nan, dtype=np.float32)  # [x, y, z]
+        grids[name].copyToArray(read)
+        np.testing.assert_array_equal(read, values.transpose(2, 1, 0), err_msg=name)
+        assert grids[name].activeVoxelCount() == volume.grid.cell_count
+    density = sum(w * sh.Y00 * radiance[c, 0].astype(np.float64) for c, w in enumerate(writeback.REC709_LUMINANCE))
+    read = np.full(dims, np.nan, dtype=np.float32)
+    grids["density"].copyToArray(read)
+    np.testing.assert_allclose(read, density.transpose(2, 1, 0), rtol=1e-6)
+
+    name = "g_Y10"
+    reference = openvdb.FloatGrid()
+    reference.name = name
+    reference.copyFromArray(np.ascontiguousarray(expected[name].transpose(2, 1, 0)), tolerance=-1.0)
+    transform = openvdb.createLinearTransform(voxelSize=grid.cell_size)
+    transform.postTranslate(tuple(o + 0.5 * grid.cell_size for o in grid.origin))
+    reference.transform = transform
+    reference_path = str(tmp_path / "reference.vdb")
+    openvdb.write(reference_path, grids=[reference])
+    ours, theirs = grids[name], openvdb.read(reference_path, name)
+    assert ours.transform == theirs.transform
+    assert ours.background == theirs.background == 0.0
+    assert (ours.leafCount(), ours.nonLeafCount(), ours.evalActiveVoxelBoundingBox(), ours.evalMinMax()) == \
+        (theirs.leafCount(), theirs.nonLeafCount(), theirs.evalActiveVoxelBoundingBox(), theirs.evalMinMax())
+    ours, theirs = _vdb_metadata(openvdb, path, name), _vdb_metadata(openvdb, reference_path, name)
+    assert ours.pop("file_compression") == "active values"  # openvdb.write: "blosc + active values"
+    theirs.pop("file_compression")
+    theirs.pop("file_delayed_load", None)  # openvdb.write's per-leaf Blosc sizes
+    assert ours == theirs
+
+
 # --- cascades ----------------------------------------------------------------------------------
 
 
