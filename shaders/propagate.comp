@@ -116,6 +116,9 @@ void main() {
         vec4 a[3];
         vec3 scale;
         fetch_source(s, cells, a, scale);
+        // A source whose outflow scale is 0 in every colour sends nothing through any face (each
+        // face flux and each directional lobe is multiplied by it): skip its 15 face evaluations.
+        if (scale == vec3(0.0)) continue;
         for (int f = 0; f < 5; ++f) {
             int k = d * 5 + f;
             float t = (use_occlusion != 0) ? transmittance(axis, lower, transmittance_index[k]) : 1.0;

@@ -70,6 +70,7 @@ vec4 store_destination(int ch, int cell, int cells, vec4 value) {
 // clamped fluxes through the 30 target faces add up to the cell's flux; the excess is what the
 // clamp alone would have added.
 vec2 outflow_normalisation(vec4 a) {
+    if (a == vec4(0.0)) return vec2(0.0);  // no light (most cells of early steps): no face to sum
     float positive = 0.0;
     for (int f = 0; f < 30; ++f) positive += max(0.0, dot(a, basis_integral[f]));
     float flux = a.x * FLUX_PER_BAND0;

@@ -180,8 +180,8 @@ def main(argv=None) -> int:
                           "max_relative_difference_to_buffer": diff,
                           "state_bytes": 2 * grid.cell_count * 12 * (2 if kernel.endswith("-half") else FLOAT32)}
                 results.append(result)
-                print(row([f"{n}^3", kernel, f"{step_s * 1e3:.3f}", f"{grid.cell_count / step_s / 1e6:.1f}", f"{traffic:g}",
-                           f"{gbps:.1f}", f"{gbps / copy_gbps:.2f}", f"{gbps / nominal:.2f}" if nominal else "-",
+                print(row([f"{n}^3", kernel, f"{step_s * 1e3:.4g}", f"{grid.cell_count / step_s / 1e6:.3g}", f"{traffic:g}",
+                           f"{gbps:.3g}", f"{gbps / copy_gbps:.3g}", f"{gbps / nominal:.3g}" if nominal else "-",
                            f"{diff:.1e}" if diff is not None else "-"]), flush=True)
         finally:
             backend.release(injected, transmittance)
