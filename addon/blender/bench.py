@@ -427,8 +427,10 @@ def bench_preview(scenes, backends, preview_settings: dict, repeats: int) -> tup
                 geometry_cache = preview._GeometryCache()
                 for backend in backends:
                     for iterations in preview_settings["iterations"]:
+                        # The first refinement step, which bakes preview.PREVIEW_BOUNCES bounce.
                         overrides = {"resolution": preview_settings["resolution"], "iterations": iterations,
-                                     "rsm_size": preview_settings["rsm_size"], "backend": backend}
+                                     "rsm_size": preview_settings["rsm_size"], "backend": backend,
+                                     "bounces": preview.PREVIEW_BOUNCES}
                         preview_run(scene, sun, overrides, geometry_cache)  # warm-up: shaders, first writes
                         runs = [preview_run(scene, sun, overrides, geometry_cache) for _ in range(repeats)]
                         result = {

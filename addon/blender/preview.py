@@ -69,7 +69,13 @@ def refinement_steps(lpv_settings) -> list[dict]:
     as the one before. With an automatic shadow map size every step has rsm_size 'auto' (the
     planner sizes it to the step's cells; preview_rsm_size is not used). With Use Cell Size the
     final cell count is the planner's: the preview step (cell_size None) is followed by the final
-    settings at once. Returns override dicts for pipeline.bake_scene / Settings fields."""
+    settings at once.
+
+    Every step before the last bakes PREVIEW_BOUNCES bounce: with Auto Bounces a bake may
+    propagate up to 4 (bounce.MAX_AUTO_BOUNCES), which is what made a 32^3 preview of
+    cornell_open take 3.2 s on llvmpipe instead of 0.6 s (python -m addon.blender.bench --parts
+    preview). The last step is the final bake, bounces included. Returns override dicts for
+    pipeline.bake_scene / Settings fields."""
     rsm_auto = bool(getattr(lpv_settings, "rsm_size_auto", False))
     final = {"resolution": int(lpv_settings.resolution), "iterations": int(lpv_settings.iterations)}
     current = {
@@ -81,13 +87,28 @@ def refinement_steps(lpv_settings) -> list[dict]:
         current["rsm_size"] = min(int(lpv_settings.preview_rsm_size), final["rsm_size"])
     extra = {"rsm_size": "auto"} if rsm_auto else {}
     if getattr(lpv_settings, "use_cell_size", False):
-        preview = {**current, "resolution": int(lpv_settings.preview_resolution), "cell_size": None, **extra}
-        return [preview, {**final, "cell_size": float(lpv_settings.cell_size), **extra}]
+        early, last = _bounce_overrides(lpv_settings, 2)
+        preview = {**current, "resolution": int(lpv_settings.preview_resolution), "cell_size": None, **extra, **early}
+        return [preview, {**final, "cell_size": float(lpv_settings.cell_size), **extra, **last}]
     steps = [dict(current)]
     while current != final:
         current = {key: min(final[key], max(1, 2 * value)) for key, value in current.items()}
         steps.append(dict(current))
-    return [{**step, **extra} for step in steps]
+    early, last = _bounce_overrides(lpv_settings, len(steps))
+    return [{**step, **extra, **early} for step in steps[:-1]] + [{**steps[-1], **extra, **last}]
+
+
+PREVIEW_BOUNCES = 1
+
+
+def _bounce_overrides(lpv_settings, step_count: int) -> tuple[dict, dict]:
+    """(override for the steps before the last, override for the last): one bounce, then the
+    final count, where the final bake may do more than one. The last step names its count too,
+    since a step's overrides are applied to the first step's settings (_start_step)."""
+    final = "auto" if getattr(lpv_settings, "bounces_auto", False) else int(getattr(lpv_settings, "bounces", 1))
+    if final == PREVIEW_BOUNCES or step_count < 2:
+        return {}, {}
+    return {"bounces": PREVIEW_BOUNCES}, {"bounces": final}
 
 
 # --- signature ----------------------------------------------------------------------------------

@@ -22,10 +22,10 @@ from addon.blender import pipeline, preview, writeback
 from lpv_testing import ROOT
 
 SAMPLE = ROOT / "sample_scenes" / "cornell_open.blend"
-STEPS = [
-    {"resolution": 4, "iterations": 2, "rsm_size": 32},
-    {"resolution": 8, "iterations": 4, "rsm_size": 64},
-    {"resolution": 8, "iterations": 8, "rsm_size": 64},
+STEPS = [  # the sample has Auto Bounces: the steps before the last bake one (preview.refinement_steps)
+    {"resolution": 4, "iterations": 2, "rsm_size": 32, "bounces": 1},
+    {"resolution": 8, "iterations": 4, "rsm_size": 64, "bounces": 1},
+    {"resolution": 8, "iterations": 8, "rsm_size": 64, "bounces": "auto"},
 ]
 
 
@@ -93,7 +93,8 @@ def engine_calls(monkeypatch):
 
     def counting(job, progress=None, should_cancel=None):
         settings = job.settings
-        calls.append({"resolution": settings.resolution, "iterations": settings.iterations, "rsm_size": settings.rsm_size})
+        calls.append({"resolution": settings.resolution, "iterations": settings.iterations, "rsm_size": settings.rsm_size,
+                      "bounces": settings.bounces})
         return run_engine(job, progress, should_cancel)
 
     monkeypatch.setattr(pipeline, "run_engine", counting)
@@ -129,6 +130,21 @@ def test_refinement_steps_double_up_to_the_final_settings():
     lpv = SimpleNamespace(resolution=64, iterations=5, rsm_size=16, preview_resolution=16, preview_iterations=0, preview_rsm_size=16)
     assert [s["iterations"] for s in preview.refinement_steps(lpv)] == [0, 1, 2, 4, 5]
     assert preview.refinement_steps(lpv)[-1] == {"resolution": 64, "iterations": 5, "rsm_size": 16}
+
+
+def test_steps_before_the_last_bake_one_bounce():
+    # Auto Bounces (or a fixed count above 1) is the final bake's: the steps before it bake one
+    # bounce, so the first light reaches the viewport at one bounce's cost.
+    base = dict(resolution=32, iterations=16, rsm_size=512, preview_resolution=16, preview_iterations=8, preview_rsm_size=256)
+    for final_bounces, final in (({"bounces_auto": True, "bounces": 1}, "auto"), ({"bounces_auto": False, "bounces": 3}, 3)):
+        steps = preview.refinement_steps(SimpleNamespace(**base, **final_bounces))
+        assert [s.get("bounces") for s in steps] == [1, final]
+    steps = preview.refinement_steps(SimpleNamespace(**base, bounces_auto=False, bounces=1))
+    assert all("bounces" not in s for s in steps)
+    # A one-step schedule is the final bake: its bounces are the scene's.
+    single = preview.refinement_steps(SimpleNamespace(**{**base, "preview_resolution": 32, "preview_iterations": 16,
+                                                         "preview_rsm_size": 512}, bounces_auto=True, bounces=1))
+    assert single == [{"resolution": 32, "iterations": 16, "rsm_size": 512}]
 
 
 def test_sun_rotation_rebakes_and_unrelated_changes_do_not(sample, engine_calls):
