@@ -142,16 +142,17 @@ HALF_CELL_TOLERANCE = 1e-2
 HALF_FLUX_TOLERANCE = 2e-3
 
 
-@pytest.mark.parametrize("scale", [1.0, 1e-7, 1e7])
-@pytest.mark.parametrize("kernel", ["tiled", "buffer-half", "tiled-half"])
+# Magnitudes far from 1 test the 16-bit state's scaling (the float32 kernels do not scale).
+KERNEL_CASES = [("tiled", 1.0)] + [(kernel, scale) for kernel in ("buffer-half", "tiled-half") for scale in (1.0, 1e-7, 1e7)]
+
+
+@pytest.mark.parametrize("kernel, scale", KERNEL_CASES)
 @pytest.mark.parametrize("occlusion", [False, True])
 def test_every_gpu_kernel_matches_cpu(cpu, gpu, kernel, occlusion, scale):
     # 6 x 7 x 9 cells: not a multiple of the 4^3 work group, so partial groups and tiles that
-    # reach past the grid are exercised; magnitudes far from 1 test the 16-bit state's scaling.
+    # reach past the grid are exercised.
     from addon.engine.backends import GpuBackend
 
-    if kernel.endswith("-half") is False and scale != 1.0:
-        pytest.skip("float32 kernels do not scale the state")
     variant = GpuBackend(gpu.gpu, propagation_kernel=kernel)
     injected = random_state(11, dims=(6, 7, 9)) * np.float32(scale)
     nz, ny, nx = injected.shape[2:]
