@@ -70,5 +70,6 @@ def test_kernel_bench_reports_every_kernel(tmp_path, gpu):
         for key in ("step_ms", "cell_iterations_per_s", "gb_per_s", "fraction_of_copy"):
             assert math.isfinite(r[key]) and r[key] > 0, (n, kernel, key, r[key])
         assert r["bytes_per_cell_step"] == (229.5 if kernel.endswith("-half") else 277.5)
+        assert r["gpu_step_ms"] is None or r["gpu_step_ms"] > 0
         bound = 1e-2 if kernel.endswith("-half") else 1e-6
         assert 0.0 <= r["max_relative_difference_to_buffer"] < bound, (n, kernel, r["max_relative_difference_to_buffer"])

@@ -8,7 +8,8 @@ For every grid and kernel (propagate.GPU_KERNELS: the same maths, read from the 
 from shared-memory tiles, with float32 or 16-bit states between steps) it times `iterations` steps
 of a real bake's light (the engine benchmark's sunlit room, RSM 512^2, occlusion on, the default
 re-emission), one ctx.finish after the last step, and reports:
-- ms per step and cells x steps per second;
+- ms per step (wall clock, and the GPU's own time from a timer query where the driver has one) and
+  cells x steps per second;
 - GB/s against the traffic model (bench.step_traffic: the bytes a step must move with ideal caching);
 - that as a fraction of the device's copy bandwidth, measured in the same run (a buffer-to-buffer
   copy of >= 256 MB: 2 bytes moved per byte copied), and of the nominal DRAM bandwidth where the
@@ -82,13 +83,20 @@ def light_of_the_bench_scene(backend: GpuBackend, n: int):
     return grid, injected, run_geometry(backend, scene, grid)
 
 
+# A GL timer query's elapsed time is kept only above this per step: Mesa llvmpipe answers 1 ns for
+# any work (it has no GPU clock), a real GPU's step takes microseconds at least.
+PLAUSIBLE_QUERY_S = 1e-6
+
+
 def time_kernel(backend: GpuBackend, kernel: str, grid, injected, transmittance, iterations: int, repeats: int):
-    """(seconds of `iterations` steps per run, accumulated volume of the last run). The injected
-    state is copied for each run (a run consumes its input) and the pass before the first step
-    runs outside the timer."""
+    """(wall seconds of `iterations` steps per run, the GPU's own seconds per run from a
+    GL_TIME_ELAPSED query or None where the driver gives no plausible figure, accumulated volume
+    of the last run). The injected state is copied for each run (a run consumes its input) and the
+    pass before the first step runs outside the timer."""
     ctx = backend.gpu.ctx
     peak = float(np.abs(backend.read_grid(injected, grid, 4)).max(initial=0.0))
-    samples, accumulated = [], None
+    samples, gpu_samples, accumulated = [], [], None
+    query = ctx.query(time=True)
     for _ in range(repeats + 1):  # the first run is a warm-up (compilation, first touch)
         copy = ctx.buffer(reserve=injected.size)
         ctx.copy_buffer(copy, injected)
@@ -96,12 +104,16 @@ def time_kernel(backend: GpuBackend, kernel: str, grid, injected, transmittance,
         try:
             ctx.finish()
             start = time.perf_counter()
-            run.run(iterations)  # ends with ctx.finish()
+            with query:
+                run.run(iterations)  # ends with ctx.finish()
             samples.append(time.perf_counter() - start)
+            gpu_samples.append(query.elapsed * 1e-9)
             accumulated = np.frombuffer(run.accumulated.read(), dtype=np.float32).copy()
         finally:
             run.release()
-    return samples[1:], accumulated
+    gpu_samples = gpu_samples[1:]
+    plausible = all(s > PLAUSIBLE_QUERY_S * iterations for s in gpu_samples)
+    return samples[1:], (gpu_samples if plausible else None), accumulated
 
 
 def relative_difference(a: np.ndarray, reference: np.ndarray) -> float:
@@ -130,7 +142,7 @@ def parse_args(argv=None):
     return args
 
 
-COLUMNS = (("grid", 7), ("kernel", 12), ("ms/step", 10), ("Mcell*it/s", 11), ("B/cell/it", 10), ("GB/s", 9),
+COLUMNS = (("grid", 7), ("kernel", 12), ("ms/step", 10), ("gpu ms", 9), ("Mcell*it/s", 11), ("B/cell/it", 10), ("GB/s", 9),
            ("of copy", 8), ("of DRAM", 8), ("max diff", 0))
 
 
@@ -159,6 +171,8 @@ def main(argv=None) -> int:
           f"re-emission '{REEMISSION}'; {args.iterations} steps per run, median of {args.repeats} runs after a warm-up")
     print("traffic model (bytes per cell per step, ideal caching): "
           + ", ".join(f"{k} {bytes_per_cell_step(OCCLUSION, k.endswith('-half')):g}" for k in args.kernels))
+    print("ms/step: wall clock, one ctx.finish after the last step; gpu ms: the same steps by a GL_TIME_ELAPSED query "
+          "('-' where the driver has no GPU clock, as llvmpipe); GB/s and the fractions use the wall clock")
     print("max diff: largest |accumulated - the 'buffer' kernel's| relative to its peak value\n")
     print(row([name for name, _ in COLUMNS]))
     results = []
@@ -167,7 +181,8 @@ def main(argv=None) -> int:
         reference = None
         try:
             for kernel in args.kernels:
-                samples, accumulated = time_kernel(backend, kernel, grid, injected, transmittance, args.iterations, args.repeats)
+                samples, gpu_samples, accumulated = time_kernel(backend, kernel, grid, injected, transmittance, args.iterations, args.repeats)
+                gpu_step_ms = statistics.median(gpu_samples) / args.iterations * 1e3 if gpu_samples else None
                 if kernel == "buffer":
                     reference = accumulated
                 step_s = statistics.median(samples) / args.iterations
@@ -175,12 +190,14 @@ def main(argv=None) -> int:
                 gbps = grid.cell_count * traffic / step_s / 1e9
                 diff = relative_difference(accumulated, reference) if reference is not None else None
                 result = {"grid": n, "cells": grid.cell_count, "kernel": kernel, "step_ms": step_s * 1e3, "samples_s": samples,
+                          "gpu_step_ms": gpu_step_ms, "gpu_samples_s": gpu_samples,
                           "cell_iterations_per_s": grid.cell_count / step_s, "bytes_per_cell_step": traffic, "gb_per_s": gbps,
                           "fraction_of_copy": gbps / copy_gbps, "fraction_of_dram": gbps / nominal if nominal else None,
                           "max_relative_difference_to_buffer": diff,
                           "state_bytes": 2 * grid.cell_count * 12 * (2 if kernel.endswith("-half") else FLOAT32)}
                 results.append(result)
-                print(row([f"{n}^3", kernel, f"{step_s * 1e3:.4g}", f"{grid.cell_count / step_s / 1e6:.3g}", f"{traffic:g}",
+                print(row([f"{n}^3", kernel, f"{step_s * 1e3:.4g}", f"{gpu_step_ms:.4g}" if gpu_step_ms else "-",
+                           f"{grid.cell_count / step_s / 1e6:.3g}", f"{traffic:g}",
                            f"{gbps:.3g}", f"{gbps / copy_gbps:.3g}", f"{gbps / nominal:.3g}" if nominal else "-",
                            f"{diff:.1e}" if diff is not None else "-"]), flush=True)
         finally:
