@@ -239,13 +239,22 @@ def _slices(axis: int, sign: int, n: int, ndim: int = 5) -> tuple[tuple, tuple, 
     return along(slice(1, n)), along(slice(0, n - 1)), along(slice(0, 1))
 
 
+# The numpy step works on the float32 state with float32 copies of the face tables and float32
+# temporaries, summing into float64: the products round as the GPU's do (2^-24 relative), and
+# numpy moves half the bytes. A directional face lobe (tensordot + bound) costs 2.3 ms in float32
+# against 12.5 ms in float64 on a 32x32x24 state (ad-hoc timing, this machine).
+_BASIS_32 = FACES.basis_integral.astype(np.float32)
+_PRODUCT_32 = FACES.product.astype(np.float32)
+_LOBES_32 = {mode: lobes.astype(np.float32) for mode, lobes in FACES.reemission.items()}
+
+
 def outflow_normalisation(state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per cell and colour, the scale that makes the clamped face fluxes add up to the cell's
-    flux, and the flux the clamp would have added (3, nz, ny, nx) each."""
+    flux, and the flux the clamp would have added (3, nz, ny, nx) each, float64."""
+    state = np.asarray(state, dtype=np.float32)
     positive = np.zeros((3,) + state.shape[2:])
     for d in range(6):
-        phi = np.tensordot(state, FACES.basis_integral[d], axes=([1], [1]))  # (3, nz, ny, nx, 5)
-        positive += np.maximum(phi, 0.0).sum(axis=-1)
+        positive += np.maximum(_face_values(_BASIS_32[d], state), 0.0).sum(axis=1, dtype=np.float64)
     flux = state[:, 0].astype(np.float64) * sh.FLUX_PER_BAND0
     scale = np.divide(flux, positive, out=np.zeros_like(flux), where=positive > 0.0)
     return scale, positive - flux
@@ -253,10 +262,15 @@ def outflow_normalisation(state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def face_fluxes(state, scale, direction: int) -> np.ndarray:
     """Clamped, normalised flux through the 5 faces of `direction` for every source cell
-    (3, 5, nz, ny, nx), before occlusion."""
-    phi = np.tensordot(state, FACES.basis_integral[direction], axes=([1], [1]))  # (3, nz, ny, nx, 5)
-    phi = np.maximum(phi, 0.0) * scale[..., None]
-    return np.moveaxis(phi, -1, 1)
+    (3, 5, nz, ny, nx) float32, before occlusion."""
+    phi = _face_values(_BASIS_32[direction], np.asarray(state, dtype=np.float32))
+    return np.maximum(phi, 0.0) * scale.astype(np.float32)[:, None]
+
+
+def _face_values(rows: np.ndarray, state: np.ndarray) -> np.ndarray:
+    """rows (m, 4) applied to every cell's SH: (3, m, nz, ny, nx), one matrix product per colour
+    over the contiguous cells (no transposed copies)."""
+    return np.matmul(rows, state.reshape(3, 4, -1)).reshape((3, len(rows)) + state.shape[2:])
 
 
 # A non-negative intensity's band 1 is at most sqrt(3) times its band 0 (|integral of I w| <= the
@@ -283,36 +297,37 @@ def step_cpu(state: np.ndarray, transmittance: Optional[list[np.ndarray]], reemi
     """One propagation step. transmittance[axis] has shape (5, nz, ny, nx) with the grid axis
     shortened by one (interior faces), or None without occlusion.
     Returns (new_state, occluded (3,), left_grid (3,), redistributed (3,))."""
+    state = np.asarray(state, dtype=np.float32)
     nz, ny, nx = state.shape[2:]
     n_along = {0: nx, 1: ny, 2: nz}
-    new = np.zeros(state.shape, dtype=np.float64)
+    new = np.zeros(state.shape, dtype=np.float32)  # 30 float32 contributions per cell, as on the GPU
     occluded = np.zeros(3)
     left = np.zeros(3)
     scale, redistributed = outflow_normalisation(state)
+    scale_32 = scale.astype(np.float32)
     for d, (axis, sign) in enumerate(DIRECTIONS):
         phi = face_fluxes(state, scale, d)  # (3, 5, nz, ny, nx)
         src, dst, edge = _slices(axis, sign, n_along[axis])
-        left += phi[edge].sum(axis=(1, 2, 3, 4))
+        left += phi[edge].sum(axis=(1, 2, 3, 4), dtype=np.float64)
         through = phi[src]
         # Face f's weight for directional re-emission: what the clamp, the normalisation and the
         # occlusion apply to its flux (the outflow scale where the flux is positive, else 0, times
         # the transmittance).
-        weight = (through > 0.0) * scale[src[:1] + src[2:]][:, None]  # (3, 5, ...)
+        weight = (through > 0.0) * scale_32[src[:1] + src[2:]][:, None]  # (3, 5, ...)
         if transmittance is not None:
-            t = transmittance[axis][FACES.transmittance_index[d]]  # (5, ...)
-            occluded += (through * (1.0 - t)).sum(axis=(1, 2, 3, 4))
+            t = np.asarray(transmittance[axis][FACES.transmittance_index[d]], dtype=np.float32)  # (5, ...)
+            occluded += (through * (1.0 - t)).sum(axis=(1, 2, 3, 4), dtype=np.float64)
             through = through * t
             weight = weight * t
         if reemission == "directional":
             # Face f re-emits (a @ T_f), its band 1 bounded, times its weight.
-            source = state[src].astype(np.float64)
             for f in range(FACES_PER_DIRECTION):
-                lobe = np.tensordot(FACES.product[d, f], source, axes=([0], [1])).transpose(1, 0, 2, 3, 4)
+                # T_f is symmetric: a @ T_f = T_f a, every cell at once, then the sources' part.
+                lobe = _face_values(_PRODUCT_32[d, f], state)[src]
                 new[dst] += weight[:, f][:, None] * bound_directionality(lobe)
         else:
-            lobes = FACES.reemission[reemission][d]
-            new[dst] += np.tensordot(through, lobes, axes=([1], [0])).transpose(0, 4, 1, 2, 3)
-    return new.astype(np.float32), occluded, left, redistributed.sum(axis=(1, 2, 3))
+            new[dst] += np.tensordot(through, _LOBES_32[reemission][d], axes=([1], [0])).transpose(0, 4, 1, 2, 3)
+    return new, occluded, left, redistributed.sum(axis=(1, 2, 3))
 
 
 def propagate_cpu(
