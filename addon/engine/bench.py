@@ -117,11 +117,11 @@ GPU_ARRAYS = (
 CPU_ARRAYS = (
     ArraySpec("injected volume", 12, FLOAT32, "cell"),
     ArraySpec("state", 12, FLOAT32, "cell"),
-    ArraySpec("new state (float64 sum)", 12, FLOAT64, "cell"),
+    ArraySpec("new state (float32 sum)", 12, FLOAT32, "cell"),
     ArraySpec("accumulated volume (float64)", 12, FLOAT64, "cell"),
     ArraySpec("outflow scale + clamp excess (float64)", 6, FLOAT64, "cell"),
     ArraySpec("face transmittance", 5, FLOAT32, "face"),
-    ArraySpec("face-flux temporary (one direction)", 15, FLOAT64, "cell"),
+    ArraySpec("face-flux temporary (one direction)", 15, FLOAT32, "cell"),
     ArraySpec("geometry volume (float64 while splatting)", 6, FLOAT64, "corner"),
 )
 

@@ -131,7 +131,8 @@ def estimate_bake_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> di
         out["geometry_sample_temporaries"] = 300 * min(S, _SAMPLE_CHUNK) if backend == "cpu" else 48 * T
         out["face_transmittance"] = 3 * 5 * 4 * C  # float32, 5 target faces per interior face
         out["face_transmittance_temporaries"] = (48 * K + 144 * C + 80 * C) if backend == "cpu" else 0
-    # propagate.step_cpu: the new state (float64 96 B per cell), scale and clamp bookkeeping
+    # propagate.step_cpu, counted as when it ran in float64 (an upper bound since it moved to
+    # float32, which halved most of these): the new state (96 B per cell), scale and clamp bookkeeping
     # (float64 3, twice), the face fluxes of one direction (float64 (3, C, 5), 120 B) with the
     # clamp's and the scale's temporaries and tensordot's copies (4 more of that size), the
     # re-emitted lobes (float64 (3, C, 4)): ~800 B per cell. On the GPU: the readback of the
