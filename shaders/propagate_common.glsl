@@ -7,8 +7,7 @@
 //   scales: two halves of 3 * cells floats, the outflow scale of the state being read
 //     (offset scale_read) and of the state being written (offset scale_write); they swap each step.
 //   report: REPORT_STRIDE floats per work group:
-//     [0..2]  flux removed by occlusion, summed over the steps so far (W per colour / FLUX_PER_BAND0
-//             is not applied: face fluxes are already watts)
+//     [0..2]  flux removed by occlusion, W per colour, summed over the steps so far
 //     [4..6]  flux the negative-lobe clamp moved (the normalisation's excess), summed over the
 //             states propagated so far
 //     [8..10] the same excess for the state written last (not propagated yet: "pending")

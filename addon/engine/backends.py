@@ -82,7 +82,7 @@ class GpuBackend:
 
     def propagate(self, injected_buffer, transmittance, grid: Grid, iterations: int, reemission: str = settings.DEFAULT_REEMISSION, progress=None, *, converge_fraction: float = 0.0):
         injected_sh = self.read_grid(injected_buffer, grid, 4)
-        injected_flux, injected_peak = propagate.total_flux(injected_sh), float(np.abs(injected_sh).max(initial=0.0))
+        injected_flux, injected_peak = propagate.total_flux(injected_sh), propagate.state_peak(injected_sh)
         del injected_sh  # not held while propagating (48 B per cell)
         run = propagate.PropagationGpu(self.gpu, grid, injected_buffer, transmittance, reemission, self.propagation_kernel,
                                        injected_peak=injected_peak)

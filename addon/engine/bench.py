@@ -46,6 +46,7 @@ import numpy as np
 
 from . import memory, occlusion, rsm
 from .backends import CpuBackend, GpuBackend
+from .propagate import PropagationGpu
 from .gl import get_gpu
 from .grid import Grid, make_grid
 from .scene import SceneData, Sun
@@ -70,7 +71,7 @@ MB = 1e6
 # GB/s columns divide by. Ideal caching: a cell's state is counted once, although up to 6 gathering
 # neighbours read it. A '-half' kernel stores the state between steps as 16-bit floats.
 STATE_VALUES = 12
-REPORT_FLOATS_PER_GROUP = 12  # propagate.PropagationGpu.REPORT_STRIDE, read + written per group of 64 cells
+REPORT_FLOATS_PER_GROUP = PropagationGpu.REPORT_STRIDE  # read + written per work group of 64 cells
 
 
 def step_traffic(occlusion_on: bool, half_state: bool = False) -> tuple[tuple[str, float], ...]:

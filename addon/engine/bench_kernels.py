@@ -94,7 +94,7 @@ def time_kernel(backend: GpuBackend, kernel: str, grid, injected, transmittance,
     of the last run). The injected state is copied for each run (a run consumes its input) and the
     pass before the first step runs outside the timer."""
     ctx = backend.gpu.ctx
-    peak = float(np.abs(backend.read_grid(injected, grid, 4)).max(initial=0.0))
+    peak = propagate.state_peak(backend.read_grid(injected, grid, 4))
     samples, gpu_samples, accumulated = [], [], None
     query = ctx.query(time=True)
     for _ in range(repeats + 1):  # the first run is a warm-up (compilation, first touch)
@@ -170,7 +170,7 @@ def main(argv=None) -> int:
     print(f"scene: the engine benchmark's room, RSM {RSM_SIZE}^2, occlusion {'on' if OCCLUSION else 'off'}, "
           f"re-emission '{REEMISSION}'; {args.iterations} steps per run, median of {args.repeats} runs after a warm-up")
     print("traffic model (bytes per cell per step, ideal caching): "
-          + ", ".join(f"{k} {bytes_per_cell_step(OCCLUSION, k.endswith('-half')):g}" for k in args.kernels))
+          + ", ".join(f"{k} {bytes_per_cell_step(OCCLUSION, propagate.stores_half_state(k)):g}" for k in args.kernels))
     print("ms/step: wall clock, one ctx.finish after the last step; gpu ms: the same steps by a GL_TIME_ELAPSED query "
           "('-' where the driver has no GPU clock, as llvmpipe); GB/s and the fractions use the wall clock")
     print("max diff: largest |accumulated - the 'buffer' kernel's| relative to its peak value\n")
@@ -186,7 +186,7 @@ def main(argv=None) -> int:
                 if kernel == "buffer":
                     reference = accumulated
                 step_s = statistics.median(samples) / args.iterations
-                traffic = bytes_per_cell_step(OCCLUSION, kernel.endswith("-half"))
+                traffic = bytes_per_cell_step(OCCLUSION, propagate.stores_half_state(kernel))
                 gbps = grid.cell_count * traffic / step_s / 1e9
                 diff = relative_difference(accumulated, reference) if reference is not None else None
                 result = {"grid": n, "cells": grid.cell_count, "kernel": kernel, "step_ms": step_s * 1e3, "samples_s": samples,
@@ -194,7 +194,7 @@ def main(argv=None) -> int:
                           "cell_iterations_per_s": grid.cell_count / step_s, "bytes_per_cell_step": traffic, "gb_per_s": gbps,
                           "fraction_of_copy": gbps / copy_gbps, "fraction_of_dram": gbps / nominal if nominal else None,
                           "max_relative_difference_to_buffer": diff,
-                          "state_bytes": 2 * grid.cell_count * 12 * (2 if kernel.endswith("-half") else FLOAT32)}
+                          "state_bytes": 2 * grid.cell_count * 12 * (2 if propagate.stores_half_state(kernel) else FLOAT32)}
                 results.append(result)
                 print(row([f"{n}^3", kernel, f"{step_s * 1e3:.4g}", f"{gpu_step_ms:.4g}" if gpu_step_ms else "-",
                            f"{grid.cell_count / step_s / 1e6:.3g}", f"{traffic:g}",

@@ -131,19 +131,20 @@ def estimate_bake_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> di
         out["geometry_sample_temporaries"] = 300 * min(S, _SAMPLE_CHUNK) if backend == "cpu" else 48 * T
         out["face_transmittance"] = 3 * 5 * 4 * C  # float32, 5 target faces per interior face
         out["face_transmittance_temporaries"] = (48 * K + 144 * C + 80 * C) if backend == "cpu" else 0
-    # propagate.step_cpu, counted as when it ran in float64 (an upper bound since it moved to
-    # float32, which halved most of these): the new state (96 B per cell), scale and clamp bookkeeping
-    # (float64 3, twice), the face fluxes of one direction (float64 (3, C, 5), 120 B) with the
-    # clamp's and the scale's temporaries and tensordot's copies (4 more of that size), the
-    # re-emitted lobes (float64 (3, C, 4)): ~800 B per cell. On the GPU: the readback of the
-    # accumulated and final volumes (float32 48 B per cell each, and their copies); the injected
-    # volume's readback before the steps (for its flux and peak) is gone by then.
-    out["propagation_temporaries"] = 800 * C if backend == "cpu" else 4 * 48 * C
+    # propagate.step_cpu (float32 temporaries, float64 sums): the new state (float32 48 B per
+    # cell), the outflow scale and clamp excess (float64 3 each, 48 B) and the scale's float32 copy
+    # (12 B); for one direction at a time its face arrays, float32 (3, 5, C) of 60 B each: the
+    # face fluxes, the weights, both times the transmittance, and one temporary (300 B). 'beam' /
+    # 'cosine' add the re-emitted lobes with tensordot's copies (~110 B). On the GPU: the readback
+    # of the accumulated and final volumes (float32 48 B per cell each, and their copies); the
+    # injected volume's readback before the steps (for its flux and peak) is gone by then.
+    # (tracemalloc over one 32^3 step with occlusion: 533 B per cell directional, 485 beam.)
+    out["propagation_temporaries"] = (48 + 48 + 12 + 300 + 110) * C if backend == "cpu" else 4 * 48 * C
     if backend == "cpu" and getattr(settings, "reemission", "") == "directional":
-        # Its per-direction extras: the positive-flux mask (bool (3, C, 5)), the face weights and
-        # their product with the transmittance (float64 (3, 5, C), twice), the source copy and
-        # one face's lobe with its transposed copy (float64 (3, 4, C), three): ~600 B per cell.
-        out["propagation_temporaries"] += 600 * C
+        # Instead of the fixed lobes: one face's lobe (float32 (3, 4, C), 48 B), bound_directionality's
+        # band 0, length, limit and factor (12 B each) and its copy (48 B), and the weighted lobe
+        # (48 B): ~190 B per cell.
+        out["propagation_temporaries"] += (190 - 110) * C
 
     bounces = getattr(settings, "bounces", 1)
     if bounces == "auto" or bounces > 1:

@@ -264,7 +264,7 @@ def face_fluxes(state, scale, direction: int) -> np.ndarray:
     """Clamped, normalised flux through the 5 faces of `direction` for every source cell
     (3, 5, nz, ny, nx) float32, before occlusion."""
     phi = _face_values(_BASIS_32[direction], np.asarray(state, dtype=np.float32))
-    return np.maximum(phi, 0.0) * scale.astype(np.float32)[:, None]
+    return np.maximum(phi, 0.0) * scale.astype(np.float32, copy=False)[:, None]
 
 
 def _face_values(rows: np.ndarray, state: np.ndarray) -> np.ndarray:
@@ -306,7 +306,7 @@ def step_cpu(state: np.ndarray, transmittance: Optional[list[np.ndarray]], reemi
     scale, redistributed = outflow_normalisation(state)
     scale_32 = scale.astype(np.float32)
     for d, (axis, sign) in enumerate(DIRECTIONS):
-        phi = face_fluxes(state, scale, d)  # (3, 5, nz, ny, nx)
+        phi = face_fluxes(state, scale_32, d)  # (3, 5, nz, ny, nx)
         src, dst, edge = _slices(axis, sign, n_along[axis])
         left += phi[edge].sum(axis=(1, 2, 3, 4), dtype=np.float64)
         through = phi[src]
@@ -385,7 +385,7 @@ def _face_uniforms(prog, reemission: str) -> None:
 # Variants of the step kernel (propagate.comp), the same maths: 'buffer' reads each source cell
 # from the storage buffer for each of its (up to 6) destinations; 'tiled' loads a work group's
 # cells and their face neighbours into shared memory once. Which is faster depends on the device's
-# caches: the benchmark times both (python -m addon.engine.bench --kernels).
+# caches: the benchmark times every variant (python -m addon.engine.bench_kernels).
 # A '-half' kernel keeps the states between steps as 16-bit floats (the accumulated volume and
 # the injected state stay float32): half the bytes of the state's read and write per step, at a
 # relative rounding of 2^-11 per value and step (tests/test_propagation.py bounds the difference).
@@ -396,6 +396,19 @@ GPU_KERNELS = {
     "tiled-half": ("SOURCE_TILE", "HALF_STATE"),
 }
 DEFAULT_GPU_KERNEL = "buffer"
+
+
+def stores_half_state(kernel: str) -> bool:
+    """Whether `kernel` keeps the states between steps as 16-bit floats."""
+    return "HALF_STATE" in GPU_KERNELS[kernel]
+
+
+def state_peak(intensity_sh: np.ndarray) -> float:
+    """The largest magnitude in a state (what a '-half' kernel scales by): PropagationGpu's
+    injected_peak."""
+    return float(np.abs(intensity_sh).max(initial=0.0))
+
+
 HALF_STATE_PEAK = 2.0**8  # where a '-half' kernel puts the injected state's largest magnitude
 
 
@@ -424,9 +437,8 @@ class PropagationGpu:
         The injected buffer becomes one of the two state buffers: it is overwritten and released."""
         if kernel not in GPU_KERNELS:
             raise ValueError(f"unknown propagation kernel {kernel!r}: one of {sorted(GPU_KERNELS)}")
-        self.kernel = kernel
         defines = GPU_KERNELS[kernel]
-        self.half = "HALF_STATE" in defines
+        self.half = stores_half_state(kernel)
         self.state_scale = half_state_scale(injected_peak) if self.half else 1.0
         ctx = gpu.ctx
         self.gpu = gpu
@@ -443,11 +455,12 @@ class PropagationGpu:
         self.report.clear()
         self.scale_half = 0  # which half of `scales` holds the current state's outflow scale
         self.occlusion = transmittance_buffers is not None
+        self.dummy = None
         if self.occlusion:
             self.transmittance = transmittance_buffers
         else:
-            dummy = ctx.buffer(reserve=16)
-            self.transmittance = [dummy, dummy, dummy]
+            self.dummy = ctx.buffer(reserve=16)  # bound in place of the transmittance, never read
+            self.transmittance = [self.dummy] * 3
         self.norm_prog = gpu.compute("propagate_normalise.comp", tuple(d for d in defines if d == "HALF_STATE"))
         self.step_prog = gpu.compute("propagate.comp", defines)
         for prog in (self.norm_prog, self.step_prog):
@@ -458,7 +471,7 @@ class PropagationGpu:
         self.step_prog["use_occlusion"].value = int(self.occlusion)
         self.iterations_run = 0
         self.step_flux: list[float] = []
-        self._set_scale_halves(self.norm_prog)
+        self._set_scale_offsets(self.norm_prog, write=self.scale_half)
         self.state.bind_to_storage_buffer(0)
         self.spare.bind_to_storage_buffer(1)
         self.scales.bind_to_storage_buffer(3)
@@ -468,11 +481,12 @@ class PropagationGpu:
         if self.half:  # the pass wrote the 16-bit state 0 into `spare`; the injected buffer is free
             self.state, self.spare = self.spare, self.state
 
-    def _set_scale_halves(self, prog) -> None:
+    def _set_scale_offsets(self, prog, write: int, read: Optional[int] = None) -> None:
+        """Point `prog` at the halves of `scales` it writes (and reads: the step pass)."""
         half = 3 * self.grid.cell_count
-        if "scale_read" in prog:
-            prog["scale_read"].value = self.scale_half * half
-        prog["scale_write"].value = (self.scale_half if prog is self.norm_prog else 1 - self.scale_half) * half
+        if read is not None:
+            prog["scale_read"].value = read * half
+        prog["scale_write"].value = write * half
 
     def _report(self) -> np.ndarray:
         return np.frombuffer(self.report.read(), dtype=np.float32).reshape(-1, self.REPORT_STRIDE).astype(np.float64)
@@ -508,7 +522,7 @@ class PropagationGpu:
         for k in range(iterations):
             self.state.bind_to_storage_buffer(0)
             self.spare.bind_to_storage_buffer(1)
-            self._set_scale_halves(self.step_prog)
+            self._set_scale_offsets(self.step_prog, write=1 - self.scale_half, read=self.scale_half)
             self.step_prog.run(*self.groups)
             self.gpu.ctx.memory_barrier()
             self.state, self.spare = self.spare, self.state
@@ -550,5 +564,6 @@ class PropagationGpu:
         return Propagation(accumulated, injected_flux, final, occluded, left, redistributed, self.iterations_run, list(self.step_flux))
 
     def release(self) -> None:
-        for buf in (self.state, self.spare, self.accumulated, self.scales, self.report):
-            buf.release()
+        for buf in (self.state, self.spare, self.accumulated, self.scales, self.report, self.dummy):
+            if buf is not None:
+                buf.release()
