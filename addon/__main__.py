@@ -134,7 +134,8 @@ def bake_command(args, out=sys.stdout) -> int:
     Settings(**{k: v for k, v in overrides.items()})  # bad values fail here, before any work
 
     wanted = list(range(start, end + 1))
-    grid_frames = list(range(scene.frame_start, scene.frame_end + 1)) if args.grid_frames == "scene" and scene.frame_end >= scene.frame_start else None
+    whole_range = args.grid_frames == "scene" and scene.frame_end >= scene.frame_start
+    grid_frames = list(range(scene.frame_start, scene.frame_end + 1)) if whole_range else None
     started = time.perf_counter()
 
     def on_frame(entry: dict) -> None:

@@ -16,12 +16,7 @@ from __future__ import annotations
 def bake(scene=None, **overrides):
     import bpy
 
-    from .blender import pipeline
+    from .blender import extract, pipeline
 
     scene = scene or bpy.context.scene
-    if scene == bpy.context.scene:
-        depsgraph = bpy.context.evaluated_depsgraph_get()
-    else:  # another scene: evaluate its first view layer
-        depsgraph = scene.view_layers[0].depsgraph
-        depsgraph.update()
-    return pipeline.bake_scene(scene, depsgraph, overrides=overrides or None)
+    return pipeline.bake_scene(scene, extract.evaluated_depsgraph(scene), overrides=overrides or None)

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from addon.accuracy.sources import floor_scene  # noqa: F401  (the floor the tests bake)
 from addon.engine import SceneData, Sun
+from tools.accuracy.sources import floor_scene  # noqa: F401  (the floor the tests bake; tests may import tools)
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -20,7 +20,7 @@ for site in glob.glob(os.path.join(ROOT, ".venv", "lib", "python3*", "site-packa
 try:
     import pytest
 except ImportError:
-    sys.stderr.write("run_in_blender: pytest not found; run `bash scripts/setup.sh` first (it creates .venv)\n")
+    sys.stderr.write("run_in_blender: pytest not found; run `bash tools/setup.sh` first (it creates .venv)\n")
     sys.exit(1)
 
 args = sys.argv[sys.argv.index("--") + 1 :] if "--" in sys.argv else []

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from addon.accuracy import metrics, report, sweep
+from tools.accuracy import metrics, report, sweep
 
 
 def pixels(n=500, seed=0):

@@ -1,9 +1,9 @@
-"""The analytic floor (DESIGN.md): a sunlit square floor of side a and albedo rho under a zenith sun
+"""The analytic floor (docs/physics.md): a sunlit square floor of side a and albedo rho under a zenith sun
 of strength S gives a downward-facing receiver at height z above its centre the irradiance
     E = rho S 4 F(A, A),  A = a / (2 z),
 F the parallel rectangle-to-point form factor of one corner rectangle. The engine must stay within
 a factor of 2 of it at 1 to 4 cells above the floor (32^3 cells of 0.25 m over an 8 m floor, 32
-iterations). The measured ratios are printed; the README quotes them."""
+iterations). The measured ratios are printed; docs/physics.md quotes them."""
 
 import math
 
@@ -11,7 +11,6 @@ import numpy as np
 import pytest
 
 from addon.engine import Settings, bake
-
 from lpv_testing import floor_scene
 
 SIDE, ALBEDO, SUN = 8.0, 0.5, 2.0

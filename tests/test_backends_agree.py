@@ -3,10 +3,9 @@
 import numpy as np
 import pytest
 
-from addon.engine import Settings, bake
-from addon.engine import occlusion, rsm as rsm_stage
+from addon.engine import Settings, bake, occlusion
+from addon.engine import rsm as rsm_stage
 from addon.engine.grid import grid_for
-
 from lpv_testing import random_scene, relative_cell_difference
 
 

@@ -10,7 +10,6 @@ import pytest
 
 from addon.engine import BakeCancelled, SceneData, SceneError, Settings, Sun, bake
 from addon.engine.grid import grid_for, make_grid
-
 from lpv_testing import ROOT, floor_scene, random_scene
 
 
@@ -22,7 +21,7 @@ def test_stats_and_flux_bookkeeping(backend, request):
     vol = bake(scene, Settings(resolution=12, bounds=bounds, iterations=10, rsm_size=256, backend=backend))
     stats = vol.stats
     assert stats["backend"] == backend and stats["backend_reason"] and stats["device"]
-    assert set(stats["seconds"]) == {"plan", "rsm", "inject", "geometry", "propagate", "total"}
+    assert set(stats["seconds"]) == {"plan", "rsm", "inject", "occlusion", "propagate", "total"}
     assert stats["cells"] == vol.grid.cell_count
     flux = {k: np.array(v) for k, v in stats["flux"].items()}
     assert np.all(flux["injected"] > 0) and np.all(flux["occluded"] > 0) and np.all(flux["left_grid"] > 0)
@@ -43,7 +42,8 @@ def test_auto_falls_back_to_numpy_and_says_why():
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, check=True)
     backend, reason = out.stdout.strip().splitlines()
     assert backend == "cpu" and "LPV_DISABLE_GPU" in reason
-    code_gpu = "from addon.engine import bake, Settings\nimport sys; sys.path.insert(0, 'tests')\nfrom lpv_testing import floor_scene\nbake(floor_scene(2.0), Settings(backend='gpu'))"
+    code_gpu = ("from addon.engine import bake, Settings\nimport sys; sys.path.insert(0, 'tests')\n"
+                "from lpv_testing import floor_scene\nbake(floor_scene(2.0), Settings(backend='gpu'))")
     failed = subprocess.run([sys.executable, "-c", code_gpu], cwd=ROOT, env=env, capture_output=True, text=True)
     assert failed.returncode != 0 and "GPU backend was requested" in failed.stderr
 
@@ -53,7 +53,7 @@ def test_progress_is_monotonic_and_cancel_stops_between_steps():
     bake(floor_scene(2.0), Settings(resolution=8, iterations=5, rsm_size=32, backend="cpu"), progress=lambda s, f: seen.append((s, f)))
     fractions = [f for _, f in seen]
     assert fractions == sorted(fractions) and fractions[0] == 0.0 and fractions[-1] == pytest.approx(1.0)
-    assert {s for s, _ in seen} == {"plan", "rsm", "inject", "geometry", "propagate"}
+    assert {s for s, _ in seen} == {"plan", "rsm", "inject", "occlusion", "propagate"}
     calls = []
 
     def cancel_after_two_steps():

@@ -9,7 +9,7 @@ from lpv_testing import ROOT
 
 
 def test_bench_smoke():
-    cmd = [sys.executable, "-m", "addon.engine.bench", "--quick", "--grids", "16", "--repeats", "1"]
+    cmd = [sys.executable, "-m", "tools.bench.engine", "--quick", "--grids", "16", "--repeats", "1"]
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     assert "== backend cpu" in done.stdout and "Mcell*it/s" in done.stdout and "peak RSS" in done.stdout
@@ -17,7 +17,7 @@ def test_bench_smoke():
 
 def test_scaling_smoke(tmp_path):
     report_path = tmp_path / "scaling.json"
-    cmd = [sys.executable, "-m", "addon.engine.bench", "--scaling", "--quick", "--json", str(report_path)]
+    cmd = [sys.executable, "-m", "tools.bench.engine", "--scaling", "--quick", "--json", str(report_path)]
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     out = done.stdout
@@ -39,11 +39,11 @@ def test_scaling_smoke(tmp_path):
     assert [p["cells"] for p in points[:2]] == [8**3, 16**3]
     for axis in ("grid", "rsm", "triangles"):
         fit = report["exponents"][axis]["cpu"]
-        assert all(math.isfinite(fit[stage]) for stage in ("rsm", "inject", "geometry", "propagate", "total")), fit
+        assert all(math.isfinite(fit[stage]) for stage in ("rsm", "inject", "occlusion", "propagate", "total")), fit
 
 
 def test_cascades_smoke():
-    cmd = [sys.executable, "-m", "addon.engine.bench", "--cascades", "--cascade-cells", "8", "--backends", "cpu"]
+    cmd = [sys.executable, "-m", "tools.bench.engine", "--cascades", "--cascade-cells", "8", "--backends", "cpu"]
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     # 200 m at a 0.1 m finest cell with 8 cells per level: 1 + ceil(log2(2000 / 8)) = 9 levels.
@@ -56,7 +56,7 @@ def test_kernel_bench_reports_every_kernel(tmp_path, gpu):
     # tiled kernels do the buffer kernel's arithmetic in the same order (bit-identical here), the
     # 16-bit ones are within the bound tests/test_propagation.py holds them to.
     report_path = tmp_path / "kernels.json"
-    cmd = [sys.executable, "-m", "addon.engine.bench_kernels", "--grids", "8,12", "--repeats", "1", "--iterations", "3",
+    cmd = [sys.executable, "-m", "tools.bench.kernels", "--grids", "8,12", "--repeats", "1", "--iterations", "3",
            "--json", str(report_path)]
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr

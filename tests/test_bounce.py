@@ -11,7 +11,6 @@ from addon.engine import SceneData, Settings, Sun, bake, sh
 from addon.engine.bounce import CHUNK_SAMPLES, estimated_extra_fraction, reinjection, surface_samples
 from addon.engine.grid import make_grid
 from addon.engine.propagate import total_flux
-
 from lpv_testing import quad, random_scene
 
 SUN = Sun((0.0, 0.0, -1.0), (1.0, 1.0, 1.0))

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_planner import ground_and_box
 
 from addon.engine import LightVolume, Settings, bake, lookup, planner
 from addon.engine.cache import StageCache
 from addon.engine.settings import PLANNED
-from test_planner import ground_and_box
 
 
 def cascaded(**overrides) -> Settings:

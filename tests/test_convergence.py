@@ -5,12 +5,10 @@ backends at the same step; with fraction 0 it runs exactly the steps asked for."
 import math
 
 import numpy as np
-import pytest
 
 from addon.engine import occlusion, sh
 from addon.engine.grid import make_grid
 from addon.engine.propagate import converged, propagate_cpu, step_cpu, total_flux
-
 from lpv_testing import box, relative_cell_difference
 
 FRACTION = 0.01

@@ -11,14 +11,15 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, given, settings as hyp_settings, strategies as st
+from hypothesis import HealthCheck, assume, given
+from hypothesis import settings as hyp_settings
+from hypothesis import strategies as st
 
-from addon.engine.planner import NothingToBake
-from addon.engine import SceneData, SceneError, Settings, Sun, bake
-from addon.engine import occlusion, propagate, rsm as rsm_stage
+from addon.engine import SceneData, SceneError, Settings, Sun, bake, occlusion, propagate
+from addon.engine import rsm as rsm_stage
 from addon.engine.gl import FixedPointSum
 from addon.engine.grid import grid_for
-
+from addon.engine.planner import NothingToBake
 from lpv_testing import box, quad, relative_cell_difference
 
 BACKENDS = ["cpu", "gpu"]
@@ -432,7 +433,8 @@ bake_settings = st.fixed_dictionaries(
         "occlusion": st.booleans(),
     }
 )
-PROPERTY = hyp_settings(max_examples=15, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+PROPERTY = hyp_settings(max_examples=15, deadline=None, derandomize=True,
+                        suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 
 
 @PROPERTY
@@ -457,7 +459,8 @@ def test_property_random_scenes_backends_agree(gpu, scene, kw):
 
 
 @PROPERTY
-@given(seed=st.integers(0, 2**31 - 1), sun=st.tuples(unit, unit).filter(lambda d: abs(d[0]) + abs(d[1]) > 0.1), kw=bake_settings, half_size=st.integers(8, 32))
+@given(seed=st.integers(0, 2**31 - 1), sun=st.tuples(unit, unit).filter(lambda d: abs(d[0]) + abs(d[1]) > 0.1), kw=bake_settings,
+       half_size=st.integers(8, 32))
 def test_property_mirror_symmetry(seed, sun, kw, half_size):
     """A scene mirrored in x with a sun in the y-z plane (upward too) gives an x-mirrored volume.
     The shadow map's side is even: with an odd side a column of texel centres lies on the mirror

@@ -10,7 +10,6 @@ from addon.engine import SceneData, Sun, sh
 from addon.engine import rsm as rsm_stage
 from addon.engine.grid import make_grid
 from addon.engine.propagate import total_flux
-
 from lpv_testing import floor_scene, random_scene, relative_cell_difference
 
 

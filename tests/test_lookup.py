@@ -3,12 +3,11 @@
 import math
 
 import numpy as np
+from test_sh_constants import DIRS, WEIGHTS
 
 from addon.engine import LightVolume, sh
 from addon.engine.grid import make_grid
 from addon.engine.lookup import irradiance_cpu
-
-from test_sh_constants import DIRS, WEIGHTS
 
 
 def uniform_volume(grid, coefficients) -> np.ndarray:
@@ -19,7 +18,7 @@ def uniform_volume(grid, coefficients) -> np.ndarray:
 
 
 def test_continuum_field_above_an_infinite_floor_reads_back_its_irradiance():
-    # The intensity a cube of side h accumulates from radiance L(w) is L h^2 P(w) (DESIGN.md).
+    # The intensity a cube of side h accumulates from radiance L(w) is L h^2 P(w) (docs/physics.md).
     # Above an infinite Lambertian floor L = rho S / pi upwards; a downward receiver sees rho S.
     # Projected to band 0+1 and read back, the lookup must give rho S up to the SH truncation of
     # that hemispherical field (1.6% here).

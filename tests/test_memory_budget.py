@@ -9,10 +9,9 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from addon.engine import BakeTooLarge, Settings, bake, estimate_bake_bytes
+from addon.engine import BakeTooLarge, Settings, bake, bounce, estimate_bake_bytes, inject, memory, occlusion, propagate, rsm
 from addon.engine.grid import grid_for
 from addon.engine.memory import available_memory_bytes
-
 from lpv_testing import floor_scene, random_scene
 
 BUFFERS = {
@@ -96,3 +95,45 @@ def test_budget_just_below_the_estimate_refuses_and_just_above_bakes():
         bake(scene, Settings(memory_budget_bytes=need - 1, **kw))
     vol = bake(scene, Settings(memory_budget_bytes=need, **kw))
     assert np.all(np.isfinite(vol.intensity_sh))
+
+
+# Every stage that allocates, listed here rather than read from memory.STAGES: dropping a stage from
+# memory.py's sum must fail the tests below.
+STAGE_MODULES = (rsm, inject, occlusion, propagate, bounce)
+
+
+@pytest.mark.parametrize("backend", ["cpu", "gpu"])
+@pytest.mark.parametrize("occlusion_on,bounces,reemission", [(True, 3, "directional"), (False, 1, "beam"), (True, "auto", "cosine")])
+def test_the_estimate_is_the_stages_terms(backend, occlusion_on, bounces, reemission):
+    """memory.py models no buffer itself: the estimate's terms are exactly those the stages'
+    memory_bytes state (a name two stages state is their sum), plus "peak"; it keeps no numbers."""
+    assert not [name for name, value in vars(memory).items() if isinstance(value, (int, float)) and not name.startswith("__")]
+    scene, bounds = random_scene(3)
+    settings = Settings(resolution=(12, 9, 7), bounds=bounds, rsm_size=128, occlusion=occlusion_on, bounces=bounces, reemission=reemission)
+    grid = grid_for(scene.bounds(), bounds, settings.resolution)
+    expected: dict = {}
+    for stage in STAGE_MODULES:
+        for name, value in stage.memory_bytes(grid, settings, scene, backend).items():
+            assert isinstance(value, int) and value >= 0, (stage.__name__, name)
+            expected[name] = expected.get(name, 0) + value
+    estimate = estimate_bake_bytes(grid, settings, scene, backend)
+    assert estimate.pop("peak") >= max(expected.values())
+    assert estimate == expected
+
+
+@pytest.mark.parametrize("stage,constant,value,term,backend", [
+    (rsm, "_PIXELS_PER_CHUNK", 1000, "rsm_raster_temporaries", "cpu"),
+    (occlusion, "SAMPLE_CHUNK", 10, "geometry_sample_temporaries", "cpu"),
+    (occlusion, "SUBDIVISION_EDGE", 0.125, "geometry_sample_temporaries", "cpu"),
+    (bounce, "CHUNK_SAMPLES", 10, "bounce_temporaries", "cpu"),
+    (bounce, "SAMPLE_SPACING", 0.25, "bounce_samples", "cpu"),
+    (propagate.PropagationGpu, "REPORT_STRIDE", 24, "accumulated_volume", "gpu"),
+])
+def test_the_estimate_follows_the_stages_constants(stage, constant, value, term, backend, monkeypatch):
+    """A stage's chunk size or sample spacing changed in the stage alone moves the estimate."""
+    scene, bounds = random_scene(3)
+    settings = Settings(resolution=16, bounds=bounds, rsm_size=1024, bounces=3)
+    grid = grid_for(scene.bounds(), bounds, 16)
+    before = estimate_bake_bytes(grid, settings, scene, backend)[term]
+    monkeypatch.setattr(stage, constant, value)
+    assert estimate_bake_bytes(grid, settings, scene, backend)[term] != before

@@ -1,15 +1,12 @@
 """The geometry volume: two-sided projected area as band 0+2 SH on cell corners, face
 transmittances, and walls that actually stop light."""
 
-import math
 
 import numpy as np
 import pytest
 
-from addon.engine import SceneData, Settings, Sun, bake, sh
-from addon.engine import occlusion
+from addon.engine import SceneData, Settings, Sun, bake, occlusion, sh
 from addon.engine.grid import make_grid
-
 from lpv_testing import box, quad, random_scene, relative_cell_difference
 
 

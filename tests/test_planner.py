@@ -174,7 +174,7 @@ def test_occlusion_is_skipped_only_where_no_surface_lies_inside_the_volume():
     forced = planner.plan(floor_and_back_wall(), planned(occlusion=False))
     assert forced.settings.occlusion is False and not decision(forced, "occlusion")["automatic"]
     skipped = bake(scene_of([ground(4.0, z=-0.05)]), planned(bounds=((-2, -2, 0.0), (2, 2, 2.0)), bounces=1))
-    assert "geometry" not in skipped.stats["seconds"] and skipped.stats["occlusion"] is False
+    assert "occlusion" not in skipped.stats["seconds"] and skipped.stats["occlusion"] is False
     assert skipped.stats["flux"]["occluded"] == [0.0] * 3 and skipped.stats["flux"]["injected"][0] > 0.0
 
 
@@ -237,15 +237,15 @@ def test_unchanged_stages_are_reused_from_the_disk_cache(tmp_path):
     np.testing.assert_array_equal(again.intensity_sh, first.intensity_sh)
     moved_sun = SceneData(scene.triangles, scene.albedo, Sun((-0.2, 0.4, -1.0), (3, 3, 3)))
     other = bake(moved_sun, settings, cache=StageCache(tmp_path))
-    assert other.stats["reused"] == ["geometry"]  # the sun does not change what blocks light
+    assert other.stats["reused"] == ["occlusion"]  # the sun does not change what blocks light
     reference = bake(moved_sun, settings)
     np.testing.assert_allclose(other.intensity_sh, reference.intensity_sh, rtol=1e-6, atol=1e-9)
     darker = SceneData(scene.triangles, scene.albedo * 0.5, SUN)
-    assert bake(darker, settings, cache=StageCache(tmp_path)).stats["reused"] == ["geometry"]
+    assert bake(darker, settings, cache=StageCache(tmp_path)).stats["reused"] == ["occlusion"]
     # A damaged entry is recomputed, not fatal.
     for path in tmp_path.glob("volume-*.npz"):
         path.write_bytes(b"not an npz")
-    assert bake(scene, settings, cache=StageCache(tmp_path)).stats["reused"] == ["light", "geometry"]
+    assert bake(scene, settings, cache=StageCache(tmp_path)).stats["reused"] == ["light", "occlusion"]
 
 
 def test_the_cache_stays_under_its_size(tmp_path):

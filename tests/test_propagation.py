@@ -7,11 +7,13 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import settings as hypothesis_settings
+from hypothesis import strategies as st
 
 from addon.engine import sh
 from addon.engine.grid import make_grid
 from addon.engine.propagate import FACES, propagate_cpu, step_cpu, total_flux
-
 from lpv_testing import relative_cell_difference
 
 DIMS = (9, 9, 9)  # (nz, ny, nx)
@@ -169,7 +171,6 @@ def test_every_gpu_kernel_matches_cpu(cpu, gpu, kernel, occlusion, scale):
         np.testing.assert_allclose(getattr(got, name), getattr(expected, name), rtol=flux_tolerance, atol=1e-6 * scale, err_msg=name)
 
 
-from hypothesis import given, settings as hypothesis_settings, strategies as st  # noqa: E402
 
 
 @hypothesis_settings(max_examples=40, deadline=None)

@@ -7,7 +7,6 @@ import pytest
 from addon.engine import SceneData, Sun
 from addon.engine import rsm as rsm_stage
 from addon.engine.grid import make_grid
-
 from lpv_testing import quad, random_scene
 
 

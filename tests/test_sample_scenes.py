@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from addon.engine import Settings, bake
-from sample_scenes import procedural, raycast
-
 from lpv_testing import ROOT
+from sample_scenes import procedural
+from tools import raycast
 
 
 @pytest.mark.parametrize("name", sorted(procedural.SCENES))
@@ -34,8 +34,8 @@ def test_scene_bakes_and_bounce_light_only_adds(name):
 
 
 def run_main_job(*args):
-    job = [sys.executable, str(ROOT / "scripts" / "main_job.py"), "--scene", "cornell_open", "--backend", "cpu", *args]
-    return subprocess.run(job, capture_output=True, text=True, timeout=900)
+    job = [sys.executable, "-m", "tools.main_job", "--scene", "cornell_open", "--backend", "cpu", *args]
+    return subprocess.run(job, cwd=ROOT, capture_output=True, text=True, timeout=900)
 
 
 @pytest.mark.parametrize("renderer", ["raycast", "cycles"])

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from addon.engine import sh
-from addon.engine.propagate import FACES, DIRECTIONS
+from addon.engine.propagate import DIRECTIONS, FACES
 
 
 def sphere_quadrature(n: int = 400):

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 from addon.engine import SceneData, Settings, Sun, bake
-
 from lpv_testing import box, quad, relative_cell_difference
 
 

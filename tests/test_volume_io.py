@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 
 from addon.engine import LightVolume, Settings, bake
-
 from lpv_testing import random_scene
 
 

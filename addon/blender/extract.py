@@ -32,7 +32,7 @@ import numpy as np
 
 from ..engine import SceneData, SceneError, Sun
 from ..engine.planner import NothingToBake
-from . import writeback
+from . import marks
 
 DEFAULT_ALBEDO = (0.8, 0.8, 0.8)
 
@@ -395,7 +395,7 @@ def surface_shader(tree: bpy.types.NodeTree) -> Optional[bpy.types.Node]:
     emission): read through it, or every re-bake would find no BSDF and use grey."""
     output = tree.get_output_node("CYCLES")
     shader = upstream_node(output.inputs["Surface"]) if output is not None else None
-    while shader is not None and shader.bl_idname == "ShaderNodeAddShader" and shader.get(writeback.MARKER):
+    while shader is not None and shader.bl_idname == "ShaderNodeAddShader" and shader.get(marks.MARKER):
         shader = upstream_node(shader.inputs[0])
     return shader
 
@@ -449,6 +449,18 @@ def _object_world_box(obj: Optional[bpy.types.Object], depsgraph: Optional[bpy.t
     matrix = np.array(evaluated.matrix_world, dtype=np.float64)
     world = corners @ matrix[:3, :3].T + matrix[:3, 3]
     return tuple(float(v) for v in world.min(axis=0)), tuple(float(v) for v in world.max(axis=0))
+
+
+def evaluated_depsgraph(scene) -> bpy.types.Depsgraph:
+    """The scene's evaluated depsgraph at its current frame: the context's for the context's
+    scene (what the viewport shows, un-keyed edits included), else its first view layer's,
+    brought up to date."""
+    context = bpy.context
+    if context.scene == scene and context.view_layer is not None:
+        return context.evaluated_depsgraph_get()
+    depsgraph = scene.view_layers[0].depsgraph
+    depsgraph.update()
+    return depsgraph
 
 
 def _evaluated(obj: bpy.types.Object, depsgraph: Optional[bpy.types.Depsgraph]) -> bpy.types.Object:

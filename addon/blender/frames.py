@@ -2,20 +2,21 @@
 frames whose engine inputs did not change, and baking on render.
 
     frame_list(scene)                  the frames scene.lpv.frame_mode asks for
-    frame_key(extraction, settings)    content hash of everything the engine reads for one frame
+    frame_key(job)                     content hash of everything the engine reads for one frame
     bake_frames(scene, frames, ...)    bake (or reuse) every frame; one report for all
     BakeRun                            the same, one step at a time (the modal operator drives it)
     is_up_to_date / ensure_frame       for bake on render
     register() / unregister()          the render_pre handler of bake on render
 
-Reuse. A frame's key is a sha256 over the triangles, albedos, every sun, the resolved Settings
-(bounds included) and a fingerprint of the engine's code (engine.cache.code_fingerprint). Equal
+Reuse. A frame's key is a sha256 over the triangles, albedos, every sun, the resolved Settings,
+the grids it bakes (a sequence's layout, in place of the settings that chose them) and a
+fingerprint of the engine's code (engine.cache.code_fingerprint). Equal
 keys give the same volume, so a frame whose key equals one baked earlier in the same call takes
 that LightVolume (no engine run) and only its files are written. Keys survive the call in
 scene["lpv_frame_keys"] (JSON, {frame: key}): a frame whose stored key still matches, that is still
 in the node group's sequence and whose files are on disk is kept as it is (nothing written); a
 frame whose key matches another frame's stored key is read back from that frame's EXR files (every
-cascade level; the frame's JSON sidecar lists the levels, writeback.frame_levels) and written
+cascade level; the frame's JSON sidecar lists the levels, formats.frame_files.frame_levels) and written
 again. Below all that, the engine's own stage cache (pipeline.cache_directory, beside the
 output files) gives back a finished volume whose inputs it has seen, in any session, even when the
 scene's stored keys are gone, and the stages a frame shares with an earlier one (a moving sun
@@ -23,18 +24,14 @@ keeps the geometry volume): the frame's entry lists them ("reused_stages").
 
 One grid per sequence. writeback keeps the frames of one sequence only while their grid is the
 same. With explicit bounds (Object, Manual) every frame has the same grid anyway. With automatic
-bounds (Lit Surfaces, Scene) the engine would fit each frame's own box, so moving geometry (or a
-moving sun, or camera, for Lit Surfaces) would give every frame another grid and each frame would
-restart the sequence. Here each frame's box is found first (Scene: the box of its triangles; Lit
-Surfaces: the planner's box of the surfaces that exchange bounce light, planner.plan), their union
-is taken and the planner sizes the grid for it as it would for automatic bounds (margin, cell
-size or resolution, memory budget); every frame is then baked with that grid as explicit bounds
-and cell counts, which make_grid reproduces exactly (for Scene bounds with a resolution this is
-`auto_grid_bounds`: the box of engine.grid.grid_for(union, None, resolution)). The report's plan
-shows the bounds and resolution decisions made here in place of the engine's "set in the
-settings". When a sequence already exists and its stored grid (scene["lpv_sequence_bounds"])
-still holds the new frames with the auto rule's margin, it is kept so the earlier frames stay in
-the sequence.
+bounds (Lit Surfaces, Scene) each frame would fit its own box, so the engine plans the sequence
+once (engine.sequence): each frame's region is found first (sequence.frame_region: Scene, the box
+of its triangles; Lit Surfaces, the planner's box of the surfaces that exchange bounce light), and
+plan_sequence sizes one grid (or one set of cascade levels, centred on the camera at the first
+frame) for their union, with the backend that will run; every frame is baked with that layout
+(bake(..., layout=)), whose decisions the report shows. When a sequence already exists and its
+stored grid (scene["lpv_sequence_bounds"]) still holds the new frames with the auto rule's margin,
+it is kept so the earlier frames stay in the sequence.
 
 Nothing to bake. A frame with no light to bounce (planner.NothingToBake: every surface the sun
 reaches is black; or extract finds no sun with any strength: a sun keyed to strength 0 at night,
@@ -67,19 +64,21 @@ import bpy
 import numpy as np
 from bpy.app.handlers import persistent
 
-from ..engine import BakeCancelled, LightVolume, Settings, lookup, planner
+from ..engine import BakeCancelled, LightVolume, lookup, planner, sequence
 from ..engine.cache import content_key
-from ..engine.grid import Grid, grid_for
+from ..engine.grid import Grid
+from ..engine.report import BakeReport
 from ..engine.scene import SceneError
 from ..engine.volume import FORMAT_VERSION
-from . import extract, pipeline, writeback
+from ..formats import frame_files
+from . import extract, nodegroup, pipeline, writeback
 from .properties import AUTOMATIC_BOUNDS
 
 log = logging.getLogger(__name__)
 
 # Bump when anything that changes a bake's result changes outside the engine's own files
 # (extraction rules, how settings are resolved here).
-KEY_VERSION = 2  # 2: automatic bounds bake with the sequence's grid as bounds and cell counts
+KEY_VERSION = 3  # 3: a sequence's layout in the key, in place of the settings that chose it
 KEYS_PROPERTY = "lpv_frame_keys"
 BOUNDS_PROPERTY = "lpv_sequence_bounds"
 
@@ -118,33 +117,27 @@ def frame_list(scene) -> list[int]:
 # --- keys ----------------------------------------------------------------------------------------
 
 
-def frame_key(extraction: extract.Extraction, settings: Settings) -> str:
+# The Settings fields a layout decides: with a sequence's layout they do not change the result.
+LAYOUT_FIELDS = ("bounds", "resolution", "cell_size", "bounds_rule", "focus_planes", "cascades", "cascade_centre")
+
+
+def frame_key(job: pipeline.BakeJob) -> str:
     """Content hash of one frame's engine inputs: triangles, albedo, suns, every Settings field
-    (bounds included), the volume format version and the engine's code (engine.cache.content_key)."""
-    scene = extraction.scene
-    fields = dataclasses.asdict(settings)
+    (bounds included; with a sequence's layout, its grids instead of the fields that chose them),
+    the volume format version and the engine's code (engine.cache.content_key)."""
+    scene = job.extraction.scene
+    fields = dataclasses.asdict(job.settings)
     fields.pop("memory_budget_bytes", None)  # decides whether a bake may run, not what it computes
+    if job.layout is not None:
+        for name in LAYOUT_FIELDS:
+            fields.pop(name)
+        fields["layout"] = [grid.to_json() for grid in job.layout.levels]
     return content_key("frame", {"key_version": KEY_VERSION, "format": FORMAT_VERSION},
                        np.ascontiguousarray(scene.triangles, dtype=np.float32), np.ascontiguousarray(scene.albedo, dtype=np.float32),
                        scene.sun_parameters(), fields)
 
 
-# --- one grid for the sequence -------------------------------------------------------------------
-
-
-def auto_grid_bounds(lower, upper, resolution) -> tuple:
-    """Explicit bounds that give exactly the grid the engine's auto bounds (the box plus one
-    cell, engine.grid.grid_for) fit to the box [lower, upper]: that grid's own box."""
-    grid = grid_for((np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)), None, resolution)
-    return tuple(float(v) for v in grid.origin), tuple(float(v) for v in grid.upper)
-
-
-def _holds(grid: Grid, lower, upper) -> bool:
-    """Whether a sequence grid keeps the box [lower, upper] inside with the auto rule's margin
-    (half a cell on every side)."""
-    margin = 0.5 * grid.cell_size * (1.0 - 1e-6)
-    return bool(np.all(np.asarray(lower) >= np.asarray(grid.origin) + margin)
-                and np.all(np.asarray(upper) <= np.asarray(grid.upper) - margin))
+# --- what the file holds ----------------------------------------------------------------------
 
 
 def _stored_json(scene, name: str, default):
@@ -178,41 +171,7 @@ def forget(scene) -> None:
 
 
 def _sequence_frames() -> list[int]:
-    return writeback._group_frames(writeback._existing(bpy.data.node_groups, writeback.NODE_GROUP_NAME))
-
-
-def _engine_backend_name(settings: Settings) -> str:
-    # The grid's memory estimate (cell size mode) depends on the backend; 'auto' is taken as the
-    # CPU's without creating a GPU context just to size the grid.
-    return "gpu" if settings.backend == "gpu" else "cpu"
-
-
-def engine_grid(settings: Settings, scene) -> Grid:
-    """The grid the engine bakes for explicit `settings.bounds` (as planner.plan sizes it)."""
-    lower, upper = (np.asarray(b, dtype=np.float64) for b in settings.bounds)
-    if settings.cell_size is None:
-        return grid_for((lower, upper), (lower, upper), settings.resolution)
-    return planner.grid_decision(lower, upper, False, scene, settings, _engine_backend_name(settings))[0]
-
-
-def engine_levels(settings: Settings, scene) -> list[Grid]:
-    """The grids of every level the engine bakes for explicit `settings.bounds`, finest first (as
-    planner.plan decides them: planner.cascade_decision_for, else the one engine_grid)."""
-    lower, upper = (np.asarray(b, dtype=np.float64) for b in settings.bounds)
-    levels, _ = planner.cascade_decision_for(lower, upper, False, settings)
-    return levels if len(levels) > 1 else [engine_grid(settings, scene)]
-
-
-def frame_region(scene, settings: Settings) -> tuple[np.ndarray, np.ndarray, dict]:
-    """What automatic bounds cover at one frame, before the grid's margin: (lower, upper, the
-    plan's bounds decision as JSON). Raises planner.NothingToBake (Lit Surfaces: the planner's
-    reasons; any rule: a sun without strength)."""
-    # Only the bounds are wanted: occlusion set and no convergence skip the other analyses.
-    quick = dataclasses.replace(settings, occlusion=True, converge_fraction=0.0)
-    plan = planner.plan(scene, quick, _engine_backend_name(settings))
-    decision = next(d for d in plan.decisions if d.name == "bounds")
-    lower, upper = (np.asarray(v, dtype=np.float64) for v in decision.value)
-    return lower, upper, decision.to_json()
+    return nodegroup.group_frames(writeback.existing(bpy.data.node_groups, writeback.NODE_GROUP_NAME))
 
 
 def no_light(exc: BaseException) -> bool:
@@ -221,26 +180,16 @@ def no_light(exc: BaseException) -> bool:
     return isinstance(exc, planner.NothingToBake)
 
 
-def empty_volume(grid: Grid, message: str) -> LightVolume:
-    """The all-black volume of a frame with nothing to bake."""
-    stats = {"backend": "none", "device": "nothing to bake", "grid": grid.to_json(), "cells": grid.cell_count,
-             "iterations": 0, "seconds": {"total": 0.0}, "reused": [],
-             "plan": [{"decision": "nothing to bake", "value": True, "reason": message, "automatic": True}],
-             "flux": {"injected": [0.0, 0.0, 0.0], "occluded": [0.0, 0.0, 0.0], "left_grid": [0.0, 0.0, 0.0]}}
-    return LightVolume(grid, np.zeros((3, 4) + grid.shape_zyx, dtype=np.float32), stats)
+def empty_volume(levels: list[Grid], message: str) -> LightVolume:
+    """The all-black volume of a frame with nothing to bake, on every level of its layout."""
+    volumes = [LightVolume(grid, np.zeros((3, 4) + grid.shape_zyx, dtype=np.float32)) for grid in levels]
+    finest = volumes[0]
+    finest.report = BakeReport.nothing_to_bake(finest.grid.to_json(), sum(g.cell_count for g in levels), message)
+    finest.cascades = volumes[1:]
+    return finest
 
 
 # --- scene access --------------------------------------------------------------------------------
-
-
-def _depsgraph(scene):
-    """The evaluated depsgraph of the scene at its current frame (the operator's kind)."""
-    context = bpy.context
-    if context.scene == scene and context.view_layer is not None:
-        return context.evaluated_depsgraph_get()
-    depsgraph = scene.view_layers[0].depsgraph
-    depsgraph.update()
-    return depsgraph
 
 
 def _go_to(scene, frame: int, force: bool = False):
@@ -248,7 +197,7 @@ def _go_to(scene, frame: int, force: bool = False):
     (unless `force`): a bake of the frame on screen bakes what is on screen, un-keyed edits included."""
     if force or scene.frame_current != frame or scene.frame_subframe != 0.0:
         scene.frame_set(frame)
-    return _depsgraph(scene)
+    return extract.evaluated_depsgraph(scene)
 
 
 # --- the run -------------------------------------------------------------------------------------
@@ -288,13 +237,9 @@ class BakeRun:
         self.entries: list[dict] = []
         self.volumes: dict[str, tuple[int, LightVolume]] = {}  # key -> (frame, volume) of this call
         self.keys = stored_keys(scene)
-        self.bounds: Optional[tuple] = None  # the sequence grid's box when the bounds are automatic
-        self.grid: Optional[Grid] = None  # the sequence's grid when the bounds are automatic
-        self.grid_decisions: dict[int, list[dict]] = {}  # per frame: the plan decisions made here
+        # With automatic bounds: one layout for every frame (engine.sequence), made by the first step.
+        self.sequence: Optional[sequence.SequencePlan] = None
         self.nothing: dict[int, str] = {}  # frames the planner found nothing to bake in, and why
-        self._sizing: Optional[dict] = None  # what the sequence grid was sized with (_sizing)
-        self.cascade_bounds: Optional[tuple] = None  # cascades: the explicit bounds every frame plans its levels in
-        self.cascade_centre: Optional[tuple] = None  # cascades: the finest level's centre for the whole run
         self._object_names: list[str] = []  # of the last frame read: a frame without light keeps their materials' light
         # Frames with nothing to bake get a black volume (module docstring); a one-frame bake raises.
         self.black_when_nothing = len(self.frames) > 1
@@ -310,15 +255,15 @@ class BakeRun:
         self._prepared = False
         self.force_frame_set = False  # bake on render: evaluate the frame as the render will
 
-    # The sequence's grid (automatic bounds): union of the grid frames' boxes, or the stored grid.
+    # The sequence's layout (automatic bounds): from the union of the grid frames' regions, or the
+    # stored grid.
     def _resolve_bounds(self) -> None:
         self._prepared = True
         if "bounds" in self.overrides or self.scene.lpv.bounds_mode not in AUTOMATIC_BOUNDS:
             return
-        regions: dict[int, tuple] = {}
+        regions: dict[int, sequence.FrameRegion] = {}
         boxes = []
-        settings = scene = None
-        centres: dict = {}
+        first = None  # the first grid frame's job: its camera centres cascades, its settings size the grid
         for frame in self.grid_frames:
             self._check_cancel()
             try:
@@ -328,92 +273,40 @@ class BakeRun:
                     raise
                 self.nothing[frame] = str(exc)
                 continue
-            settings, scene = job.settings, job.extraction.scene
-            centres.setdefault("first", settings.cascade_centre)  # the first grid frame's camera
+            first = first or job
             self._object_names = job.extraction.object_names
-            boxes.append(scene.bounds())
+            boxes.append(job.extraction.scene.bounds())
             try:
-                regions[frame] = frame_region(scene, settings)
+                regions[frame] = sequence.frame_region(job.extraction.scene, job.settings)
             except planner.NothingToBake as exc:
                 if not self.black_when_nothing:
                     raise
                 self.nothing[frame] = str(exc)
-        if regions:
-            lower = np.min([r[0] for r in regions.values()], axis=0)
-            upper = np.max([r[1] for r in regions.values()], axis=0)
-        elif len(self.frames) == 1 and self.black_when_nothing and boxes:  # bake on render: a black frame
-            lower, upper = np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0)
-        elif len(self.frames) == 1 and self.black_when_nothing and self._known_grid() is not None:
-            self.grid = self._known_grid()  # no extraction at all: the sequence's grid in the file
-            self.bounds = (tuple(self.grid.origin), tuple(self.grid.upper))
-            return
-        else:
-            first = min(self.nothing)
-            raise planner.NothingToBake(f"nothing to bake on frames {_ranges(sorted(self.nothing))} "
-                                        f"(frame {first}: {self.nothing[first]})")
-        # Cascades: every frame bakes the same levels, planned from the union box (grown by the
-        # finest cell, the margin that keeps surfaces on its faces inside) with the camera where it
-        # is at the first grid frame (the scene's first frame by default, the same on every machine
-        # of a farm that splits the range), so that the sequence keeps one set of grids.
-        if settings.cell_size is not None and settings.cascades != 1:
-            centre = self.cascade_centre = centres.get("first")
-            bounds = (tuple(lower - settings.cell_size), tuple(upper + settings.cell_size))
-            levels, decision = planner.cascade_decision_for(
-                bounds[0], bounds[1], False, dataclasses.replace(settings, bounds=bounds, cascade_centre=centre))
-            if len(levels) > 1:
-                self.cascade_bounds, self.grid = bounds, levels[0]
-                self.bounds = (tuple(self.grid.origin), tuple(self.grid.upper))
-                for frame in self.grid_frames:
-                    region = dict(regions[frame][2]) if frame in regions else {"decision": "bounds", "automatic": False,
-                                                                                "reason": "nothing to bake at this frame"}
-                    region["value"] = [list(bounds[0]), list(bounds[1])]
-                    region["reason"] += f"; the union over frames {_ranges(self.grid_frames)}, one set of cascade levels"
-                    self.grid_decisions[frame] = [region, decision.to_json()]
+        box = None
+        if not regions:
+            if len(self.frames) == 1 and self.black_when_nothing and boxes:  # bake on render: a black frame
+                box = (np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0))
+            elif len(self.frames) == 1 and self.black_when_nothing and self._known_grid() is not None:
+                self.sequence = sequence.SequencePlan.of_grid(self._known_grid())  # the sequence's grid in the file
                 return
-        sizing = self._sizing = _sizing(settings)
+            else:
+                first_frame = min(self.nothing)
+                raise planner.NothingToBake(f"nothing to bake on frames {sequence.frame_ranges(self.nothing)} "
+                                            f"(frame {first_frame}: {self.nothing[first_frame]})")
         stored = _stored_json(self.scene, BOUNDS_PROPERTY, None)
         others = sorted(set(_sequence_frames()) - set(self.frames))
         kept = None
-        if stored and others and stored.get("sizing") == sizing and "grid" in stored:
-            candidate = Grid.from_json(stored["grid"])
-            if _holds(candidate, lower, upper):
-                kept = candidate
-        if kept is not None:
-            self.grid = kept
-            resolution = {"decision": "resolution", "value": list(kept.dims), "automatic": True,
-                          "reason": f"kept from the baked sequence (frames {_ranges(others)}), whose grid holds these frames"}
-        else:
-            self.grid, decision = planner.grid_decision(lower, upper, True, scene, settings, _engine_backend_name(settings))
-            resolution = decision.to_json()
-        self.bounds = (tuple(self.grid.origin), tuple(self.grid.upper))
-        several = len(self.grid_frames) > 1
-        for frame in self.grid_frames:
-            if frame in regions:
-                bounds = dict(regions[frame][2])
-            else:
-                bounds = {"decision": "bounds", "value": [lower.tolist(), upper.tolist()], "automatic": False,
-                          "reason": "nothing to bake at this frame: the sequence's box"}
-            if kept is not None:
-                bounds["value"] = [list(kept.origin), list(kept.upper)]
-                bounds["reason"] += f"; the baked sequence's volume (frames {_ranges(others)}) holds it and is kept"
-            elif several:
-                bounds["value"] = [lower.tolist(), upper.tolist()]
-                bounds["reason"] += f"; widened to the union over frames {_ranges(self.grid_frames)}, one grid for the sequence"
-            self.grid_decisions[frame] = [bounds, resolution]
+        if stored and others and "grid" in stored:
+            kept = sequence.KeptGrid(Grid.from_json(stored["grid"]), stored.get("sizing"), others)
+        settings = first.settings
+        self.sequence = sequence.plan_sequence(regions, self.grid_frames, settings, first.extraction.scene,
+                                               pipeline.backend_name(settings), kept, settings.cascade_centre, box)
 
     def _prepare_frame(self, frame: int) -> pipeline.BakeJob:
-        """The frame's job, with the sequence's grid as explicit bounds and cell counts."""
+        """The frame's job, with the sequence's layout."""
         job = pipeline.prepare(self.scene, _go_to(self.scene, frame, self.force_frame_set), self.overrides or None)
-        if self.cascade_bounds is not None and job.settings.bounds is None:
-            job.settings = dataclasses.replace(job.settings, bounds=self.cascade_bounds, focus_planes=None,
-                                               cascade_centre=self.cascade_centre)
-            job.decisions = self.grid_decisions.get(frame, [])
-        elif self.grid is not None and job.settings.bounds is None:
-            # The frame's focus planes went into the sequence's bounds; with bounds given the engine
-            # does not read them, and they must not make a camera move a different key.
-            job.settings = dataclasses.replace(job.settings, bounds=self.bounds, resolution=tuple(self.grid.dims),
-                                               cell_size=None, focus_planes=None)
-            job.decisions = self.grid_decisions.get(frame, [])
+        if self.sequence is not None and job.settings.bounds is None:
+            job.layout = self.sequence.layout(frame)
         self._object_names = job.extraction.object_names
         return job
 
@@ -475,7 +368,7 @@ class BakeRun:
                 raise
             self._start_without_light(frame, str(exc), grid)
             return
-        key = frame_key(job.extraction, job.settings)
+        key = frame_key(job)
         started = time.perf_counter()
         if self._is_current(frame, key):
             self._done(frame, {"frame": frame, "action": "kept", "key": key, "seconds": 0.0})
@@ -511,15 +404,20 @@ class BakeRun:
             self._write_empty(pending.job, pending.key, str(exc), pending.started)
             return
         self.volumes[pending.key] = (pending.frame, volume)
-        self._write(pending.job, pending.key, volume, {"action": "baked", "reused_stages": list(volume.stats.get("reused", []))},
+        self._write(pending.job, pending.key, volume, {"action": "baked", "reused_stages": list(volume.report.reused)},
                     pending.started)
 
     def _write_empty(self, job, key: str, message: str, started: float, grid: Optional[Grid] = None) -> None:
-        if grid is None:
-            sequence = self.grid is not None and job.settings.bounds == self.bounds
-            grid = self.grid if sequence else engine_grid(job.settings, job.extraction.scene)
+        levels = [grid] if grid is not None else self._levels(job)
         log.warning("LPV: frame %d has nothing to bake (%s); its light volume is black", job.frame, message)
-        self._write(job, key, empty_volume(grid, message), {"action": "empty", "reason": message}, started)
+        self._write(job, key, empty_volume(levels, message), {"action": "empty", "reason": message}, started)
+
+    def _levels(self, job) -> list[Grid]:
+        """The grids the job bakes: its layout's, else those the planner decides for its explicit
+        bounds (with the backend that runs)."""
+        if job.layout is not None:
+            return list(job.layout.levels)
+        return planner.volume_layout(job.extraction.scene, job.settings, pipeline.backend_name(job.settings)).levels
 
     def _start_without_light(self, frame: int, message: str, grid: Grid) -> None:
         """A frame whose extraction found no light (no sun with any strength): a black volume on
@@ -531,17 +429,18 @@ class BakeRun:
             return
         extraction = extract.Extraction(scene=None, object_names=list(self._object_names), triangle_count=0,
                                         bounds=(np.zeros(3), np.zeros(3)), sun_names=[], warnings=[])
-        job = pipeline.BakeJob(self.scene.name, frame, extraction, None, None, self.grid_decisions.get(frame, []))
+        layout = self.sequence.layout(frame) if self.sequence is not None else None
+        job = pipeline.BakeJob(self.scene.name, frame, extraction, None, None, layout)
         self._write_empty(job, key, message, started, grid)
 
     def _known_grid(self) -> Optional[Grid]:
         """The grid a frame without light shares: the sequence's (automatic bounds), else that of
         the last frame this run wrote, else that of the sequence in the file."""
-        if self.grid is not None:
-            return self.grid
+        if self.sequence is not None:
+            return self.sequence.grid
         if self.last_report and self.last_report.get("grid"):
             return Grid.from_json(self.last_report["grid"])
-        group = writeback._existing(bpy.data.node_groups, writeback.NODE_GROUP_NAME)
+        group = writeback.existing(bpy.data.node_groups, writeback.NODE_GROUP_NAME)
         if group is not None and "lpv_dims" in group:
             return Grid(tuple(group["lpv_grid_origin"]), float(group["lpv_cell_size"]), tuple(int(n) for n in group["lpv_dims"]))
         return None
@@ -553,15 +452,15 @@ class BakeRun:
         sequence = set(report.get("write_back", {}).get("frames_in_sequence", [job.frame]))
         if self.keys and not set(self.keys) <= sequence:
             dropped = sorted(set(self.keys) - sequence)
-            self.warnings.append(f"the grid changed: frames {_ranges(dropped)} are no longer in the sequence")
+            self.warnings.append(f"the grid changed: frames {sequence.frame_ranges(dropped)} are no longer in the sequence")
         self.keys = {f: k for f, k in self.keys.items() if f in sequence}
         self.keys[job.frame] = key
         _store_keys(self.scene, self.keys)
-        if self.grid is not None and self._sizing is not None:
-            self.scene[BOUNDS_PROPERTY] = json.dumps({"bounds": [list(self.bounds[0]), list(self.bounds[1])],
-                                                       "grid": self.grid.to_json(), "sizing": self._sizing})
+        if self.sequence is not None and not self.sequence.cascaded and self.sequence.sizing is not None:
+            self.scene[BOUNDS_PROPERTY] = json.dumps({"bounds": [list(b) for b in self.sequence.bounds],
+                                                       "grid": self.sequence.grid.to_json(), "sizing": self.sequence.sizing})
         self._done(job.frame, {"frame": job.frame, **entry, "key": key, "seconds": time.perf_counter() - started,
-                               "engine_seconds": volume.stats.get("seconds", {}).get("total", 0.0) if entry["action"] == "baked" else 0.0})
+                               "engine_seconds": volume.report.total_seconds if entry["action"] == "baked" else 0.0})
 
     def _done(self, frame: int, entry: dict) -> None:
         self.entries.append(entry)
@@ -575,38 +474,38 @@ class BakeRun:
 
     def _files_exist(self, frame: int) -> bool:
         """Whether every file of the frame is on disk: every level's atlases (the levels its
-        sidecar, writeback.levels_file_name, lists), the sidecar itself and the OpenVDB file. A
+        sidecar, frame_files.levels_file_name, lists), the sidecar itself and the OpenVDB file. A
         frame without a readable sidecar counts as missing: its levels are unknown."""
         directory = writeback.output_directory(self.scene)
-        levels = writeback.frame_levels(directory, frame)
+        levels = frame_files.frame_levels(directory, frame)
         if levels is None:
             return False
-        data = writeback._existing(bpy.data.volumes, writeback.VOLUME_OBJECT_NAME)
+        data = writeback.existing(bpy.data.volumes, writeback.VOLUME_OBJECT_NAME)
         generation = int(data.get("lpv_generation", 0)) if data is not None else 0
         paths = [path for level in levels for path in level.paths.values()]
-        paths.append(os.path.join(directory, writeback.vdb_file_name(frame, generation)))
+        paths.append(os.path.join(directory, frame_files.vdb_file_name(frame, generation)))
         return all(os.path.isfile(path) for path in paths)
 
     def _read_back(self, frame: int, job: pipeline.BakeJob) -> Optional[LightVolume]:
         """The volume of an earlier bake of `frame` from its files, every cascade level (radiance
         SH back to intensity SH), for a frame whose key is the same. The levels, their grids and
-        atlas layouts come from the frame's sidecar (writeback.frame_levels), written in the same
+        atlas layouts come from the frame's sidecar (frame_files.frame_levels), written in the same
         transaction as its atlases, so they describe the files whatever the node group says now.
-        They must still be the levels these settings bake (engine_levels): files written since
+        They must still be the levels this job bakes (_levels): files written since
         under the same key by something that does not store keys (the live preview, at its own
         resolution) are then not taken for the bake."""
         settings = job.settings
         try:
             directory = writeback.output_directory(self.scene)
-            levels = writeback.frame_levels(directory, frame)
+            levels = frame_files.frame_levels(directory, frame)
             if levels is None:
                 raise ValueError("its levels file is missing or unreadable")
-            expected = engine_levels(settings, job.extraction.scene)
-            if len(levels) != len(expected) or not all(writeback.same_grid(a.grid, b) for a, b in zip(levels, expected)):
+            expected = self._levels(job)
+            if len(levels) != len(expected) or not all(nodegroup.same_grid(a.grid, b) for a, b in zip(levels, expected)):
                 raise ValueError(f"its files hold {len(levels)} level(s) on other grids than the {len(expected)} these settings bake")
             volumes = []
             for level in levels:
-                radiance = writeback.read_level_radiance(level)
+                radiance = frame_files.read_level_radiance(level)
                 intensity = (radiance.astype(np.float64) / lookup.irradiance_scale(level.grid)).astype(np.float32)
                 volumes.append(LightVolume(level.grid, intensity))
         except Exception as exc:  # unreadable files: bake instead
@@ -614,9 +513,8 @@ class BakeRun:
             return None
         finest = volumes[0]
         finest.cascades = volumes[1:]
-        finest.stats = {"backend": "files", "device": f"read back from frame {frame}", "grid": finest.grid.to_json(),
-                        "cells": finest.grid.cell_count, "levels": len(volumes),
-                        "iterations": settings.iterations, "rsm_size": settings.rsm_size, "seconds": {"total": 0.0}}
+        finest.report = BakeReport.read_back([(v.grid.to_json(), v.grid.cell_count) for v in volumes], frame,
+                                             settings.iterations, settings.rsm_size)
         return finest
 
     def _finish_run(self) -> None:
@@ -644,13 +542,13 @@ class BakeRun:
             "frames_requested": self.frames,
             "totals": {**counts, "frames": total, "seconds": time.perf_counter() - self.started},
             "summary": summary,
-            "sequence_bounds": [list(self.bounds[0]), list(self.bounds[1])] if self.bounds else None,
+            "sequence_bounds": [list(b) for b in self.sequence.bounds] if self.sequence is not None else None,
         })
         empty: dict[str, list[int]] = {}
         for entry in self.entries:
             if entry["action"] == "empty":
                 empty.setdefault(entry["reason"], []).append(entry["frame"])
-        nothing = [f"nothing to bake on frame{'s' if len(f) > 1 else ''} {_ranges(f)} ({reason}): "
+        nothing = [f"nothing to bake on frame{'s' if len(f) > 1 else ''} {sequence.frame_ranges(f)} ({reason}): "
                    f"{'their light volumes are' if len(f) > 1 else 'its light volume is'} black" for reason, f in empty.items()]
         base["warnings"] = [w for w in base.get("warnings", []) if not w.startswith("nothing to bake on frame")] + self.warnings + nothing
         return base
@@ -662,27 +560,6 @@ class BakeRun:
 def _no_light_key(message: str, grid: Grid) -> str:
     """The key of a frame without light: its black volume depends on nothing but the grid."""
     return content_key("no-light", {"key_version": KEY_VERSION, "message": message}, grid.to_json())
-
-
-def _sizing(settings: Settings) -> dict:
-    """What a stored sequence grid must have been sized with to be kept."""
-    return {"rule": settings.bounds_rule, "resolution": _jsonable_resolution(settings.resolution),
-            "cell_size": settings.cell_size}
-
-
-def _jsonable_resolution(resolution):
-    return list(resolution) if isinstance(resolution, (tuple, list)) else int(resolution)
-
-
-def _ranges(frames: list[int]) -> str:
-    out, start = [], None
-    for i, f in enumerate(frames):
-        if start is None:
-            start = f
-        if i + 1 == len(frames) or frames[i + 1] != f + 1:
-            out.append(str(start) if start == f else f"{start}-{f}")
-            start = None
-    return ", ".join(out)
 
 
 def bake_frames(scene, frames, overrides: Optional[dict] = None, progress: Optional[ProgressFn] = None,
@@ -713,7 +590,7 @@ def is_up_to_date(scene, frame: int, force_frame_set: bool = False) -> bool:
             if grid is None:
                 raise
             return run._is_current(frame, _no_light_key(str(exc), grid))
-        return run._is_current(frame, frame_key(job.extraction, job.settings))
+        return run._is_current(frame, frame_key(job))
     finally:
         run._restore_frame()
 

@@ -21,7 +21,7 @@ from . import frames, pipeline, writeback
 
 log = logging.getLogger(__name__)
 
-STAGE_LABELS = {"rsm": "shadow map", "inject": "injection", "geometry": "geometry volume", "propagate": "propagation"}
+STAGE_LABELS = {"rsm": "shadow map", "inject": "injection", "occlusion": "geometry volume", "propagate": "propagation"}
 
 
 class LPV_OT_bake(bpy.types.Operator):
@@ -33,9 +33,7 @@ class LPV_OT_bake(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return context.scene is not None and not LPV_OT_bake._running
-
-    _running = False  # one bake at a time (the engine thread is shared)
+        return context.scene is not None and not frames.baking()  # one bake at a time: the engine thread is shared
 
     def execute(self, context):
         scene = context.scene
@@ -63,7 +61,6 @@ class LPV_OT_bake(bpy.types.Operator):
                 return {"FINISHED"}
         except Exception as exc:
             return self._fail(exc)
-        LPV_OT_bake._running = True
         wm = context.window_manager
         wm.progress_begin(0, 100)
         self._timer = wm.event_timer_add(0.1, window=context.window)
@@ -102,7 +99,6 @@ class LPV_OT_bake(bpy.types.Operator):
         self._end(context)
 
     def _end(self, context) -> None:
-        LPV_OT_bake._running = False
         wm = context.window_manager
         wm.event_timer_remove(self._timer)
         wm.progress_end()
@@ -151,7 +147,7 @@ class LPV_OT_clear(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return context.scene is not None and not LPV_OT_bake._running
+        return context.scene is not None and not frames.baking()
 
     def execute(self, context):
         try:
@@ -186,7 +182,8 @@ def planned_properties() -> dict:
 
 
 class LPV_OT_apply_preset(bpy.types.Operator):
-    """Set the bake to a measured quality preset (fixed resolution, iterations and shadow map size), or back to Auto (the planner decides from the scene)"""
+    """Set the bake to a measured quality preset (fixed resolution, iterations and shadow map size), or back to Auto (the planner
+    decides from the scene)"""
 
     bl_idname = "lpv.apply_preset"
     bl_label = "LPV Quality Preset"

@@ -12,6 +12,8 @@ import textwrap
 
 import bpy
 
+from ..engine.bake import STAGES
+
 PRESET_BUTTONS = (("auto", "Auto"), ("preview", "Preview"), ("balanced", "Balanced"), ("final", "Final"))
 
 
@@ -232,7 +234,7 @@ def last_report_lines(report_json: str) -> list[tuple[str, str]]:
     lines.append((f"Cells: {' x '.join(map(str, dims))} = {report.get('cells', 0):,}", "NONE"))
     lines.append((f"Objects: {report.get('objects', 0)}, triangles: {report.get('triangles', 0):,}", "NONE"))
     seconds = report.get("seconds", {})
-    stages = ", ".join(f"{name} {seconds[name]:.2f}" for name in ("plan", "rsm", "inject", "geometry", "propagate", "bounces") if name in seconds)
+    stages = ", ".join(f"{name} {seconds[name]:.2f}" for name in STAGES if name in seconds)
     lines.append((f"Seconds: {stages}; total {seconds.get('total', 0.0):.2f}", "NONE"))
     flux = report.get("flux", {})
 

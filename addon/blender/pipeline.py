@@ -23,11 +23,10 @@ import os
 import time
 from typing import Callable, Optional
 
-import numpy as np
-
 from ..engine import LightVolume, Settings, bake
+from ..engine.backends import select_backend
 from ..engine.cache import StageCache
-from ..engine.scene import SceneError
+from ..engine.planner import VolumeLayout
 from . import extract, writeback
 from .properties import AUTOMATIC_BOUNDS
 
@@ -61,9 +60,9 @@ class BakeJob:
     extraction: extract.Extraction
     settings: Settings
     cache_dir: Optional[str] = None  # the engine's StageCache folder; None: no cache
-    # Plan decisions made for the engine before it ran (a frame sequence resolves the bounds and
-    # the grid of all its frames): they replace the engine's decisions of the same name in the report.
-    decisions: list = dataclasses.field(default_factory=list)
+    # The grids to bake, already decided (a frame sequence's, engine.sequence); None: the engine's
+    # planner decides them from the settings.
+    layout: Optional[VolumeLayout] = None
 
 
 def prepare(scene, depsgraph, overrides: Optional[dict] = None) -> BakeJob:
@@ -89,55 +88,6 @@ def cache_directory(scene) -> str:
     return os.path.join(writeback.output_directory(scene), CACHE_FOLDER)
 
 
-def camera_focus_planes(scene, depsgraph=None) -> Optional[tuple]:
-    """The active camera's view frustum as Settings.focus_planes: half-spaces (a, b, c, d), inside
-    where a x + b y + c z + d >= 0. Left, right, top and bottom pass through the camera position
-    and the edges of camera.view_frame (its frame at the scene's render aspect and shift; for an
-    orthographic camera they are parallel to the view direction), near and far are the clip
-    distances. The camera is read evaluated (animation, constraints) from `depsgraph`, or else from
-    the scene's own. A panoramic camera sees all around: None (no limit). Raises SceneError
-    without a camera."""
-    import bpy
-
-    camera = scene.camera
-    if camera is None or camera.type != "CAMERA":
-        raise SceneError("Limit to Camera is on but the scene has no active camera: set Scene > Camera, or turn the limit off")
-    if depsgraph is None:
-        if bpy.context.scene == scene and bpy.context.view_layer is not None:
-            depsgraph = bpy.context.evaluated_depsgraph_get()
-        else:
-            depsgraph = scene.view_layers[0].depsgraph
-            depsgraph.update()
-    camera = camera.evaluated_get(depsgraph)
-    data = camera.data
-    if data.type == "PANO":
-        return None
-    matrix = camera.matrix_world.normalized()  # the view ignores the object's scale
-    apex = np.asarray(matrix.translation, dtype=np.float64)
-    rotation = np.asarray(matrix.to_3x3(), dtype=np.float64)
-    forward = rotation @ np.array([0.0, 0.0, -1.0])
-    forward /= np.linalg.norm(forward)
-    corners = [np.asarray(matrix @ corner, dtype=np.float64) for corner in data.view_frame(scene=scene)]
-    inside = np.mean(corners, axis=0)  # the frame's centre: inside every side plane
-    planes = []
-    for a, b in zip(corners, corners[1:] + corners[:1]):
-        if data.type == "ORTHO":
-            normal = np.cross(b - a, forward)
-        else:
-            normal = np.cross(a - apex, b - apex)
-        length = np.linalg.norm(normal)
-        if length < 1e-12:
-            continue
-        normal /= length
-        d = -float(normal @ a)
-        if normal @ inside + d < 0.0:
-            normal, d = -normal, -d
-        planes.append((*normal, d))
-    planes.append((*forward, -float(forward @ apex) - float(data.clip_start)))
-    planes.append((*(-forward), float(forward @ apex) + float(data.clip_end)))
-    return tuple(tuple(float(v) for v in plane) for plane in planes)
-
-
 def run_engine(
     job: BakeJob,
     progress: Optional[Callable[[str, float], None]] = None,
@@ -146,7 +96,14 @@ def run_engine(
     """Start the engine bake on the worker thread; the future's result is the LightVolume. The
     engine reuses and fills the stage cache in job.cache_dir."""
     cache = StageCache(job.cache_dir) if job.cache_dir else None
-    return worker().submit(bake, job.extraction.scene, job.settings, progress, should_cancel, cache)
+    return worker().submit(bake, job.extraction.scene, job.settings, progress, should_cancel, cache, job.layout)
+
+
+def backend_name(settings: Settings) -> str:
+    """The backend a bake of `settings` runs on ('gpu' or 'cpu'), asked on the worker thread,
+    where the engine's GPU context lives (creating it there once, for the bakes that follow):
+    what plans the grid for the memory budget must size it for the backend that runs."""
+    return worker().submit(lambda: select_backend(settings.backend)[0].name).result()
 
 
 def finish(scene, job: BakeJob, volume: LightVolume, write_volume: bool = True) -> dict:
@@ -157,7 +114,6 @@ def finish(scene, job: BakeJob, volume: LightVolume, write_volume: bool = True) 
     # The engine's stats first: its "suns" is a count, the report's is the suns' names.
     report = {
         **volume.stats,
-        "plan": with_decisions(volume.stats.get("plan", []), job.decisions),
         "frame": job.frame,
         "objects": len(job.extraction.object_names),
         "triangles": job.extraction.triangle_count,
@@ -170,14 +126,6 @@ def finish(scene, job: BakeJob, volume: LightVolume, write_volume: bool = True) 
     scene.lpv.last_report = json.dumps(report)
     log.info("LPV bake of %s frame %d: %s", scene.name, job.frame, summary_line(report))
     return report
-
-
-def with_decisions(plan: list, decisions: list) -> list:
-    """The engine's plan (stats["plan"]) with the decisions made before it ran in place of its
-    own of the same name (the engine saw them as "set in the settings")."""
-    replace = {d["decision"]: d for d in decisions}
-    out = [replace.pop(d.get("decision"), d) for d in plan]
-    return list(replace.values()) + out
 
 
 def bake_scene(scene, depsgraph, overrides: Optional[dict] = None, progress=None, should_cancel=None) -> LightVolume:

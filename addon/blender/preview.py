@@ -40,7 +40,7 @@ import numpy as np
 from bpy.app.handlers import persistent
 
 from ..engine import BakeCancelled
-from . import extract, pipeline, writeback
+from . import camera, extract, frames, marks, pipeline, writeback
 
 log = logging.getLogger(__name__)
 
@@ -73,7 +73,7 @@ def refinement_steps(lpv_settings) -> list[dict]:
 
     Every step before the last bakes PREVIEW_BOUNCES bounce: with Auto Bounces a bake may
     propagate up to 4 (bounce.MAX_AUTO_BOUNCES), which is what made a 32^3 preview of
-    cornell_open take 3.2 s on llvmpipe instead of 0.6 s (python -m addon.blender.bench --parts
+    cornell_open take 3.2 s on llvmpipe instead of 0.6 s (python -m tools.bench.blender --parts
     preview). The last step is the final bake, bounces included. Returns override dicts for
     pipeline.bake_scene / Settings fields."""
     rsm_auto = bool(getattr(lpv_settings, "rsm_size_auto", False))
@@ -120,7 +120,7 @@ def _uid(id_block) -> int:
 
 def _is_ours(id_block) -> bool:
     try:
-        return bool(id_block.get(writeback.MARKER, False))
+        return bool(id_block.get(marks.MARKER, False))
     except (TypeError, AttributeError, ReferenceError):
         return False
 
@@ -280,7 +280,7 @@ def _camera_key(scene, depsgraph):
     if lpv_settings.bounds_mode != "LIT" or not lpv_settings.limit_to_camera:
         return None
     try:
-        return pipeline.camera_focus_planes(scene, depsgraph)
+        return camera.camera_focus_planes(scene, depsgraph)
     except ValueError as exc:
         return str(exc)
 
@@ -345,12 +345,6 @@ def _scene_by_uid(uid: int):
         if _uid(scene) == uid:
             return scene
     return None
-
-
-def _depsgraph_of(scene):
-    if scene == bpy.context.scene:
-        return bpy.context.evaluated_depsgraph_get()
-    return scene.view_layers[0].depsgraph
 
 
 # --- the handler --------------------------------------------------------------------------------
@@ -471,12 +465,6 @@ def _tick() -> Optional[float]:
         return None
 
 
-def _user_bake_running() -> bool:
-    from . import operators
-
-    return bool(getattr(getattr(operators, "LPV_OT_bake", None), "_running", False))
-
-
 def _advance(uid: int, now: float) -> Optional[float]:
     state = _states.get(uid)
     scene = _scene_by_uid(uid)
@@ -492,14 +480,14 @@ def _advance(uid: int, now: float) -> Optional[float]:
             wait = DEBOUNCE - (now - state.last_change)
             if wait > 0.0:
                 return wait
-            if _user_bake_running():
+            if frames.baking():
                 return DEBOUNCE  # the Bake LPV button's result must not be overwritten by a preview
             _start_preview(scene, state)
             return POLL
         if state.state == "refining" and state.step < len(state.steps):
             if now < state.not_before:
                 return state.not_before - now
-            if _user_bake_running():
+            if frames.baking():
                 return DEBOUNCE
             _start_step(state)
             return POLL
@@ -516,7 +504,7 @@ def _start_preview(scene, state: PreviewState) -> None:
     state.step = 0
     state.state = "baking"
     started = time.perf_counter()
-    state.job = pipeline.prepare(scene, _depsgraph_of(scene), overrides=dict(state.steps[0]))
+    state.job = pipeline.prepare(scene, extract.evaluated_depsgraph(scene), overrides=dict(state.steps[0]))
     state.main_thread_seconds.append(time.perf_counter() - started)
     _submit(state, state.job)
 
@@ -576,13 +564,14 @@ def _refresh_viewport() -> None:
 
     write_back loads each frame's atlases into new image datablocks (check_existing=False) and
     remaps the old images' users to them (the node group is kept when its grid, frames and
-    intensity are unchanged, else rebuilt) and re-inserts it into the materials; those are depsgraph ID updates, so EEVEE re-syncs the materials (and frees the old
+    intensity are unchanged, else rebuilt) and re-inserts it into the materials; those are depsgraph ID updates, so EEVEE re-syncs the
+    materials (and frees the old
     GPU textures with the removed images) and Cycles' viewport restarts. A new image datablock has
     no cached pixels, so nothing stale can be drawn; an image that has cached pixels anyway (the
     EXR files are rewritten in place under the same names) is reloaded, and every image is tagged
     for the depsgraph. Finally the 3D views are tagged for a redraw, which the timer alone does
     not cause."""
-    for image in [i for i in bpy.data.images if writeback._is_ours(i)]:  # every cascade level's
+    for image in [i for i in bpy.data.images if marks.is_ours(i)]:  # every cascade level's
         if image.has_data:
             image.reload()
         image.update_tag()

@@ -153,7 +153,8 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
     )
     cascades: IntProperty(
         name="Cascades",
-        description="Nested grids without Auto Cascades (1: one grid over the bounds); each level has Resolution cells and twice the cell size of the one inside it",
+        description="Nested grids without Auto Cascades (1: one grid over the bounds); each level has Resolution cells and twice the "
+        "cell size of the one inside it",
         default=1,
         min=1,
         max=16,
@@ -190,8 +191,10 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
     bounds_object: PointerProperty(
         name="Bounds Object", description="The object whose bounding box the volume covers", type=bpy.types.Object
     )
-    bounds_min: FloatVectorProperty(name="Min", description="Volume corner with the smallest coordinates", subtype="XYZ", unit="LENGTH", default=(-5.0, -5.0, 0.0))
-    bounds_max: FloatVectorProperty(name="Max", description="Volume corner with the largest coordinates", subtype="XYZ", unit="LENGTH", default=(5.0, 5.0, 5.0))
+    bounds_min: FloatVectorProperty(name="Min", description="Volume corner with the smallest coordinates", subtype="XYZ", unit="LENGTH",
+                                    default=(-5.0, -5.0, 0.0))
+    bounds_max: FloatVectorProperty(name="Max", description="Volume corner with the largest coordinates", subtype="XYZ", unit="LENGTH",
+                                    default=(5.0, 5.0, 5.0))
     output_dir: StringProperty(
         name="Output Folder",
         description="Where the baked EXR and VDB files go (// is the folder of the .blend file)",
@@ -244,9 +247,9 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
         automatic = self.bounds_mode in AUTOMATIC_BOUNDS
         focus_planes = None
         if automatic and bounds is None and self.bounds_mode == "LIT" and self.limit_to_camera:
-            from . import pipeline
+            from .camera import camera_focus_planes  # bpy-dependent module: loaded on use
 
-            focus_planes = pipeline.camera_focus_planes(self.id_data, depsgraph)
+            focus_planes = camera_focus_planes(self.id_data, depsgraph)
         # Cascades are centred on the camera (the finest cells where the view starts); only where
         # cascades can happen, so that a camera move re-bakes nothing otherwise.
         cascade_centre = None

@@ -31,7 +31,8 @@ class CpuBackend:
     def face_transmittance(self, blocking, grid: Grid) -> list:
         return occlusion.face_transmittance_cpu(blocking)
 
-    def propagate(self, injected, transmittance, grid: Grid, iterations: int, reemission: str = settings.DEFAULT_REEMISSION, progress=None, *, converge_fraction: float = 0.0):
+    def propagate(self, injected, transmittance, grid: Grid, iterations: int, reemission: str = settings.DEFAULT_REEMISSION, progress=None, *,
+                  converge_fraction: float = 0.0):
         return propagate.propagate_cpu(injected, transmittance, iterations, reemission, progress, converge_fraction=converge_fraction)
 
     def irradiance(self, volume: np.ndarray, grid: Grid, points, normals) -> np.ndarray:
@@ -80,7 +81,8 @@ class GpuBackend:
     def face_transmittance(self, blocking_buffer, grid: Grid) -> list:
         return occlusion.face_transmittance_gpu(self.gpu, blocking_buffer, grid)
 
-    def propagate(self, injected_buffer, transmittance, grid: Grid, iterations: int, reemission: str = settings.DEFAULT_REEMISSION, progress=None, *, converge_fraction: float = 0.0):
+    def propagate(self, injected_buffer, transmittance, grid: Grid, iterations: int, reemission: str = settings.DEFAULT_REEMISSION,
+                  progress=None, *, converge_fraction: float = 0.0):
         injected_sh = self.read_grid(injected_buffer, grid, 4)
         injected_flux, injected_peak = propagate.total_flux(injected_sh), propagate.state_peak(injected_sh)
         del injected_sh  # not held while propagating (48 B per cell)

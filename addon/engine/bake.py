@@ -4,7 +4,6 @@ maths here."""
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from contextlib import contextmanager
 from typing import Callable, Optional
@@ -14,11 +13,12 @@ import numpy as np
 from . import bounce, memory, occlusion, planner, propagate, rsm
 from .backends import CpuBackend, select_backend
 from .cache import StageCache, content_key
+from .report import BakeReport, FluxReport, LevelReport
 from .scene import SceneData, SceneError
 from .settings import AUTO, Settings
 from .volume import LightVolume
 
-STAGES = ("plan", "rsm", "inject", "geometry", "propagate", "bounces")
+STAGES = ("plan", "rsm", "inject", "occlusion", "propagate", "bounces")  # in the order they run
 
 
 class BakeCancelled(Exception):
@@ -34,25 +34,29 @@ def bake(
     progress: Optional[ProgressFn] = None,
     should_cancel: Optional[Callable[[], bool]] = None,
     cache: Optional[StageCache] = None,
+    layout: Optional[planner.VolumeLayout] = None,
 ) -> LightVolume:
     """Bake the light volume of `scene`. progress(stage, fraction of the whole bake) is called as
     work proceeds; should_cancel() is polled between stages and steps. With backend 'auto', a GPU
-    failure mid-bake falls back to numpy, and the reason is kept in stats. `cache`: stage results
-    on disk (cache.py) to reuse and to fill. Raises planner.NothingToBake (a SceneError) when the
-    sun lights nothing that reflects light."""
+    failure mid-bake falls back to numpy, and the reason is kept in the report. `cache`: stage
+    results on disk (cache.py) to reuse and to fill. `layout`: the grids to fill, already decided
+    (a frame sequence's, engine.sequence.plan_sequence); None: the planner decides them. Raises
+    planner.NothingToBake (a SceneError) when the sun lights nothing that reflects light."""
     settings = settings or Settings()
     if len(scene.triangles) == 0:
         raise SceneError("the scene has no triangles: there is nothing for the sun to light (add a mesh)")
     backend, reason = select_backend(settings.backend)
     try:
-        return _bake_on(backend, reason, scene, settings, progress, should_cancel, cache)
+        return _bake_on(backend, reason, scene, settings, progress, should_cancel, cache, layout)
     except (BakeCancelled, SceneError):
         raise
     except Exception as exc:
         if backend.name != "gpu" or settings.backend != "auto" or not _is_gl_error(exc):
             raise
         reason = f"the GPU failed mid-bake ({type(exc).__name__}: {exc}); fell back to numpy"
-        return _bake_on(CpuBackend(), reason, scene, settings, progress, should_cancel, cache)
+        # The same layout: a sequence keeps its grid (memory.check_budget refuses it if numpy's
+        # buffers do not fit).
+        return _bake_on(CpuBackend(), reason, scene, settings, progress, should_cancel, cache, layout)
 
 
 def _is_gl_error(exc: Exception) -> bool:
@@ -60,12 +64,12 @@ def _is_gl_error(exc: Exception) -> bool:
     return type(exc).__module__.lstrip("_").startswith(("moderngl", "glcontext")) or "GL" in type(exc).__name__
 
 
-def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache) -> LightVolume:
+def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache, layout=None) -> LightVolume:
     seconds: dict[str, float] = {}
     # Progress weights: propagation dominates; the rest share what is left.
     # Extra bounces take the share of propagation they may need only when they may run.
     more = settings.bounces == AUTO or settings.bounces > 1
-    weights = {"plan": 0.02, "rsm": 0.04, "inject": 0.04, "geometry": 0.1, "propagate": 0.6 if more else 0.8, "bounces": 0.2 if more else 0.0}
+    weights = {"plan": 0.02, "rsm": 0.04, "inject": 0.04, "occlusion": 0.1, "propagate": 0.6 if more else 0.8, "bounces": 0.2 if more else 0.0}
 
     def report(stage: str, fraction: float) -> None:
         if progress is not None:
@@ -86,7 +90,7 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache) -
         report(name, 1.0)
 
     with stage("plan"):
-        the_plan = planner.plan(scene, settings, backend.name)
+        the_plan = planner.plan(scene, settings, backend.name, layout)
     if the_plan.levels:
         return _bake_cascades(backend, reason, scene, settings, the_plan, seconds["plan"], progress, should_cancel, cache)
     settings, grid = the_plan.settings, the_plan.grid
@@ -99,11 +103,10 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache) -
     if cache is not None:
         hit = cache.load("volume", volume_key)
         if hit is not None:
-            stats = json.loads(str(hit["stats"]))
             hit = LightVolume.from_arrays(hit, "the stage cache")
-            stats.update(reused=["volume"], seconds={"plan": seconds["plan"], "total": seconds["plan"]}, backend_reason=reason,
-                         plan=the_plan.to_json() + stats.get("plan", [])[len(the_plan.decisions):])
-            return LightVolume(grid, hit.intensity_sh, stats)
+            report = dataclasses.replace(hit.report, reused=["volume"], seconds={"plan": seconds["plan"], "total": seconds["plan"]},
+                                         backend_reason=reason, plan=the_plan.to_json() + hit.report.plan[len(the_plan.decisions):])
+            return LightVolume(grid, hit.intensity_sh, report)
 
     live = []  # GPU objects to release whatever happens
     try:
@@ -138,11 +141,11 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache) -
             raise planner.NothingToBake(planner.nothing_lit_message(scene))
         transmittance = None
         if settings.occlusion:
-            geometry_key = content_key("geometry", triangles, grid_json, backend.name)
-            geometry = cache.load("geometry", geometry_key) if cache is not None else None
-            with stage("geometry"):
+            geometry_key = content_key("occlusion", triangles, grid_json, backend.name)
+            geometry = cache.load("occlusion", geometry_key) if cache is not None else None
+            with stage("occlusion"):
                 if geometry is not None:
-                    reused.append("geometry")
+                    reused.append("occlusion")
                     transmittance = backend.upload_transmittance([geometry[f"axis{a}"] for a in range(3)], grid)
                 else:
                     prepared = occlusion.prepare_triangles(scene.triangles, grid)
@@ -151,7 +154,7 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache) -
                     backend.release(blocking)
                     if cache is not None:
                         arrays = backend.read_transmittance(transmittance, grid)
-                        cache.store("geometry", geometry_key, {f"axis{a}": arrays[a] for a in range(3)})
+                        cache.store("occlusion", geometry_key, {f"axis{a}": arrays[a] for a in range(3)})
                 live.append(transmittance)
 
         def propagate_bounce(start, stage_name: str):
@@ -166,44 +169,45 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache) -
             result = propagate_bounce(injected, "propagate")
         if settings.converge_fraction > 0.0:
             stopped = "converged" if result.iterations_run < settings.iterations else "reached the cap"
-            the_plan.decide("iterations_run", result.iterations_run, f"{stopped} after {result.iterations_run} of at most {settings.iterations} steps", True)
+            the_plan.decide("iterations_run", result.iterations_run,
+                            f"{stopped} after {result.iterations_run} of at most {settings.iterations} steps", True)
         accumulated, bounces = _more_bounces(backend, scene, grid, settings, result, propagate_bounce, stage, the_plan)
     finally:
         backend.release(*live)
 
     injected_flux = result.flux_injected
     seconds["total"] = sum(seconds.get(s, 0.0) for s in STAGES)
-    stats = {
-        "backend": backend.name,
-        "backend_reason": reason,
-        "device": backend.device,
-        "grid": grid.to_json(),
-        "cells": grid.cell_count,
-        "iterations": result.iterations_run,
-        "iterations_cap": settings.iterations,
-        "rsm_size": settings.rsm_size,
-        "rsm_texel_size": texel_sizes,
-        "occlusion": settings.occlusion,
-        "bounces": len(bounces),
-        "bounce_flux": bounces,
-        "suns": len(scene.suns),
-        "triangles": int(len(scene.triangles)),
-        "seconds": seconds,
-        "memory_estimate_bytes": estimate["peak"],
-        "warnings": list(getattr(scene, "warnings", [])),
-        "plan": the_plan.to_json(),
-        "reused": reused,
-        "flux": {
-            "reflected_in_rsm": _rgb(injected_flux + flux_outside),
-            "injected": _rgb(injected_flux),
-            "outside_grid_at_injection": _rgb(flux_outside),
-            "occluded": _rgb(result.flux_occluded),
-            "left_grid": _rgb(result.flux_left_grid),
-            "redistributed_by_clamp": _rgb(result.flux_redistributed),
-            "in_last_step": _rgb(propagate.total_flux(result.final)),
-        },
-    }
-    volume = LightVolume(grid, accumulated, stats)
+    report = BakeReport(
+        backend=backend.name,
+        backend_reason=reason,
+        device=backend.device,
+        grid=grid.to_json(),
+        cells=grid.cell_count,
+        iterations=result.iterations_run,
+        iterations_cap=settings.iterations,
+        rsm_size=settings.rsm_size,
+        rsm_texel_size=texel_sizes,
+        occlusion=settings.occlusion,
+        bounces=len(bounces),
+        bounce_flux=bounces,
+        suns=len(scene.suns),
+        triangles=int(len(scene.triangles)),
+        seconds=seconds,
+        memory_estimate_bytes=estimate["peak"],
+        warnings=list(getattr(scene, "warnings", [])),
+        plan=the_plan.to_json(),
+        reused=reused,
+        flux=FluxReport(
+            reflected_in_rsm=_rgb(injected_flux + flux_outside),
+            injected=_rgb(injected_flux),
+            outside_grid_at_injection=_rgb(flux_outside),
+            occluded=_rgb(result.flux_occluded),
+            left_grid=_rgb(result.flux_left_grid),
+            redistributed_by_clamp=_rgb(result.flux_redistributed),
+            in_last_step=_rgb(propagate.total_flux(result.final)),
+        ),
+    )
+    volume = LightVolume(grid, accumulated, report)
     if cache is not None:
         cache.store("volume", volume_key, volume.to_arrays())
     return volume
@@ -223,26 +227,27 @@ def _bake_cascades(backend, reason, scene, settings, the_plan, plan_seconds, pro
             if progress is not None:
                 progress(stage_name, (k + fraction) / count)
 
-        volume = _bake_on(backend, reason, scene, level_settings, level_progress, should_cancel, cache)
-        if volume.grid.dims != grid.dims or not np.allclose(volume.grid.origin + (volume.grid.cell_size,), grid.origin + (grid.cell_size,), rtol=1e-9, atol=1e-9 * grid.cell_size):
-            raise AssertionError(f"cascade level {k} baked on {volume.grid}, planned {grid}")
+        volume = _bake_on(backend, reason, scene, level_settings, level_progress, should_cancel, cache, planner.VolumeLayout([grid]))
         volumes.append(volume)
     finest = volumes[0]
-    level_stats = [dict(v.stats) for v in volumes]
-    stats = dict(level_stats[0])
-    stats["plan"] = the_plan.to_json() + [d for d in level_stats[0]["plan"] if d["decision"] not in ("bounds", "resolution", "cascades")]
-    stats["levels"] = [{"grid": s["grid"], "cells": s["cells"], "iterations": s["iterations"], "rsm_size": s["rsm_size"],
-                        "occlusion": s["occlusion"], "bounces": s["bounces"], "seconds": s["seconds"], "reused": s["reused"],
-                        "memory_estimate_bytes": s["memory_estimate_bytes"], "plan": s["plan"]} for s in level_stats]
-    stats["cells"] = sum(s["cells"] for s in level_stats)
-    stats["seconds"] = {"plan": plan_seconds, "levels": [s["seconds"]["total"] for s in level_stats],
-                        "total": plan_seconds + sum(s["seconds"]["total"] for s in level_stats)}
-    stats["reused"] = sorted({r for s in level_stats for r in s["reused"]})
-    # The levels bake one after another: the peak is the largest level's, plus the finished volumes.
-    stats["memory_estimate_bytes"] = max(s["memory_estimate_bytes"] for s in level_stats) + sum(v.intensity_sh.nbytes for v in volumes[:-1])
+    reports = [v.report for v in volumes]
+    levels = [LevelReport(grid=r.grid, cells=r.cells, iterations=r.iterations, rsm_size=r.rsm_size, occlusion=r.occlusion,
+                          bounces=r.bounces, seconds=r.seconds, reused=r.reused, memory_estimate_bytes=r.memory_estimate_bytes,
+                          plan=r.plan) for r in reports]
+    report = dataclasses.replace(
+        reports[0],
+        plan=the_plan.to_json() + [d for d in reports[0].plan if d["decision"] not in ("bounds", "resolution", "cascades")],
+        levels=levels,
+        cells=sum(r.cells for r in reports),
+        seconds={"plan": plan_seconds, "levels": [r.total_seconds for r in reports],
+                 "total": plan_seconds + sum(r.total_seconds for r in reports)},
+        reused=sorted({stage for r in reports for stage in r.reused}),
+        # The levels bake one after another: the peak is the largest level's, plus the finished volumes.
+        memory_estimate_bytes=max(r.memory_estimate_bytes for r in reports) + sum(v.intensity_sh.nbytes for v in volumes[:-1]),
+    )
     for volume in volumes:
-        volume.stats = {}
-    finest.stats = stats
+        volume.report = BakeReport()
+    finest.report = report
     finest.cascades = volumes[1:]
     return finest
 

@@ -21,13 +21,14 @@ import numpy as np
 from .grid import Grid
 from .inject import splat_vpls
 from .lookup import irradiance_cpu
-from .occlusion import clip_to_box, sub_triangle_barycentrics
+from .occlusion import clip_to_box, sample_count_bound, sub_triangle_barycentrics
 from .scene import SceneData
 
 # Samples per chunk of reinjection(): a chunk's 2 * 2^18 VPLs (both sides) make the lookup's (N, 12)
 # float64 interpolation arrays about 50 MB each, whatever the sample count; beside them the splat
 # holds one grid-sized float32 volume (100 MB at 128^3) per chunk.
 CHUNK_SAMPLES = 1 << 18
+SAMPLE_SPACING = 0.5  # surface_samples' default patch size, in cells (why: its docstring)
 
 
 @dataclass
@@ -51,7 +52,7 @@ class Reinjection:
     flux_outside: np.ndarray  # (3,) W of VPLs whose cell lies outside the grid (part of flux)
 
 
-def surface_samples(scene: SceneData, grid: Grid, spacing_cells: float = 0.5) -> SurfaceSamples:
+def surface_samples(scene: SceneData, grid: Grid, spacing_cells: float = SAMPLE_SPACING) -> SurfaceSamples:
     """Patches covering the scene's triangles inside the grid, no more than spacing_cells cells
     across.
 
@@ -141,3 +142,26 @@ def estimated_extra_fraction(reinjected_flux, flux_so_far) -> float:
     if so_far <= 0.0:
         return 0.0 if extra <= 0.0 else math.inf
     return extra / so_far
+
+
+# --- memory ---------------------------------------------------------------------------------------
+
+
+def memory_bytes(grid: Grid, settings, scene: SceneData, backend: str = "cpu") -> dict[str, int]:
+    """Bytes per buffer the further bounces allocate (memory.py sums the stages): none for one
+    bounce. With C cells and B surface samples (occlusion.sample_count_bound at SAMPLE_SPACING).
+    Numpy on either backend."""
+    bounces = getattr(settings, "bounces", 1)
+    if not (bounces == "auto" or bounces > 1):
+        return {}
+    C = grid.cell_count
+    # surface_samples: ~30 float64 values per sample at its peak (points, normals, area, albedo,
+    # the barycentrics and vertex copies it builds them from): 240 B; reinjection, per chunk of
+    # CHUNK_SAMPLES samples (2 VPLs each): the lookup's (N, 12) float64 interpolation arrays and the
+    # splat's temporaries, ~600 B per VPL, and one float32 volume per chunk; the bounces' float64
+    # sum (96 B per cell) and the next bounce's start (48 B).
+    B = sample_count_bound(scene.triangles, grid, SAMPLE_SPACING)
+    return {
+        "bounce_samples": 240 * B,
+        "bounce_temporaries": 600 * 2 * min(B, CHUNK_SAMPLES) + 48 * C + 96 * C + 48 * C,
+    }

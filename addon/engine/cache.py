@@ -29,14 +29,15 @@ from .volume import write_atomically
 
 log = logging.getLogger(__name__)
 
-STAGES = ("light", "geometry", "volume")
+CACHED_STAGES = ("light", "occlusion", "volume")
 DEFAULT_MAX_BYTES = 2 * 1024**3
 
 _fingerprint: Optional[str] = None
 
 
 def code_fingerprint() -> str:
-    """sha256 of the engine's Python files and the GPU shaders (the benchmark module excluded)."""
+    """sha256 of the engine's Python files and the GPU shaders (every file: the benchmarks live in
+    tools/, outside the engine, so editing one does not invalidate the stage caches)."""
     global _fingerprint
     if _fingerprint is None:
         digest = hashlib.sha256()
@@ -46,8 +47,6 @@ def code_fingerprint() -> str:
             if shaders.is_dir():
                 sources += sorted(p for p in shaders.iterdir() if p.is_file())
         for path in sources:
-            if path.name == "bench.py":
-                continue
             digest.update(path.name.encode())
             digest.update(path.read_bytes())
         _fingerprint = digest.hexdigest()
@@ -80,7 +79,7 @@ class StageCache:
         self.hits: list[str] = []  # "stage" for each reuse, in order (the bake's stats list them)
 
     def _path(self, stage: str, key: str) -> Path:
-        if stage not in STAGES:
+        if stage not in CACHED_STAGES:
             raise ValueError(f"unknown cache stage {stage!r}")
         return self.directory / f"{stage}-{key}.npz"
 

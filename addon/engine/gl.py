@@ -166,7 +166,7 @@ class FixedPointSum:
             prog.run(min(65535, groups - first))
         return out
 
-    def read_slots(self, slot_indices) -> "np.ndarray":
+    def read_slots(self, slot_indices):
         """The sums in the given slots (coefficient * slots + slot), float64, read on the CPU."""
         import numpy as np
 

@@ -11,7 +11,6 @@ from typing import Optional, Sequence, Union
 
 import numpy as np
 
-
 # Points are binned into cells as floor(u + BOUNDARY_NUDGE), u the position in cells from the
 # origin: VPLs in injection (cells), surface samples in the geometry volume (corner cells), on both
 # backends. Points exactly on a boundary are common, not rare: auto bounds put the scene's lowest

@@ -22,8 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import sh
-from .grid import BOUNDARY_NUDGE, Grid, nudged_origin
 from .gl import FixedPointSum
+from .grid import BOUNDARY_NUDGE, Grid, nudged_origin
 from .rsm import Rsm
 
 
@@ -103,3 +103,28 @@ def inject_gpu(gpu, rsms_gpu: list, grid: Grid):
     flux_outside = sums.read_slots(outside_slots) * sh.FLUX_PER_BAND0
     sums.release()
     return out, flux_outside
+
+
+# --- memory ---------------------------------------------------------------------------------------
+
+
+def memory_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> dict[str, int]:
+    """Bytes per buffer injection allocates (memory.py sums the stages), with P = rsm_size^2 texels
+    per sun and C cells."""
+    P = int(settings.rsm_size) ** 2
+    suns = len(scene.suns)
+    C = grid.cell_count
+    out: dict[str, int] = {}
+    # inject_cpu: the lit VPLs' positions and normals (float32 3, twice), flux and weights
+    # (float64 3, twice), the offset positions and cell indices (float64/int64 3, three arrays),
+    # the lobe (float64 4) and the flat index: ~200 B per VPL; the bincount result (float64 per
+    # cell). On the GPU: 64-bit fixed-point counters, 12 coefficients x (C + 1) slots (one term with
+    # the geometry volume's: occlusion.memory_bytes).
+    if backend == "gpu":
+        out["fixed_point_counters"] = 8 * 12 * (C + 1)
+        out["inject_temporaries"] = 0
+    else:
+        out["inject_temporaries"] = 200 * suns * P + 8 * C
+    # The injected volume: float32 (3, 4, nz, ny, nx) = 48 B per cell.
+    out["injected_volume"] = 48 * C
+    return out

@@ -1,10 +1,12 @@
 """How much memory a bake needs, checked before anything is allocated.
 
-`estimate_bake_bytes` sums the arrays the stages allocate, from the same shapes the code uses
-(P = rsm_size^2 texels per sun, C = cells, K = geometry-volume corners (nx+1)(ny+1)(nz+1),
-T = triangles, S = geometry-volume surface samples). Stages run one after another, so the bake's
-peak is the largest stage peak: what the stage allocates plus what earlier stages hand on to it.
-The figures are upper estimates of the numpy temporaries (each line names the arrays it counts);
+Each stage states the bytes it allocates: `memory_bytes(grid, settings, scene, backend)` in rsm,
+inject, occlusion, propagate and bounce returns its named buffer terms, from the same shapes and
+constants its code uses (P = rsm_size^2 texels per sun, C = cells, K = geometry-volume corners
+(nx+1)(ny+1)(nz+1), T = triangles, S = geometry-volume surface samples). `estimate_bake_bytes`
+collects them. Stages run one after another, so the bake's peak is the largest stage peak: what the
+stage allocates plus what earlier stages hand on to it. The figures are upper estimates of the
+numpy temporaries (each term's comment, in its stage, names the arrays it counts);
 tests/test_memory_budget.py checks the total against tracemalloc's measured peak.
 
 The budget (Settings.memory_budget_bytes) defaults to the machine's available memory: Linux's
@@ -15,19 +17,14 @@ GPUs, they are host memory; on a discrete GPU the figure is a conservative bound
 
 from __future__ import annotations
 
-import math
 import os
 from typing import Optional
 
-import numpy as np
-
+from . import bounce, inject, occlusion, propagate, rsm
 from .grid import Grid
 
-_RSM_CHUNK = 1 << 22  # rsm._PIXELS_PER_CHUNK: texels the numpy rasteriser tests at once
-_SAMPLE_CHUNK = 1 << 22  # occlusion.geometry_volume_cpu: surface samples processed at once
-_SUBDIVISION_EDGE = 0.25  # occlusion.SUBDIVISION_EDGE
-_BOUNCE_SPACING = 0.5  # bounce.surface_samples' default spacing, in cells
-_BOUNCE_CHUNK = 1 << 18  # bounce.CHUNK_SAMPLES
+# The stages in the order a bake runs them, each with its memory_bytes.
+STAGE_MODULES = (rsm, inject, occlusion, propagate, bounce)
 
 
 class BakeTooLarge(MemoryError, ValueError):
@@ -51,129 +48,41 @@ def available_memory_bytes() -> Optional[int]:
         return None
 
 
-def _sample_count(triangles: np.ndarray, grid: Grid, spacing_cells: float = _SUBDIVISION_EDGE) -> int:
-    """Surface samples of the geometry volume (occlusion.prepare_triangles: m = ceil(longest edge /
-    (h / 4)) per triangle, m^2 samples; bounce.surface_samples: spacing h / 2), without the culling
-    to the volume (an upper bound).
-    Triangles far larger than the volume are clipped to it there, so an edge counts at most the
-    volume's diagonal. Computed in float32 chunks: a few MB at most."""
-    h = grid.cell_size
-    diagonal = math.sqrt(sum(((n + 1) * h) ** 2 for n in grid.dims))
-    total = 0
-    for start in range(0, len(triangles), 1 << 18):
-        t = triangles[start : start + (1 << 18)]
-        longest = np.zeros(len(t), dtype=np.float32)
-        for a, b in ((0, 1), (1, 2), (2, 0)):
-            np.maximum(longest, np.linalg.norm(t[:, b] - t[:, a], axis=1), out=longest)
-        m = np.maximum(1.0, np.ceil(np.minimum(longest.astype(np.float64), diagonal) / (spacing_cells * h)))
-        total += int((m * m).sum())
-    return total
+def stage_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> dict[str, dict[str, int]]:
+    """Each stage's buffer terms (its memory_bytes), by stage name ('rsm', 'inject', ...)."""
+    return {stage.__name__.rpartition(".")[2]: stage.memory_bytes(grid, settings, scene, backend) for stage in STAGE_MODULES}
 
 
 def estimate_bake_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> dict:
     """Bytes per buffer of a bake of `scene` on `grid` with `settings`, and "peak", the most held
     at once (what the budget is checked against). backend: 'cpu' (numpy) or 'gpu'."""
-    P = int(settings.rsm_size) ** 2
-    suns = len(scene.suns)
-    T = int(len(scene.triangles))
-    nx, ny, nz = grid.dims
-    C = nx * ny * nz
-    K = (nx + 1) * (ny + 1) * (nz + 1)
-    occlusion = bool(settings.occlusion)
-    S = _sample_count(scene.triangles, grid) if occlusion else 0
+    stages = stage_bytes(grid, settings, scene, backend)
     out: dict = {}
+    for terms in stages.values():
+        for name, value in terms.items():
+            # A term two stages state (the GPU's fixed-point counters: injection's and the geometry
+            # volume's) is their sum.
+            out[name] = out.get(name, 0) + value
 
-    # rsm.prepare_triangles, per sun: float64 copies of the triangles (72 B), edges, cross product,
-    # u, v, snapped coordinates and their clip (~8 arrays of 24-48 B), normals, depth, flux: ~500 B
-    # per triangle at its peak; the RsmTriangles it returns (int64 window 48, float64 depth 24,
-    # float32 world 36, normal 12, flux 12) are 132 B per triangle.
-    out["rsm_triangle_setup"] = 500 * T
-    # RSM outputs, every sun's kept until injection: position, normal, flux (float32 x 3 each) and
-    # covered (bool) = 37 B per texel. On the GPU: three RGBA32F textures and a 32-bit depth = 52 B.
-    out["rsm_textures"] = suns * P * (52 if backend == "gpu" else 37)
-    if backend == "gpu":
-        # The vertex buffer: 3 vertices x 12 floats per triangle.
-        out["rsm_vertex_buffer"] = 144 * T
-    else:
-        # rsm.render_rsm_cpu: best depth (float64) and triangle (int64) per texel, 16 B; a chunk of
-        # candidate texels (at most _RSM_CHUNK; a triangle's box holds about twice its texels, so
-        # about 2 P for a scene of depth complexity 1) holds ~20 int64/float64 arrays at once
-        # (owner, local, t, w, px, py, cx, cy, three edge values, their temporaries, the winners'
-        # depth, weights, sort order): ~160 B per candidate (measured peak: 150); the world positions of the covered texels
-        # (float64 (P, 3) and two temporaries of that size) are 72 B per texel.
-        chunk = min(_RSM_CHUNK, 2 * P)
-        out["rsm_raster_temporaries"] = 16 * P + 160 * chunk + 72 * P
-    # inject.inject_cpu: the lit VPLs' positions and normals (float32 3, twice), flux and weights
-    # (float64 3, twice), the offset positions and cell indices (float64/int64 3, three arrays),
-    # the lobe (float64 4) and the flat index: ~200 B per VPL; the bincount result (float64 per
-    # cell). On the GPU: 64-bit fixed-point counters, 12 coefficients x (C + 1) slots.
-    if backend == "gpu":
-        out["fixed_point_counters"] = 8 * 12 * (C + 1) + (8 * 6 * K if occlusion else 0)
-        out["inject_temporaries"] = 0
-    else:
-        out["inject_temporaries"] = 200 * suns * P + 8 * C
-    # The injected volume and the propagation state: float32 (3, 4, nz, ny, nx) = 48 B per cell.
-    out["injected_volume"] = 48 * C
-    out["state_volumes"] = 48 * C if backend == "cpu" else 2 * 48 * C  # GPU: ping-pong pair
-    # The accumulated volume: float64 on the CPU (96 B per cell), float32 on the GPU, plus the GPU's
-    # two per-cell outflow scales (3 floats each: the state read, the state written) and its
-    # per-work-group report (12 floats per 64 cells).
-    out["accumulated_volume"] = 96 * C if backend == "cpu" else 48 * C + 24 * C + 48 * (C // 64 + 1)
-    if occlusion:
-        # occlusion.prepare_triangles: float64 vertices, edges, normals and areas: ~300 B per
-        # triangle; geometry_volume_cpu: the corner sums (float64 6 per corner), and per sample in a
-        # chunk the vertices (float64 3 x 3), barycentrics, point, corner index, weights: ~300 B.
-        # face_transmittance_cpu: the corner volume in float64 (48 B per corner), the three face
-        # averages (float64 6 per face, ~3 C faces) and the blocking and clip temporaries (float64
-        # 5 x 2 per face).
-        out["geometry_triangle_setup"] = 300 * T
-        out["geometry_volume"] = (24 + 48) * K if backend == "cpu" else 24 * K
-        out["geometry_sample_temporaries"] = 300 * min(S, _SAMPLE_CHUNK) if backend == "cpu" else 48 * T
-        out["face_transmittance"] = 3 * 5 * 4 * C  # float32, 5 target faces per interior face
-        out["face_transmittance_temporaries"] = (48 * K + 144 * C + 80 * C) if backend == "cpu" else 0
-    # propagate.step_cpu (float32 temporaries, float64 sums): the new state (float32 48 B per
-    # cell), the outflow scale and clamp excess (float64 3 each, 48 B) and the scale's float32 copy
-    # (12 B); for one direction at a time its face arrays, float32 (3, 5, C) of 60 B each: the
-    # face fluxes, the weights, both times the transmittance, and one temporary (300 B). 'beam' /
-    # 'cosine' add the re-emitted lobes with tensordot's copies (~110 B). On the GPU: the readback
-    # of the accumulated and final volumes (float32 48 B per cell each, and their copies); the
-    # injected volume's readback before the steps (for its flux and peak) is gone by then.
-    # (tracemalloc over one 32^3 step with occlusion: 533 B per cell directional, 485 beam.)
-    out["propagation_temporaries"] = (48 + 48 + 12 + 300 + 110) * C if backend == "cpu" else 4 * 48 * C
-    if backend == "cpu" and getattr(settings, "reemission", "") == "directional":
-        # Instead of the fixed lobes: one face's lobe (float32 (3, 4, C), 48 B), bound_directionality's
-        # band 0, length, limit and factor (12 B each) and its copy (48 B), and the weighted lobe
-        # (48 B): ~190 B per cell.
-        out["propagation_temporaries"] += (190 - 110) * C
+    def held(*names: str) -> int:
+        return sum(out.get(name, 0) for name in names)
 
-    bounces = getattr(settings, "bounces", 1)
-    if bounces == "auto" or bounces > 1:
-        # bounce.surface_samples: ~30 float64 values per sample at its peak (points, normals, area,
-        # albedo, the barycentrics and vertex copies it builds them from): 240 B; reinjection, per
-        # chunk of bounce.CHUNK_SAMPLES samples (2 VPLs each): the lookup's (N, 12) float64
-        # interpolation arrays and the splat's temporaries, ~600 B per VPL, and one float32 volume
-        # per chunk; the bounces' float64 sum (96 B per cell) and the next bounce's start (48 B).
-        B = _sample_count(scene.triangles, grid, _BOUNCE_SPACING)
-        out["bounce_samples"] = 240 * B
-        out["bounce_temporaries"] = 600 * 2 * min(B, _BOUNCE_CHUNK) + 48 * C + 96 * C + 48 * C
     # Stage peaks: what a stage holds at once, including what it receives and passes on.
-    rsm_stage = out["rsm_triangle_setup"] + out["rsm_textures"] + out.get("rsm_raster_temporaries", 0) + out.get("rsm_vertex_buffer", 0)
-    inject_stage = out["rsm_textures"] + out["inject_temporaries"] + out["injected_volume"] + out.get("fixed_point_counters", 0)
-    geometry_stage = out["injected_volume"] + (
-        out["geometry_triangle_setup"] + out["geometry_volume"] + max(out["geometry_sample_temporaries"], out["face_transmittance"] + out["face_transmittance_temporaries"])
-        if occlusion
+    rsm_stage = sum(stages["rsm"].values())
+    # Injection reads every sun's shadow map; the GPU's fixed-point counters count whole here, the
+    # geometry volume's with injection's (an upper bound: injection releases its own first).
+    inject_stage = held("rsm_textures", "inject_temporaries", "injected_volume", "fixed_point_counters")
+    # The geometry volume's samples are gone before the face transmittance is made from it.
+    geometry_stage = held("injected_volume") + (
+        held("geometry_triangle_setup", "geometry_volume")
+        + max(held("geometry_sample_temporaries"), held("face_transmittance", "face_transmittance_temporaries"))
+        if stages["occlusion"]
         else 0
     )
-    propagate_stage = (
-        out["injected_volume"]
-        + out["state_volumes"]
-        + out["accumulated_volume"]
-        + out.get("face_transmittance", 0)
-        + out["propagation_temporaries"]
-    )
+    propagate_stage = held("injected_volume", "face_transmittance") + sum(stages["propagate"].values())
     # Extra bounces run after the first propagation: its result, the transmittance and the samples
     # stay while each bounce is re-injected and propagated like the first.
-    bounce_stage = propagate_stage + out.get("bounce_samples", 0) + out.get("bounce_temporaries", 0)
+    bounce_stage = propagate_stage + sum(stages["bounce"].values())
     out["peak"] = int(max(rsm_stage, inject_stage, geometry_stage, propagate_stage, bounce_stage))
     return {k: int(v) for k, v in out.items()}
 

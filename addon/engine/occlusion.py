@@ -30,6 +30,7 @@ from .propagate import DIRECTIONS, FACES
 
 SUBDIVISION_EDGE = 0.25  # longest sub-triangle edge, in cells: area lands in its corner cell to 1/8 cell
 MAX_SAMPLES = 1 << 31  # sample indices are 32-bit on the GPU
+SAMPLE_CHUNK = 1 << 22  # geometry_volume_cpu: surface samples processed at once
 
 
 @dataclass
@@ -80,9 +81,10 @@ def clip_to_box(tri: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> list[np.ndar
     return [np.array([poly[0], poly[k], poly[k + 1]]) for k in range(1, len(poly) - 1)]
 
 
-def prepare_triangles(triangles: np.ndarray, grid: Grid) -> SampledTriangles:
+def prepare_triangles(triangles: np.ndarray, grid: Grid, subdivision_edge: float = SUBDIVISION_EDGE) -> SampledTriangles:
     """Drop triangles outside the geometry volume and those without area; clip the few that are
-    much larger than the volume so that no sample is wasted outside it; choose m per triangle."""
+    much larger than the volume so that no sample is wasted outside it; choose m per triangle
+    (sub-triangle edges at most `subdivision_edge` cells)."""
     h = grid.cell_size
     lo = np.asarray(grid.origin) - 0.5 * h  # the corner cells reach half a cell past the grid
     hi = np.asarray(grid.upper) + 0.5 * h
@@ -101,7 +103,7 @@ def prepare_triangles(triangles: np.ndarray, grid: Grid) -> SampledTriangles:
     tris, cross, double_area = tris[keep], cross[keep], double_area[keep]
     edges = np.stack([tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 1], tris[:, 0] - tris[:, 2]], axis=1)
     longest = np.linalg.norm(edges, axis=2).max(axis=1)
-    m = np.maximum(1, np.ceil(longest / (SUBDIVISION_EDGE * h))).astype(np.int64)
+    m = np.maximum(1, np.ceil(longest / (subdivision_edge * h))).astype(np.int64)
     if int((m * m).sum()) >= MAX_SAMPLES:
         raise ValueError(
             f"the geometry volume would need {int((m * m).sum()):,} surface samples (limit {MAX_SAMPLES:,}): "
@@ -134,26 +136,32 @@ def geometry_volume_cpu(prepared: SampledTriangles, grid: Grid) -> np.ndarray:
     h = grid.cell_size
     origin = np.asarray(grid.origin)
     lobe = sh.abs_cosine_sh(prepared.normal) * (prepared.area / (counts * h * h))[:, None]  # (T, 6)
-    # Chunks of whole triangles keep the sample arrays bounded.
-    budget = 1 << 22
-    cum = np.cumsum(counts)
-    start = 0
-    while start < len(counts):
-        base = cum[start - 1] if start else 0
-        stop = max(int(np.searchsorted(cum, base + budget, "right")), start + 1)
-        tri = np.repeat(np.arange(start, stop), counts[start:stop])
-        q = np.arange(len(tri)) - np.repeat(cum[start:stop] - counts[start:stop], counts[start:stop])
-        u, v = sub_triangle_barycentrics(q, prepared.subdivisions[tri])
-        verts = prepared.vertices[tri]
-        p = verts[:, 0] + u[:, None] * (verts[:, 1] - verts[:, 0]) + v[:, None] * (verts[:, 2] - verts[:, 0])
+    for tri, p in sample_points(prepared):
         corner = np.floor((p - origin) / h + 0.5 + GEOMETRY_NUDGE).astype(np.int64)  # ties: grid.BOUNDARY_NUDGE
         ok = np.all((corner >= 0) & (corner < corner_dims), axis=1)
         flat = corner[ok, 0] + corner_dims[0] * (corner[ok, 1] + corner_dims[1] * corner[ok, 2])
         w = lobe[tri[ok]]
         for k in range(6):
             out[k] += np.bincount(flat, weights=w[:, k], minlength=n_corners)
-        start = stop
     return out.reshape(6, nz + 1, ny + 1, nx + 1).astype(np.float32)
+
+
+def sample_points(prepared: SampledTriangles, chunk: int = SAMPLE_CHUNK):
+    """The centroids of every triangle's m x m sub-triangles (each 1/m^2 of its area), in chunks
+    of whole triangles of about `chunk` samples: yields (triangle index per sample, (S, 3) float64
+    points)."""
+    counts = prepared.subdivisions**2
+    cum = np.cumsum(counts)
+    start = 0
+    while start < len(counts):
+        base = cum[start - 1] if start else 0
+        stop = max(int(np.searchsorted(cum, base + chunk, "right")), start + 1)
+        tri = np.repeat(np.arange(start, stop), counts[start:stop])
+        q = np.arange(len(tri)) - np.repeat(cum[start:stop] - counts[start:stop], counts[start:stop])
+        u, v = sub_triangle_barycentrics(q, prepared.subdivisions[tri])
+        verts = prepared.vertices[tri]
+        yield tri, verts[:, 0] + u[:, None] * (verts[:, 1] - verts[:, 0]) + v[:, None] * (verts[:, 2] - verts[:, 0])
+        start = stop
 
 
 def face_transmittance_cpu(blocking_sh: np.ndarray) -> list[np.ndarray]:
@@ -247,4 +255,58 @@ def face_transmittance_gpu(gpu, blocking_buffer, grid: Grid) -> list:
             prog.run(*dispatch_size(face_dims))
         out.append(buf)
     ctx.finish()
+    return out
+
+
+# --- memory ---------------------------------------------------------------------------------------
+
+
+def sample_count_bound(triangles: np.ndarray, grid: Grid, spacing_cells: float = SUBDIVISION_EDGE) -> int:
+    """Surface samples of the scene's triangles subdivided as prepare_triangles does (m = ceil(
+    longest edge / (spacing_cells h)) per triangle, m^2 samples; bounce.surface_samples passes its
+    own spacing), without the culling to the volume (an upper bound).
+    Triangles far larger than the volume are clipped to it there, so an edge counts at most the
+    volume's diagonal. Computed in float32 chunks: a few MB at most."""
+    h = grid.cell_size
+    diagonal = math.sqrt(sum(((n + 1) * h) ** 2 for n in grid.dims))
+    total = 0
+    for start in range(0, len(triangles), 1 << 18):
+        t = triangles[start : start + (1 << 18)]
+        longest = np.zeros(len(t), dtype=np.float32)
+        for a, b in ((0, 1), (1, 2), (2, 0)):
+            np.maximum(longest, np.linalg.norm(t[:, b] - t[:, a], axis=1), out=longest)
+        m = np.maximum(1.0, np.ceil(np.minimum(longest.astype(np.float64), diagonal) / (spacing_cells * h)))
+        total += int((m * m).sum())
+    return total
+
+
+def memory_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> dict[str, int]:
+    """Bytes per buffer the geometry volume and the face transmittance allocate (memory.py sums the
+    stages): none without occlusion. With T triangles, C cells, K = (nx+1)(ny+1)(nz+1) corners and
+    S surface samples (sample_count_bound)."""
+    if not bool(settings.occlusion):
+        return {}
+    T = int(len(scene.triangles))
+    nx, ny, nz = grid.dims
+    C = nx * ny * nz
+    K = (nx + 1) * (ny + 1) * (nz + 1)
+    cpu = backend == "cpu"
+    out: dict[str, int] = {}
+    if backend == "gpu":
+        # geometry_volume_gpu's fixed-point sums, 64-bit, 6 coefficients per corner: one term with
+        # injection's (memory.py adds the two).
+        out["fixed_point_counters"] = 8 * 6 * K
+    # prepare_triangles: float64 vertices, edges, normals and areas: ~300 B per triangle;
+    # geometry_volume_cpu: the corner sums (float64 6 per corner), and per sample in a chunk (at
+    # most SAMPLE_CHUNK) the vertices (float64 3 x 3), barycentrics, point, corner index, weights:
+    # ~300 B. On the GPU: the float32 volume (24 B per corner) and the triangles' vertex buffer
+    # (12 floats, 48 B per triangle).
+    # face_transmittance_cpu: the corner volume in float64 (48 B per corner), the three face
+    # averages (float64 6 per face, ~3 C faces) and the blocking and clip temporaries (float64
+    # 5 x 2 per face).
+    out["geometry_triangle_setup"] = 300 * T
+    out["geometry_volume"] = (24 + 48) * K if cpu else 24 * K
+    out["geometry_sample_temporaries"] = 300 * min(sample_count_bound(scene.triangles, grid, SUBDIVISION_EDGE), SAMPLE_CHUNK) if cpu else 48 * T
+    out["face_transmittance"] = 3 * 5 * 4 * C  # float32, 5 target faces per interior face
+    out["face_transmittance_temporaries"] = (48 * K + 144 * C + 80 * C) if cpu else 0
     return out

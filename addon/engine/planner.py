@@ -42,8 +42,8 @@ from typing import Any, Optional
 import numpy as np
 
 from . import memory, rsm
-from .occlusion import clip_polygon_to_box
 from .grid import Grid, grid_for, make_grid
+from .occlusion import clip_polygon_to_box
 from .scene import SceneData, SceneError
 from .settings import AUTO, Settings
 
@@ -115,27 +115,56 @@ class Plan:
         return [d.to_json() for d in self.decisions]
 
 
-def plan(scene: SceneData, settings: Settings, backend: str = "cpu") -> Plan:
-    """Decide the bake. Raises NothingToBake when no sun has any strength, BakeTooLarge when an
-    explicit resolution cannot fit the memory budget (memory.check_budget, in bake.py)."""
-    if not any(max(s.irradiance) > 0.0 for s in scene.suns):
-        raise NothingToBake("the sun's strength is 0: there is no light to bounce (raise the sun lamp's Strength)")
-    decisions: list[Decision] = []
-    planes = PlaneGroups.of(scene) if _needs_planes(settings) else None
+@dataclass
+class VolumeLayout:
+    """The grids a bake fills, finest first (one entry for a single grid; several: cascade
+    levels), and the decisions that chose them (bounds, resolution, cascades). planner.plan makes
+    one for a bake; engine.sequence makes one for every frame of a sequence, and bake() takes it
+    instead of deciding the grids again."""
 
-    lower, upper, auto_margin, bounds_decision = _bounds(scene, settings, planes)
-    decisions.append(bounds_decision)
+    levels: list[Grid]
+    decisions: list[Decision] = field(default_factory=list)
+
+    @property
+    def grid(self) -> Grid:
+        return self.levels[0]
+
+    @property
+    def cascaded(self) -> bool:
+        return len(self.levels) > 1
+
+
+def volume_layout(scene: SceneData, settings: Settings, backend: str = "cpu", planes: Optional["PlaneGroups"] = None) -> VolumeLayout:
+    """The bounds (bounds_decision), then the cascade levels or the one grid over them, with their
+    decisions. `backend` is the one that will run: the cell size's memory check depends on it.
+    `planes`: the scene's PlaneGroups when the caller has them (the 'lit' rule needs them)."""
+    if planes is None and settings.bounds is None and settings.bounds_rule == "lit":
+        planes = PlaneGroups.of(scene)
+    lower, upper, auto_margin, bounds = bounds_decision(scene, settings, planes)
     levels, cascade_decision = cascade_decision_for(lower, upper, auto_margin, settings)
     if len(levels) > 1:
-        decisions.append(cascade_decision)
+        return VolumeLayout(levels, [bounds, cascade_decision])
+    grid, resolution_decision = grid_decision(lower, upper, auto_margin, scene, settings, backend)
+    return VolumeLayout([grid], [bounds, resolution_decision, cascade_decision])
+
+
+def plan(scene: SceneData, settings: Settings, backend: str = "cpu", layout: Optional[VolumeLayout] = None) -> Plan:
+    """Decide the bake. `layout`: the grids already decided (a frame sequence's, engine.sequence),
+    else volume_layout decides them here. Raises NothingToBake when no sun has any strength,
+    BakeTooLarge when an explicit resolution cannot fit the memory budget (memory.check_budget, in
+    bake.py)."""
+    require_light(scene)
+    planes = PlaneGroups.of(scene) if _needs_planes(settings, layout) else None
+    if layout is None:
+        layout = volume_layout(scene, settings, backend, planes)
+    decisions = list(layout.decisions)
+    if layout.cascaded:
         # Each level is then baked as a grid of its own (bake.py), with its own shadow map,
         # occlusion and iterations decisions.
-        first = levels[0]
+        first = layout.grid
         resolved = dataclasses.replace(settings, bounds=(tuple(first.origin), tuple(first.upper)), resolution=first.dims, cell_size=None)
-        return Plan(resolved, first, decisions, levels)
-    grid, resolution_decision = grid_decision(lower, upper, auto_margin, scene, settings, backend)
-    decisions.append(resolution_decision)
-    decisions.append(cascade_decision)
+        return Plan(resolved, first, decisions, list(layout.levels))
+    grid = layout.grid
     resolved = dataclasses.replace(settings, bounds=(tuple(grid.origin), tuple(grid.upper)), resolution=grid.dims)
 
     if settings.rsm_size == AUTO:
@@ -171,8 +200,14 @@ def plan(scene: SceneData, settings: Settings, backend: str = "cpu") -> Plan:
     return Plan(resolved, grid, decisions)
 
 
-def _needs_planes(settings: Settings) -> bool:
-    return settings.occlusion == AUTO or (settings.bounds is None and settings.bounds_rule == "lit")
+def require_light(scene: SceneData) -> None:
+    """Raise NothingToBake when no sun has any strength."""
+    if not any(max(s.irradiance) > 0.0 for s in scene.suns):
+        raise NothingToBake("the sun's strength is 0: there is no light to bounce (raise the sun lamp's Strength)")
+
+
+def _needs_planes(settings: Settings, layout: Optional[VolumeLayout] = None) -> bool:
+    return settings.occlusion == AUTO or (layout is None and settings.bounds is None and settings.bounds_rule == "lit")
 
 
 # --- planes --------------------------------------------------------------------------------------
@@ -283,8 +318,11 @@ def _max_over_group_vertices(planes: PlaneGroups, groups: np.ndarray, normal: np
 # --- bounds --------------------------------------------------------------------------------------
 
 
-def _bounds(scene: SceneData, settings: Settings, planes: Optional[PlaneGroups]):
-    """(lower, upper, auto margin?, Decision)."""
+def bounds_decision(scene: SceneData, settings: Settings, planes: Optional[PlaneGroups]):
+    """What the volume covers: (lower, upper, whether the grid adds its automatic margin cell,
+    Decision). `planes` (PlaneGroups.of(scene)) is needed for the 'lit' rule without explicit
+    bounds; None there (too many planes) covers every triangle. Raises NothingToBake when the sun
+    lights nothing that faces a receiver."""
     if settings.bounds is not None:
         lo, hi = (np.asarray(b, dtype=np.float64) for b in settings.bounds)
         return lo, hi, False, Decision("bounds", [lo, hi], "set in the settings", False)

@@ -385,7 +385,7 @@ def _face_uniforms(prog, reemission: str) -> None:
 # Variants of the step kernel (propagate.comp), the same maths: 'buffer' reads each source cell
 # from the storage buffer for each of its (up to 6) destinations; 'tiled' loads a work group's
 # cells and their face neighbours into shared memory once. Which is faster depends on the device's
-# caches: the benchmark times every variant (python -m addon.engine.bench_kernels).
+# caches: the benchmark times every variant (python -m tools.bench.kernels).
 # A '-half' kernel keeps the states between steps as 16-bit floats (the accumulated volume and
 # the injected state stay float32): half the bytes of the state's read and write per step, at a
 # relative rounding of 2^-11 per value and step (tests/test_propagation.py bounds the difference).
@@ -567,3 +567,34 @@ class PropagationGpu:
         for buf in (self.state, self.spare, self.accumulated, self.scales, self.report, self.dummy):
             if buf is not None:
                 buf.release()
+
+
+# --- memory ---------------------------------------------------------------------------------------
+
+
+def memory_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> dict[str, int]:
+    """Bytes per buffer propagation allocates besides the injected volume and the transmittance it
+    receives (memory.py sums the stages), with C cells. The scene does not enter."""
+    C = grid.cell_count
+    cpu = backend == "cpu"
+    out: dict[str, int] = {}
+    # The propagation state: float32 (3, 4, nz, ny, nx) = 48 B per cell; the GPU's ping-pong pair.
+    out["state_volumes"] = 48 * C if cpu else 2 * 48 * C
+    # The accumulated volume: float64 on the CPU (96 B per cell), float32 on the GPU, plus the GPU's
+    # two per-cell outflow scales (3 floats each: the state read, the state written) and its
+    # per-work-group report (PropagationGpu.REPORT_STRIDE floats per 64 cells).
+    out["accumulated_volume"] = 96 * C if cpu else 48 * C + 24 * C + 4 * PropagationGpu.REPORT_STRIDE * (C // 64 + 1)
+    # step_cpu (float32 temporaries, float64 sums): the new state (float32 48 B per cell), the
+    # outflow scale and clamp excess (float64 3 each, 48 B) and the scale's float32 copy (12 B); for
+    # one direction at a time its face arrays, float32 (3, 5, C) of 60 B each: the face fluxes, the
+    # weights, both times the transmittance, and one temporary (300 B). 'beam' / 'cosine' add the
+    # re-emitted lobes with tensordot's copies (~110 B); 'directional' instead one face's lobe
+    # (float32 (3, 4, C), 48 B), bound_directionality's band 0, length, limit and factor (12 B each)
+    # and its copy (48 B), and the weighted lobe (48 B): ~190 B per cell.
+    # (tracemalloc over one 32^3 step with occlusion: 533 B per cell directional, 485 beam.)
+    # On the GPU: the readback of the accumulated and final volumes (float32 48 B per cell each,
+    # and their copies); the injected volume's readback before the steps (for its flux and peak)
+    # is gone by then.
+    lobes = 190 if getattr(settings, "reemission", "") == "directional" else 110
+    out["propagation_temporaries"] = (48 + 48 + 12 + 300 + lobes) * C if cpu else 4 * 48 * C
+    return out

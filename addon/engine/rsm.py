@@ -4,7 +4,7 @@ An orthographic view along the sun's travel direction that covers the light volu
 stores the world position, the normal (turned to face the sun: surfaces reflect from the side the
 light hits, as in Cycles) and the reflected flux of the first surface the sun hits there:
     Phi = albedo * E_sun * t^2      (watts; t^2 is the texel's footprint perpendicular to the sun,
-                                     so there is no extra cosine: DESIGN.md)
+                                     so there is no extra cosine: docs/physics.md)
 
 Both implementations rasterise the same triangles with the same rules, so that they agree texel
 for texel: vertex positions are snapped to 1/256 of a texel here, before either sees them (the GPU's
@@ -378,4 +378,38 @@ def render_rsm_gpu(gpu, tris: RsmTriangles, view: RsmView) -> RsmGpu:
     ctx.finish()
     fbo.release()
     depth.release()
+    return out
+
+
+# --- memory ---------------------------------------------------------------------------------------
+
+
+def memory_bytes(grid: Grid, settings, scene: SceneData, backend: str = "cpu") -> dict[str, int]:
+    """Bytes per buffer the shadow maps allocate (memory.py sums the stages), with P = rsm_size^2
+    texels per sun and T triangles. The grid does not enter."""
+    P = int(settings.rsm_size) ** 2
+    suns = len(scene.suns)
+    T = int(len(scene.triangles))
+    out: dict[str, int] = {}
+    # prepare_triangles, per sun: float64 copies of the triangles (72 B), edges, cross product,
+    # u, v, snapped coordinates and their clip (~8 arrays of 24-48 B), normals, depth, flux: ~500 B
+    # per triangle at its peak; the RsmTriangles it returns (int64 window 48, float64 depth 24,
+    # float32 world 36, normal 12, flux 12) are 132 B per triangle.
+    out["rsm_triangle_setup"] = 500 * T
+    # RSM outputs, every sun's kept until injection: position, normal, flux (float32 x 3 each) and
+    # covered (bool) = 37 B per texel. On the GPU: three RGBA32F textures and a 32-bit depth = 52 B.
+    out["rsm_textures"] = suns * P * (52 if backend == "gpu" else 37)
+    if backend == "gpu":
+        # render_rsm_gpu's vertex buffer: 3 vertices x 12 floats per triangle.
+        out["rsm_vertex_buffer"] = 144 * T
+    else:
+        # render_rsm_cpu: best depth (float64) and triangle (int64) per texel, 16 B; a chunk of
+        # candidate texels (at most _PIXELS_PER_CHUNK; a triangle's box holds about twice its
+        # texels, so about 2 P for a scene of depth complexity 1) holds ~20 int64/float64 arrays at
+        # once (owner, local, t, w, px, py, cx, cy, three edge values, their temporaries, the
+        # winners' depth, weights, sort order): ~160 B per candidate (measured peak: 150); the world
+        # positions of the covered texels (float64 (P, 3) and two temporaries of that size) are
+        # 72 B per texel.
+        chunk = min(_PIXELS_PER_CHUNK, 2 * P)
+        out["rsm_raster_temporaries"] = 16 * P + 160 * chunk + 72 * P
     return out

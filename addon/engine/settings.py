@@ -16,7 +16,7 @@ DEFAULT_REEMISSION = "directional"
 
 Bounds = tuple[tuple[float, float, float], tuple[float, float, float]]
 
-# The quality presets a user picks from (panel buttons, README): points of the accuracy sweep's
+# The quality presets a user picks from (panel buttons, docs/manual.md): points of the accuracy sweep's
 # resolution x iterations grid on its measured Pareto front against Cycles on all three sample
 # scenes (docs/accuracy/accuracy.md). All are 16 cells: on every sample scene 32^3 to 128^3 had a
 # higher error (the lattice's near-field self-illumination grows with the cells across a lit
@@ -24,7 +24,7 @@ Bounds = tuple[tuple[float, float, float], tuple[float, float, float]]
 PRESETS = {
     "preview": {"resolution": 16, "iterations": 8, "rsm_size": 1024},
     "balanced": {"resolution": 16, "iterations": 16, "rsm_size": 1024},
-    "final": {"resolution": 16, "iterations": 32, "rsm_size": 1024},  # finer grids measured worse (README)
+    "final": {"resolution": 16, "iterations": 32, "rsm_size": 1024},  # finer grids measured worse (docs/accuracy.md)
 }
 
 # The planner's settings (planner.py): Final's 16 cells, and everything the scene can decide left to

@@ -43,7 +43,7 @@ ABS_COSINE_BAND2 = math.pi / 2.0  # c2m = 1.570796 * Y2m(n)
 # A cell is a cube of side h, not a point. Light crossing it in direction w crosses
 # P(w) = |wx| + |wy| + |wz| cell boundaries per distance h, and the 6-neighbour propagation moves
 # light exactly one boundary per step, so the intensity accumulated over all steps, A(w), relates to
-# the radiance as A(w) = L(w) h^2 P(w)  (the cube's projected area, DESIGN.md). The band 0+1
+# the radiance as A(w) = L(w) h^2 P(w)  (the cube's projected area, docs/physics.md). The band 0+1
 # projection of L = A / (h^2 P) is a 4x4 matrix M_ij = integral(Y_i Y_j / P); by the cube's symmetry
 # it is diagonal, and since Y1m^2 sums to 3 Y00^2 over m, band 1 has the same entry as band 0:
 #     M = <1/P> * identity,  <1/P> = (1 / 4 pi) * integral(dw / (|wx| + |wy| + |wz|)).

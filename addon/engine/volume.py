@@ -13,6 +13,7 @@ import numpy as np
 
 from . import lookup
 from .grid import Grid
+from .report import BakeReport
 
 FORMAT_VERSION = 1
 
@@ -36,7 +37,9 @@ def write_atomically(path, data: bytes) -> None:
 class LightVolume:
     """grid: the cells; intensity_sh: float32 (3 colours, 4 SH coefficients, nz, ny, nx), the
     radiant intensity (W/sr) accumulated over the injected light and every propagation step;
-    stats: what the bake did (backend and why, seconds per stage, flux bookkeeping).
+    report: what the bake did (report.BakeReport: backend and why, seconds per stage, flux
+    bookkeeping); a dict given here is read as BakeReport.from_json does. `stats` is the report
+    as a plain dict.
     cascades: the coarser levels of a cascaded bake (planner.cascade_grids), each a LightVolume
     whose box holds the one before it, twice its cell size; this volume is the finest level. A
     point reads the finest level it lies well inside of (lookup.cascade_weight blends each level
@@ -45,13 +48,20 @@ class LightVolume:
 
     grid: Grid
     intensity_sh: np.ndarray
-    stats: dict = field(default_factory=dict)
+    report: BakeReport = field(default_factory=BakeReport)
     cascades: list = field(default_factory=list)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.report, BakeReport):
+            self.report = BakeReport.from_json(self.report)
         expected = (3, 4) + self.grid.shape_zyx
         if self.intensity_sh.shape != expected:
             raise ValueError(f"intensity_sh must have shape {expected}, got {self.intensity_sh.shape}")
+
+    @property
+    def stats(self) -> dict:
+        """The report as the plain dict it is stored as (BakeReport.to_json()): a copy."""
+        return self.report.to_json()
 
     @property
     def levels(self) -> list["LightVolume"]:
@@ -80,7 +90,7 @@ class LightVolume:
 
     def to_arrays(self) -> dict:
         """The volume as named arrays (save, the stage cache): every level's SH and grid."""
-        arrays = {"format_version": np.array(FORMAT_VERSION), "stats": np.array(json.dumps(self.stats)),
+        arrays = {"format_version": np.array(FORMAT_VERSION), "report": np.array(json.dumps(self.report.to_json())),
                   "levels": np.array(len(self.levels))}
         for k, level in enumerate(self.levels):
             suffix = "" if k == 0 else f"_{k}"
@@ -100,7 +110,8 @@ class LightVolume:
             grid = Grid.from_json(json.loads(str(data["grid" + suffix])))
             levels.append(LightVolume(grid, np.array(data["intensity_sh" + suffix], copy=True)))
         finest = levels[0]
-        finest.stats = json.loads(str(data["stats"]))
+        # "stats": the same record, as volumes saved before the typed report wrote it.
+        finest.report = BakeReport.from_json(json.loads(str(data["report"] if "report" in data else data["stats"])))
         finest.cascades = levels[1:]
         return finest
 

@@ -12,9 +12,8 @@ import bpy
 import numpy as np
 import pytest
 
-from addon.accuracy import reference
-
 from lpv_testing import ROOT
+from tools.accuracy import reference
 
 SAMPLE = ROOT / "sample_scenes" / "cornell_open.blend"
 
@@ -25,7 +24,7 @@ def open_sample():
 
 
 def test_reference_direct_pass_is_the_sun_irradiance_over_pi():
-    """pi x DiffDir on a sunlit surface is S max(0, -d.n): the units of DESIGN.md, and the
+    """pi x DiffDir on a sunlit surface is S max(0, -d.n): the units of docs/physics.md, and the
     reference's Position/Normal really are the points its passes describe."""
     scene = open_sample()
     sun = next(o for o in scene.objects if o.type == "LIGHT" and o.data.type == "SUN")
@@ -65,7 +64,7 @@ def test_reference_cache_is_keyed_by_file_and_settings(tmp_path):
 
 
 def test_quick_sweep_writes_its_reports(tmp_path):
-    done = subprocess.run([sys.executable, "-m", "addon.accuracy", "--quick", "--output", str(tmp_path / "out"),
+    done = subprocess.run([sys.executable, "-m", "tools.accuracy", "--quick", "--output", str(tmp_path / "out"),
                            "--cache", str(tmp_path / "cache")], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
     out = tmp_path / "out"
@@ -88,14 +87,14 @@ def test_quick_sweep_writes_its_reports(tmp_path):
         # More samples, less Cycles error.
         assert float(cycles[1]["rrmse"]) < float(cycles[0]["rrmse"])
     merged = tmp_path / "merged"
-    again = subprocess.run([sys.executable, "-m", "addon.accuracy", "--merge", str(out / "rows.json"), "--output", str(merged)],
+    again = subprocess.run([sys.executable, "-m", "tools.accuracy", "--merge", str(out / "rows.json"), "--output", str(merged)],
                            cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert again.returncode == 0, again.stderr[-2000:]
     assert (merged / "accuracy.md").read_text().split("\n", 1)[1] == (out / "accuracy.md").read_text().split("\n", 1)[1]
 
 
 def test_unknown_scene_fails_with_one_line(tmp_path):
-    done = subprocess.run([sys.executable, "-m", "addon.accuracy", "--quick", "--scenes", "nowhere", "--output", str(tmp_path)],
+    done = subprocess.run([sys.executable, "-m", "tools.accuracy", "--quick", "--scenes", "nowhere", "--output", str(tmp_path)],
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 1
     assert done.stderr.strip().splitlines() == ["accuracy failed: ValueError: no sample scene named nowhere"]
@@ -107,7 +106,7 @@ def test_quick_planner_check_records_rows_times_and_decisions(tmp_path):
     they are what the full run measures, docs/accuracy/planner.md)."""
     import json
 
-    done = subprocess.run([sys.executable, "-m", "addon.accuracy", "--planner", "--quick", "--scenes", "cornell_open",
+    done = subprocess.run([sys.executable, "-m", "tools.accuracy", "--planner", "--quick", "--scenes", "cornell_open",
                            "--output", str(tmp_path / "out"), "--cache", str(tmp_path / "cache")],
                           cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]

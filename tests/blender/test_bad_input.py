@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import addon
-from addon.blender import extract, frames, panels, pipeline, writeback
+from addon.blender import extract, frames, marks, panels, pipeline, writeback
 from addon.engine import BakeCancelled
 from blender_testing import snapshot
 from lpv_testing import ROOT
@@ -140,7 +140,7 @@ def assert_bake_works(scene) -> None:
     assert len(evaluated.data.grids) == 13
     for material in ("Floor", "Red"):
         tree = bpy.data.materials[material].node_tree
-        assert tree.nodes[writeback.NODE_PREFIX + "Indirect"].node_tree == group
+        assert tree.nodes[marks.NODE_PREFIX + "Indirect"].node_tree == group
 
 
 # --- 1. the output folder ------------------------------------------------------------------------
@@ -313,7 +313,8 @@ def test_no_opengl_context(tmp_path):
     env = {**os.environ, "LPV_DISABLE_GPU": "1"}
     result = subprocess.run([sys.executable, str(script)], cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stdout + result.stderr
-    out = {line.split(" ", 1)[0]: line.split(" ", 1)[1] for line in result.stdout.splitlines() if line.split(" ", 1)[0] in ("AUTO", "GPU", "UNCHANGED")}
+    pairs = [line.split(" ", 1) for line in result.stdout.splitlines()]
+    out = {pair[0]: pair[1] for pair in pairs if pair[0] in ("AUTO", "GPU", "UNCHANGED")}
     auto = json.loads(out["AUTO"])
     assert auto["backend"] == "cpu"
     assert "fell back to numpy" in auto["reason"] and "LPV_DISABLE_GPU" in auto["reason"]
@@ -376,9 +377,9 @@ def _fail_on_call(monkeypatch, module, name: str, call: int = 1):
 STAGES = {
     "extraction": (extract, "extract", 1),
     "engine": (pipeline, "bake", 1),
-    "material insertion": (writeback, "_insert_into_material", 2),
+    "material insertion": (writeback, "insert_into_material", 2),
     "vdb write": (writeback, "write_vdb", 1),
-    "volume load": (writeback, "_load_volume_data", 1),
+    "volume load": (writeback, "load_volume_data", 1),
 }
 
 

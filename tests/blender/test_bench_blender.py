@@ -1,4 +1,4 @@
-"""`python -m addon.blender.bench --quick` runs and prints its numbers (it asserts nothing about
+"""`python -m tools.bench.blender --quick` runs and prints its numbers (it asserts nothing about
 speed, and neither does this test: it checks that every figure is there, finite and positive)."""
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ def positive(value) -> bool:
 
 def test_blender_bench_quick(tmp_path):
     report_path = tmp_path / "bench.json"
-    cmd = [sys.executable, "-m", "addon.blender.bench", "--quick", "--json", str(report_path)]
+    cmd = [sys.executable, "-m", "tools.bench.blender", "--quick", "--json", str(report_path)]
     done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     out = done.stdout

@@ -1,4 +1,4 @@
-"""The extension zip: built by scripts/build_extension.py (which runs Blender's own validator and
+"""The extension zip: built by tools/build_extension.py (which runs Blender's own validator and
 builder), laid out as Blender expects, and installable into Blender with its bundled wheels.
 
 Blender runs in subprocesses because BLENDER_USER_RESOURCES must be set before bpy is imported,
@@ -90,7 +90,7 @@ def wheel_platforms(wheel_name: str) -> set[str]:
 def extension_zip(tmp_path_factory) -> Path:
     output_dir = tmp_path_factory.mktemp("extension")
     result = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "build_extension.py"), "--output-dir", str(output_dir)],
+        [sys.executable, str(ROOT / "tools" / "build_extension.py"), "--output-dir", str(output_dir)],
         capture_output=True, text=True, timeout=900,
     )
     assert result.returncode == 0, f"build failed:\n{result.stdout}\n{result.stderr}"
@@ -125,6 +125,16 @@ def test_zip_has_the_package_at_its_root(zip_names):
     assert any(name.startswith("engine/") and name.endswith(".py") for name in zip_names - {"engine/__init__.py"})
     assert any(name.startswith("shaders/") and name.endswith(".comp") for name in zip_names)
     assert not any("__pycache__" in name or name.endswith(".pyc") or "tests/" in name for name in zip_names)
+
+
+# What only developers run (tools/: the benchmarks, the accuracy tool, the build scripts, the
+# ray-cast renderer, the main job; and the tests) never goes into the zip.
+DEVELOPER_ONLY = ("bench", "accuracy", "build_", "raycast", "main_job", "tools/", "tests/")
+
+
+def test_zip_ships_no_developer_tools(zip_names):
+    shipped = [name for name in sorted(zip_names) if any(word in name.lower() for word in DEVELOPER_ONLY)]
+    assert not shipped, f"developer-only files in the extension zip: {shipped}"
 
 
 def test_every_shader_is_bundled(zip_names):

@@ -12,9 +12,10 @@ import bpy
 import numpy as np
 import pytest
 
-from addon.blender import frames, writeback
+from addon.blender import frames, nodegroup, writeback
 from addon.engine import BakeCancelled
 from addon.engine.grid import grid_for, make_grid
+from addon.formats import exr
 from blender_testing import render_to_array
 
 SMALL = dict(resolution=10, iterations=6, rsm_size=64)
@@ -43,7 +44,7 @@ def small_scene(build, tmp_path, animated_sun=True):
 def frame_atlases(scene, frame):
     directory = writeback.output_directory(scene)
     names = writeback.frame_file_names(frame, 0)
-    return [writeback.read_exr(os.path.join(directory, names[c])) for c in writeback.COLOURS]
+    return [exr.read_exr(os.path.join(directory, names[c])) for c in writeback.COLOURS]
 
 
 def group():
@@ -72,7 +73,7 @@ def test_animated_sun_gives_one_bake_per_frame(build, tmp_path):
     assert report["summary"] == "3 frames: 3 baked, 0 reused"
     assert [e["action"] for e in report["frames"]] == ["baked"] * 3
     assert scene.frame_current == 2  # restored
-    assert writeback._group_frames(group()) == [1, 2, 3]
+    assert nodegroup.group_frames(group()) == [1, 2, 3]
     atlases = [frame_atlases(scene, f) for f in (1, 2, 3)]
     for a, b in ((0, 1), (1, 2), (0, 2)):
         assert not np.allclose(atlases[a][0], atlases[b][0])
@@ -92,7 +93,7 @@ def test_static_scene_bakes_once_and_reuses(build, tmp_path):
     report = frames.bake_frames(scene, [1, 2, 3])
     assert report["summary"] == "3 frames: 1 baked, 2 reused"
     assert [(e["action"], e.get("from_frame")) for e in report["frames"]] == [("baked", None), ("reused", 1), ("reused", 1)]
-    assert writeback._group_frames(group()) == [1, 2, 3]
+    assert nodegroup.group_frames(group()) == [1, 2, 3]
     first = frame_atlases(scene, 1)
     for frame in (2, 3):
         for a, b in zip(first, frame_atlases(scene, frame)):
@@ -115,7 +116,7 @@ def test_moving_object_keeps_one_grid(build, tmp_path):
     report = frames.bake_frames(scene, [1, 2, 3])
     assert [(e["action"], e.get("from_frame")) for e in report["frames"]] == [("baked", None), ("baked", None), ("reused", 2)]
     assert report["summary"] == "3 frames: 2 baked, 1 reused"
-    assert writeback._group_frames(group()) == [1, 2, 3]  # writeback restarts the list on a new grid
+    assert nodegroup.group_frames(group()) == [1, 2, 3]  # writeback restarts the list on a new grid
     # The grid is the engine's auto grid of the union of the frames' boxes: x from -2 to 3.
     union = (np.array([-2.0, -2.0, 0.0]), np.array([3.0, 2.0, 1.0]))
     expected = grid_for(union, None, SMALL["resolution"])
@@ -124,16 +125,6 @@ def test_moving_object_keeps_one_grid(build, tmp_path):
     np.testing.assert_allclose(grid.origin, expected.origin, atol=1e-5)
     assert grid.cell_size == pytest.approx(expected.cell_size, rel=1e-6)
     assert list(group()["lpv_dims"]) == list(expected.dims)
-
-
-def test_auto_grid_bounds_reproduce_the_engine_grid():
-    for lower, upper, resolution in (((0, 0, 0), (4, 2, 1), 10), ((-1, -3, 2), (1.3, 0.2, 2.0), 7), ((0, 0, 0), (1, 2, 3), (4, 5, 6))):
-        lower, upper = np.array(lower, float), np.array(upper, float)
-        auto = grid_for((lower, upper), None, resolution)
-        explicit = make_grid(*frames.auto_grid_bounds(lower, upper, resolution), resolution)
-        assert explicit.dims == auto.dims
-        np.testing.assert_allclose(explicit.origin, auto.origin, atol=1e-12)
-        assert explicit.cell_size == pytest.approx(auto.cell_size, rel=1e-12)
 
 
 def test_cancel_between_frames_keeps_whole_frames(build, tmp_path):
@@ -145,7 +136,7 @@ def test_cancel_between_frames_keeps_whole_frames(build, tmp_path):
             pass
     assert [e["frame"] for e in done] == [1]
     assert not frames.baking()
-    assert writeback._group_frames(group()) == [1]
+    assert nodegroup.group_frames(group()) == [1]
     assert scene.frame_current == 1
     assert json.loads(scene.lpv.last_report)["summary"].startswith("3 frames: 1 baked")
 
@@ -178,7 +169,7 @@ def test_bake_on_render_renders_the_frames_light(build, tmp_path):
         scene.lpv.bake_on_render = True
         on_render, _ = render_to_array(scene, "CYCLES", str(tmp_path / "on_render.exr"))
         assert on_render.sum() > plain.sum() + 1e-3  # the bounce light is in this render
-        assert writeback._group_frames(group()) == [2]
+        assert nodegroup.group_frames(group()) == [2]
         baked_on_render = frame_atlases(scene, 2)
         scene.lpv.bake_on_render = False
 
@@ -198,14 +189,14 @@ def test_bake_on_render_renders_the_frames_light(build, tmp_path):
         assert manual.max() > 0.0
         frames.bake_frames(scene, [1])  # frame 1's light is different light
         scene.frame_set(2)
-        assert writeback._group_frames(group()) == [1, 2]
+        assert nodegroup.group_frames(group()) == [1, 2]
 
         # An animation render bakes every frame before it renders it.
         scene.lpv.bake_on_render = True
         scene.render.filepath = str(tmp_path / "anim_")
         scene.render.image_settings.file_format = "PNG"
         bpy.ops.render.render(animation=True)
-        assert writeback._group_frames(group()) == [1, 2, 3]
+        assert nodegroup.group_frames(group()) == [1, 2, 3]
         assert sorted(frames.stored_keys(scene)) == [1, 2, 3]
     finally:
         frames.unregister()

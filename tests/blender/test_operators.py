@@ -73,7 +73,6 @@ def test_scripting_api_runs_the_same_bake_with_overrides(sample):
 
 
 def test_errors_are_one_line_and_change_nothing(sample):
-    scene = sample
     for light in [o for o in bpy.data.objects if o.type == "LIGHT"]:
         bpy.data.objects.remove(light)
     materials_before = {m.name: len(m.node_tree.nodes) for m in bpy.data.materials if m.node_tree}

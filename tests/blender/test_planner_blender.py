@@ -16,9 +16,10 @@ import pytest
 from mathutils import Vector
 
 import addon
-from addon.blender import frames, panels, preview, writeback
+from addon.blender import frames, nodegroup, panels, preview, writeback
 from addon.engine.scene import SceneError
 from addon.engine.settings import AUTO, PLANNED, PRESETS
+from addon.formats import exr
 from blender_testing import snapshot
 
 RESOLUTION = 8
@@ -52,7 +53,7 @@ def add_camera(scene, location=(0.0, -8.0, 3.0), rotation=(70.0, 0.0, 0.0)):
 def frame_atlases(scene, frame):
     directory = writeback.output_directory(scene)
     names = writeback.frame_file_names(frame, 0)
-    return [writeback.read_exr(os.path.join(directory, names[c])) for c in writeback.COLOURS]
+    return [exr.read_exr(os.path.join(directory, names[c])) for c in writeback.COLOURS]
 
 
 def actions(report):
@@ -301,7 +302,7 @@ def test_only_the_camera_moves_bakes_once(build, tmp_path, limit_to_camera):
         camera.keyframe_insert("location", frame=frame)
     report = frames.bake_frames(scene, [1, 2, 3])
     assert [(e["action"], e.get("from_frame")) for e in report["frames"]] == [("baked", None), ("reused", 1), ("reused", 1)]
-    assert writeback._group_frames(bpy.data.node_groups[writeback.NODE_GROUP_NAME]) == [1, 2, 3]
+    assert nodegroup.group_frames(bpy.data.node_groups[writeback.NODE_GROUP_NAME]) == [1, 2, 3]
 
 
 def rotating_sun(scene):
@@ -328,9 +329,9 @@ def test_a_moving_sun_reuses_the_geometry_volume(build, tmp_path):
     report = frames.bake_frames(scene, [1, 2, 3])
     reused = [e["reused_stages"] for e in report["frames"]]
     assert reused[0] == []  # an empty cache
-    assert all("geometry" in r and "volume" not in r and "light" not in r for r in reused[1:]), reused
-    assert "geometry" in report["reused"]  # the last frame's own stats, shown in the panel
-    assert any("From the stage cache: " in text and "geometry" in text for text, _ in panels.last_report_lines(scene.lpv.last_report))
+    assert all("occlusion" in r and "volume" not in r and "light" not in r for r in reused[1:]), reused
+    assert "occlusion" in report["reused"]  # the last frame's own stats, shown in the panel
+    assert any("From the stage cache: " in text and "occlusion" in text for text, _ in panels.last_report_lines(scene.lpv.last_report))
 
 
 def keyed_block(start_moving_at=None):
@@ -362,7 +363,7 @@ def test_an_object_that_starts_moving_rebakes_from_that_frame_on(build, tmp_path
         for a, b in zip(atlases, frame_atlases(scene, frame)):
             np.testing.assert_array_equal(a, b)
     assert not np.array_equal(frame_atlases(scene, 1)[0], frame_atlases(scene, 5)[0])
-    assert writeback._group_frames(bpy.data.node_groups[writeback.NODE_GROUP_NAME]) == [1, 2, 3, 4, 5]
+    assert nodegroup.group_frames(bpy.data.node_groups[writeback.NODE_GROUP_NAME]) == [1, 2, 3, 4, 5]
 
 
 def test_a_later_session_gets_the_volumes_from_the_disk_cache(build, tmp_path):
@@ -412,7 +413,7 @@ def test_frames_with_nothing_to_bake_are_black_and_the_sequence_goes_on(build, t
     assert report["summary"] == "4 frames: 1 baked, 1 reused, 2 with nothing to bake"
     warnings = [w for w in report["warnings"] if w.startswith("nothing to bake")]
     assert len(warnings) == 2 and "frame 3 " in warnings[0] and "frame 4 " in warnings[1]
-    assert writeback._group_frames(bpy.data.node_groups[writeback.NODE_GROUP_NAME]) == [1, 2, 3, 4]
+    assert nodegroup.group_frames(bpy.data.node_groups[writeback.NODE_GROUP_NAME]) == [1, 2, 3, 4]
     for frame in (3, 4):
         assert all(np.all(atlas[..., :3] == 0.0) for atlas in frame_atlases(scene, frame))
     assert np.any(frame_atlases(scene, 1)[0][..., :3] > 0.0)

@@ -197,7 +197,8 @@ def test_light_changes_that_mark_the_scene_dirty(sample):
         lambda: setattr(bpy.data.lights["Sun"], "color", (1.0, 0.5, 0.5)),
         lambda: setattr(bpy.data.objects["Red"], "location", (0.1, 0.0, 0.0)),
         lambda: bpy.data.objects["Green"].data.vertices[0].co.__setitem__(2, 0.3),
-        lambda: bpy.data.materials["White"].node_tree.nodes["Principled BSDF"].inputs["Base Color"].__setattr__("default_value", (0.2, 0.3, 0.4, 1.0)),
+        lambda: bpy.data.materials["White"].node_tree.nodes["Principled BSDF"].inputs["Base Color"].__setattr__(
+            "default_value", (0.2, 0.3, 0.4, 1.0)),
     ]
     for change in changes:
         change()
@@ -328,7 +329,7 @@ def test_a_failure_inside_the_write_back_leaves_the_file_as_it_was(sample, monke
     def broken(*args, **kwargs):
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(writeback, "_build_node_group", broken)
+    monkeypatch.setattr(writeback, "build_node_group", broken)
     rotate_sun()
     update()
     drain()  # does not raise

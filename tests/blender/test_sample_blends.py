@@ -1,4 +1,4 @@
-"""sample_scenes/build_blend.py: every sample scene becomes a small .blend that, reopened, holds
+"""tools/build_sample_blends.py: every sample scene becomes a small .blend that, reopened, holds
 the same triangles, albedos, sun, camera and bake bounds as procedural.py."""
 
 from __future__ import annotations
@@ -24,10 +24,10 @@ BOUNDS_OBJECT_NAME = "LPV Bounds"
 def blend_dir(tmp_path_factory) -> Path:
     output_dir = tmp_path_factory.mktemp("blends")
     result = subprocess.run(
-        [sys.executable, str(ROOT / "sample_scenes" / "build_blend.py"), "--output-dir", str(output_dir)],
-        capture_output=True, text=True, timeout=600,
+        [sys.executable, "-m", "tools.build_sample_blends", "--output-dir", str(output_dir)],
+        cwd=ROOT, capture_output=True, text=True, timeout=600,
     )
-    assert result.returncode == 0, f"build_blend failed:\n{result.stdout}\n{result.stderr}"
+    assert result.returncode == 0, f"build_sample_blends failed:\n{result.stdout}\n{result.stderr}"
     return output_dir
 
 

@@ -1,7 +1,8 @@
 """Write-back into Blender: EXR atlases, the "LPV Indirect" node group, material insertion, the
 Volume object, clear() and the all-or-nothing behaviour, for single volumes and cascaded ones. The
 key tests render the node group in Cycles and EEVEE and compare it with LightVolume.irradiance at
-the same points."""
+the same points. The bpy-free file formats (atlas, EXR, names, sidecar, VDB bytes) are tested
+without Blender in tests/test_formats.py."""
 
 from __future__ import annotations
 
@@ -16,9 +17,10 @@ import numpy as np
 import pytest
 from mathutils import Vector  # ships with bpy
 
-from addon.blender import frames, properties, writeback
-from addon.engine import LightVolume, lookup, sh
+from addon.blender import frames, marks, nodegroup, properties, writeback
+from addon.engine import LightVolume, lookup, planner, sh
 from addon.engine.grid import Grid, make_grid
+from addon.formats import atlas, exr, frame_files, vdb
 from blender_testing import render_to_array, snapshot
 
 # nx != ny != nz, several z slices, an origin off the integers.
@@ -145,27 +147,10 @@ def insertion_scene():
 # --- files -----------------------------------------------------------------------------------
 
 
-def test_atlas_round_trip_and_gutters():
-    volume = smooth_volume()
-    layout = writeback.AtlasLayout.for_grid(volume.grid)
-    radiance = writeback.radiance_sh(volume)
-    atlases = writeback.atlas_from_volume(radiance, layout)
-    assert atlases[0].shape == (layout.height, layout.width, 4)
-    np.testing.assert_array_equal(writeback.volume_from_atlas(atlases, layout), radiance)
-    # Every gutter texel repeats its tile's nearest edge texel.
-    for z in range(layout.nz):
-        x0, y0 = layout.tile_corner(z)
-        tile = atlases[1][y0 : y0 + layout.tile_height, x0 : x0 + layout.tile_width]
-        np.testing.assert_array_equal(tile[0, 1:-1], tile[1, 1:-1])
-        np.testing.assert_array_equal(tile[-1, 1:-1], tile[-2, 1:-1])
-        np.testing.assert_array_equal(tile[:, 0], tile[:, 1])
-        np.testing.assert_array_equal(tile[:, -1], tile[:, -2])
-
-
 def test_exr_files_load_as_rgba_float_images(scene):
     volume = smooth_volume()
     report = writeback.write_back(scene, volume, 7, [])
-    layout = writeback.AtlasLayout.for_grid(volume.grid)
+    layout = atlas.AtlasLayout.for_grid(volume.grid)
     assert [os.path.basename(p) for p in report["files"]["exr"]] == ["lpv_r_0007.exr", "lpv_g_0007.exr", "lpv_b_0007.exr"]
     assert not [name for name in os.listdir(report["output_dir"]) if name.endswith((".tmp", ".old"))]
 
@@ -185,7 +170,7 @@ def test_exr_files_load_as_rgba_float_images(scene):
         still.pixels.foreach_get(pixels)
         atlases.append(pixels.reshape(layout.height, layout.width, 4))
         bpy.data.images.remove(still)
-    np.testing.assert_allclose(writeback.volume_from_atlas(atlases, layout), writeback.radiance_sh(volume), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(atlas.volume_from_atlas(atlases, layout), atlas.radiance_sh(volume), rtol=1e-6, atol=1e-7)
 
     group = bpy.data.node_groups[writeback.NODE_GROUP_NAME]
     textures = [n for n in group.nodes if n.bl_idname == "ShaderNodeTexImage"]
@@ -200,7 +185,7 @@ def test_exr_files_load_as_rgba_float_images(scene):
 def _evaluated_file_frame(scene, frame: int, node: str = "Lower R 00") -> int:
     scene.frame_set(frame)
     group = bpy.data.node_groups[writeback.NODE_GROUP_NAME].evaluated_get(bpy.context.evaluated_depsgraph_get())
-    return group.nodes[writeback.NODE_PREFIX + node].image_user.frame_current
+    return group.nodes[marks.NODE_PREFIX + node].image_user.frame_current
 
 
 def test_image_sequence_follows_frames(scene):
@@ -332,7 +317,7 @@ def test_a_rebake_on_the_same_grid_keeps_the_node_group_and_shows_the_new_light(
     second = writeback.write_back(scene, second_volume, 1, [])
     assert second["node_group_reused"] is True
     assert bpy.data.node_groups[writeback.NODE_GROUP_NAME].as_pointer() == group.as_pointer()
-    assert len([g for g in bpy.data.node_groups if writeback._is_ours(g)]) == 1
+    assert len([g for g in bpy.data.node_groups if marks.is_ours(g)]) == 1
     material = _emission_material("Irradiance Only", group)
     build_render_scene(scene, lambda index: material)
     rendered, _ = render_to_array(scene, "CYCLES", str(tmp_path / "render.exr"))
@@ -348,14 +333,14 @@ def test_a_rebake_on_the_same_grid_keeps_the_node_group_and_shows_the_new_light(
 def test_write_volume_false_keeps_the_vdb_and_volume_object(scene):
     first = writeback.write_back(scene, smooth_volume(seed=0), 1, [])
     data = bpy.data.objects[writeback.VOLUME_OBJECT_NAME].data
-    exr_before = writeback.read_exr(first["files"]["exr"][0])
+    exr_before = exr.read_exr(first["files"]["exr"][0])
     vdbs = sorted(os.listdir(first["output_dir"]))
     quick = writeback.write_back(scene, smooth_volume(seed=5, scale=0.3), 1, [], write_volume=False)
     assert quick["volume_written"] is False and quick["files"]["vdb"] is None
     assert sorted(os.listdir(first["output_dir"])) == vdbs  # no file added, none renamed
     assert bpy.data.objects[writeback.VOLUME_OBJECT_NAME].data.as_pointer() == data.as_pointer()
     assert quick["files"]["exr"][0] == first["files"]["exr"][0]  # the images show the new light
-    assert not np.allclose(writeback.read_exr(quick["files"]["exr"][0]), exr_before)
+    assert not np.allclose(exr.read_exr(quick["files"]["exr"][0]), exr_before)
     assert writeback.write_back(scene, smooth_volume(seed=5), 1, [])["volume_written"] is True
 
 
@@ -385,7 +370,7 @@ def test_inserted_material_adds_albedo_irradiance_over_pi(scene, tmp_path):
 
 
 def _inserted_nodes(material) -> list[str]:
-    return sorted(n.name for n in material.node_tree.nodes if n.get(writeback.MARKER))
+    return sorted(n.name for n in material.node_tree.nodes if n.get(marks.MARKER))
 
 
 def test_insertion_and_clear_restore_everything(scene):
@@ -397,17 +382,17 @@ def test_insertion_and_clear_restore_everything(scene):
 
     plain = bpy.data.materials["Plain"].node_tree
     surface_source = plain.nodes["Material Output"].inputs["Surface"].links[0].from_node
-    assert surface_source.name.startswith(writeback.NODE_PREFIX) and surface_source.bl_idname == "ShaderNodeAddShader"
-    assert tuple(plain.nodes[writeback.NODE_PREFIX + "Albedo"].outputs[0].default_value) == pytest.approx((0.2, 0.5, 0.7, 1.0))
+    assert surface_source.name.startswith(marks.NODE_PREFIX) and surface_source.bl_idname == "ShaderNodeAddShader"
+    assert tuple(plain.nodes[marks.NODE_PREFIX + "Albedo"].outputs[0].default_value) == pytest.approx((0.2, 0.5, 0.7, 1.0))
     textured = bpy.data.materials["Textured"].node_tree
-    multiply = textured.nodes[writeback.NODE_PREFIX + "Albedo x Irradiance"]
-    assert {l.from_node.name for l in textured.links if l.to_node == multiply} == {"Checker Texture", writeback.NODE_PREFIX + "Indirect"}
-    group_node = textured.nodes[writeback.NODE_PREFIX + "Indirect"]
+    multiply = textured.nodes[marks.NODE_PREFIX + "Albedo x Irradiance"]
+    assert {l.from_node.name for l in textured.links if l.to_node == multiply} == {"Checker Texture", marks.NODE_PREFIX + "Indirect"}
+    group_node = textured.nodes[marks.NODE_PREFIX + "Indirect"]
     assert group_node.inputs["Normal"].links[0].from_node.name == "Bump"
     mixed = bpy.data.materials["Mixed"].node_tree
-    albedo = mixed.nodes[writeback.NODE_PREFIX + "Albedo"].outputs[0].default_value
+    albedo = mixed.nodes[marks.NODE_PREFIX + "Albedo"].outputs[0].default_value
     assert tuple(albedo) == pytest.approx((0.9, 0.1, 0.3, 1.0))
-    assert json.loads(bpy.data.materials["Mixed"][writeback.MARKER])["outputs"][0]["from_node"] == "Mix Shader"
+    assert json.loads(bpy.data.materials["Mixed"][marks.MARKER])["outputs"][0]["from_node"] == "Mix Shader"
     # The baked light is seen, never sampled as a light by Cycles (it would light other surfaces).
     assert all(bpy.data.materials[m].cycles.emission_sampling == "NONE" for m in report["materials"])
 
@@ -430,8 +415,8 @@ class InjectedFailure(Exception):
     pass
 
 
-def _fail_on_call(monkeypatch, name: str, call: int):
-    original = getattr(writeback, name)
+def _fail_on_call(monkeypatch, module, name: str, call: int):
+    original = getattr(module, name)
     calls = []
 
     def failing(*args, **kwargs):
@@ -440,29 +425,30 @@ def _fail_on_call(monkeypatch, name: str, call: int):
             raise InjectedFailure(name)
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(writeback, name, failing)
+    monkeypatch.setattr(module, name, failing)
 
 
-# (levels of the failing write-back, the function that fails, on which call). Cascaded volumes
-# fail in a coarser level's atlas, its sidecar entry, its image and its part of the node group.
+# (levels of the failing write-back, the module and function that fails, on which call). Cascaded
+# volumes fail in a coarser level's atlas, its sidecar entry, its image and its part of the node
+# group.
 FAILURES = [
-    (1, "_insert_into_material", 2),
-    (1, "_load_volume_data", 1),
-    (1, "write_vdb", 1),
-    (2, "write_exr", 5),  # level 1's green atlas
-    (3, "write_exr", 9),  # level 2's blue atlas, the last one
-    (2, "write_levels_file", 1),
-    (2, "_load_image", 6),  # level 1's blue image
-    (3, "_level_irradiance", 3),  # level 2's sub-tree of the node group
-    (3, "_cascade_weight", 2),  # level 1's blend weight
-    (2, "_insert_into_material", 2),
-    (3, "_load_volume_data", 1),
+    (1, writeback, "insert_into_material", 2),
+    (1, writeback, "load_volume_data", 1),
+    (1, writeback, "write_vdb", 1),
+    (2, writeback, "write_exr", 5),  # level 1's green atlas
+    (3, writeback, "write_exr", 9),  # level 2's blue atlas, the last one
+    (2, writeback, "write_levels_file", 1),
+    (2, writeback, "load_image", 6),  # level 1's blue image
+    (3, nodegroup, "_level_irradiance", 3),  # level 2's sub-tree of the node group
+    (3, nodegroup, "_cascade_weight", 2),  # level 1's blend weight
+    (2, writeback, "insert_into_material", 2),
+    (3, writeback, "load_volume_data", 1),
 ]
 GROUP_BUILDING = {"_level_irradiance", "_cascade_weight"}  # not called when the group is kept
 
 
-@pytest.mark.parametrize("levels, failing, call", FAILURES, ids=[f"{n}-levels-{f}-{c}" for n, f, c in FAILURES])
-def test_failure_leaves_everything_as_it_was(scene, monkeypatch, levels, failing, call):
+@pytest.mark.parametrize("levels, module, failing, call", FAILURES, ids=[f"{n}-levels-{f}-{c}" for n, _, f, c in FAILURES])
+def test_failure_leaves_everything_as_it_was(scene, monkeypatch, levels, module, failing, call):
     """With nothing baked, after a bake with as many levels and after one with another number of
     levels: the failed write-back leaves every file and datablock as it was."""
     names = insertion_scene()
@@ -474,7 +460,7 @@ def test_failure_leaves_everything_as_it_was(scene, monkeypatch, levels, failing
                 continue  # the same grids keep the node group: nothing is built that could fail
         before = snapshot(directory)
         with monkeypatch.context() as patch:
-            _fail_on_call(patch, failing, call)
+            _fail_on_call(patch, module, failing, call)
             with pytest.raises(InjectedFailure):
                 writeback.write_back(scene, volume_with_levels(levels, seed=5), 1, names)
         assert snapshot(directory) == before, f"after a bake with {earlier} levels"
@@ -511,7 +497,7 @@ def _vdb_metadata(openvdb, path: str, name: str) -> dict:
 # 130 > 128 cells along x: two 4-level VDB nodes; 5 and 9: leaves only partly inside the grid.
 @pytest.mark.parametrize("dims", [(8, 16, 8), (130, 5, 9)])
 def test_vdb_file_holds_the_radiance_sh(scene, tmp_path, dims):
-    """The VDB file (writeback._VdbWriter, not openvdb.write) read back with Blender's bundled
+    """The VDB file (formats.vdb.VdbWriter, not openvdb.write) read back with Blender's bundled
     openvdb: every grid holds its colour and SH coefficient of the radiance SH at voxel (i, j, k)
     = cell (i, j, k) bit for bit, 'density' the luminance of L00 * Y00, and a grid has the
     topology, transform and metadata that openvdb.write gives the same values (compression
@@ -520,19 +506,19 @@ def test_vdb_file_holds_the_radiance_sh(scene, tmp_path, dims):
     volume = smooth_volume(grid)
     report = writeback.write_back(scene, volume, 1, [])
     path = report["files"]["vdb"]
-    radiance = writeback.radiance_sh(volume)
-    openvdb = writeback._import_openvdb()
+    radiance = atlas.radiance_sh(volume)
+    openvdb = writeback.import_openvdb()
     grids = {g.name: g for g in openvdb.readAll(path)[0]}
     assert sorted(grids) == sorted(report["vdb_grids"]) and len(grids) == 13
 
     expected = {f"{colour}_{coefficient}": radiance[c, k] for c, colour in enumerate(writeback.COLOURS)
-                for k, coefficient in enumerate(writeback.SH_GRID_NAMES)}
+                for k, coefficient in enumerate(vdb.SH_GRID_NAMES)}
     for name, values in expected.items():
         read = np.full(dims, np.nan, dtype=np.float32)  # [x, y, z]
         grids[name].copyToArray(read)
         np.testing.assert_array_equal(read, values.transpose(2, 1, 0), err_msg=name)
         assert grids[name].activeVoxelCount() == volume.grid.cell_count
-    density = sum(w * sh.Y00 * radiance[c, 0].astype(np.float64) for c, w in enumerate(writeback.REC709_LUMINANCE))
+    density = sum(w * sh.Y00 * radiance[c, 0].astype(np.float64) for c, w in enumerate(vdb.REC709_LUMINANCE))
     read = np.full(dims, np.nan, dtype=np.float32)
     grids["density"].copyToArray(read)
     np.testing.assert_allclose(read, density.transpose(2, 1, 0), rtol=1e-6)
@@ -581,7 +567,7 @@ def test_cascaded_node_group_irradiance_matches_engine(scene, tmp_path, engine, 
     assert report["levels"] == count and len(report["files"]["exr_levels"]) == count
     group = bpy.data.node_groups[writeback.NODE_GROUP_NAME]
     assert group["lpv_level_count"] == count
-    assert all(writeback.same_grid(a, b.grid) for a, b in zip(writeback.group_grids(group), volume.levels))
+    assert all(nodegroup.same_grid(a, b.grid) for a, b in zip(nodegroup.group_grids(group), volume.levels))
     material = _emission_material("Irradiance Only", group)
     build_render_scene(scene, lambda index: material)
     rendered, seconds = render_to_array(scene, engine, str(tmp_path / f"render_{engine}_{count}.exr"))
@@ -623,7 +609,7 @@ def test_a_cascaded_rebake_keeps_the_node_group_and_shows_every_levels_new_light
 
 
 def _our_images() -> list[str]:
-    return sorted(i.name for i in bpy.data.images if writeback._is_ours(i))
+    return sorted(i.name for i in bpy.data.images if marks.is_ours(i))
 
 
 def _level_image_names(count: int) -> list[str]:
@@ -650,23 +636,23 @@ def test_levels_replace_cleanly_and_clear_removes_every_level(scene):
         textures = [n for n in group.nodes if n.bl_idname == "ShaderNodeTexImage"]
         assert len(textures) == 24 * count
         assert sorted({n.image.name for n in textures}) == _level_image_names(count)
-        assert group["lpv_level_count"] == count and len(writeback.group_grids(group)) == count
+        assert group["lpv_level_count"] == count and len(nodegroup.group_grids(group)) == count
         for k in range(count):
-            for colour, path in writeback.level_file_names(frame, k).items():
+            for colour, path in frame_files.level_file_names(frame, k).items():
                 image = bpy.data.images[writeback.image_name(colour, k)]
                 assert image[writeback.LEVEL_PROPERTY] == k and image.users > 0
                 assert bpy.path.abspath(image.filepath) == os.path.join(directory, path)
         # The frame's atlases are its levels' (deeper levels of an earlier bake of it are gone).
         on_disk = {n for n in os.listdir(directory) if n.endswith(f"_{frame:04d}.exr")}
-        assert on_disk == {name for k in range(count) for name in writeback.level_file_names(frame, k).values()}
-        assert len(writeback.frame_levels(directory, frame)) == count
+        assert on_disk == {name for k in range(count) for name in frame_files.level_file_names(frame, k).values()}
+        assert len(frame_files.frame_levels(directory, frame)) == count
         if sequence == [2, 3]:  # every level's images follow the sequence
             assert [_evaluated_file_frame(scene, f, "L1 Lower G 11") for f in (2, 3, 9)] == [2, 3, 3]
     assert {m: _inserted_nodes(bpy.data.materials[m]) for m in inserted} == inserted
     cleared = writeback.clear(scene)
     assert sorted(cleared["images"]) == _level_image_names(3)
     assert snapshot() == before
-    assert not [i for i in bpy.data.images if writeback._is_ours(i) or i.name.startswith("LPV")]
+    assert not [i for i in bpy.data.images if marks.is_ours(i) or i.name.startswith("LPV")]
 
 
 def _frames_scene(scene):
@@ -691,7 +677,7 @@ def test_frames_read_back_a_cascaded_frame_with_every_level(scene, monkeypatch):
     baked = []
 
     def cascaded_engine(job, progress=None, should_cancel=None):
-        grids = frames.engine_levels(job.settings, job.extraction.scene)
+        grids = job.layout.levels if job.layout is not None else planner.volume_layout(job.extraction.scene, job.settings).levels
         assert len(grids) == 3
         volume = volume_on(grids, seed=len(baked))
         baked.append(volume)
@@ -707,19 +693,19 @@ def test_frames_read_back_a_cascaded_frame_with_every_level(scene, monkeypatch):
     assert [(e["action"], e.get("from_frame")) for e in later["frames"]] == [("reused", 1)] and len(baked) == 1
     assert later["write_back"]["levels"] == 3
     directory = writeback.output_directory(scene)
-    one, two = writeback.frame_levels(directory, 1), writeback.frame_levels(directory, 2)
+    one, two = frame_files.frame_levels(directory, 1), frame_files.frame_levels(directory, 2)
     assert len(one) == len(two) == 3
     for a, b in zip(one, two):
-        assert writeback.same_grid(a.grid, b.grid)
-        np.testing.assert_allclose(writeback.read_level_radiance(b), writeback.read_level_radiance(a), rtol=1e-6, atol=1e-12)
+        assert nodegroup.same_grid(a.grid, b.grid)
+        np.testing.assert_allclose(frame_files.read_level_radiance(b), frame_files.read_level_radiance(a), rtol=1e-6, atol=1e-12)
 
     # The read-back volume itself: every level's grid and SH.
     run = frames.BakeRun(scene, [2], three)
     job = run._prepare_frame(2)
     back = run._read_back(1, job)
-    assert len(back.levels) == 3 and back.stats["levels"] == 3
+    assert len(back.levels) == 3 and len(back.stats["levels"]) == 3
     for read, written in zip(back.levels, baked[0].levels):
-        assert writeback.same_grid(read.grid, written.grid)
+        assert nodegroup.same_grid(read.grid, written.grid)
         np.testing.assert_allclose(read.intensity_sh, written.intensity_sh, rtol=1e-5, atol=1e-12)
     # Files on other grids than the settings bake (another resolution, or one level) are not taken.
     for other in ({"resolution": 10}, {"cascades": 1}, {"cascades": 2}):

@@ -1,6 +1,8 @@
 """Build the sample scenes of procedural.py as .blend files, with Blender as a Python module.
 
-    .venv/bin/python sample_scenes/build_blend.py [--output-dir sample_scenes/] [--scene NAME]
+    .venv/bin/python -m tools.build_sample_blends [--output-dir sample_scenes/] [--scene NAME]
+
+(from the repository root)
 
 Each <name>.blend holds the scene as the engine sees it, so that baking it in Blender and baking
 procedural.py's geometry directly give the same light volume:
@@ -24,15 +26,14 @@ import math
 import sys
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO_ROOT))  # run as a script from anywhere: the packages live at the root
+import bpy
+import numpy as np
+from mathutils import Matrix, Vector
 
-import bpy  # noqa: E402
-import numpy as np  # noqa: E402
-from mathutils import Matrix, Vector  # noqa: E402
+from sample_scenes import procedural
+from sample_scenes.procedural import Camera, SampleScene
 
-from sample_scenes import procedural  # noqa: E402
-from sample_scenes.procedural import Camera, SampleScene  # noqa: E402
+SAMPLE_SCENES = Path(__file__).resolve().parents[1] / "sample_scenes"  # where the .blend files live
 
 BOUNDS_OBJECT_NAME = "LPV Bounds"
 SUN_ANGULAR_DIAMETER = math.radians(0.53)  # the real sun's; small, so shadows stay crisp
@@ -168,7 +169,7 @@ def build_blend(sample: SampleScene, path: Path) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--output-dir", type=Path, default=Path(__file__).resolve().parent)
+    parser.add_argument("--output-dir", type=Path, default=SAMPLE_SCENES)
     parser.add_argument("--scene", choices=sorted(procedural.SCENES), action="append", help="default: all")
     args = parser.parse_args(argv)
     too_large = []
@@ -179,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         if size >= MAX_FILE_BYTES:
             too_large.append(name)
     if too_large:
-        print(f"build_blend: over {MAX_FILE_BYTES // 2**20} MB: {', '.join(too_large)}", file=sys.stderr)
+        print(f"build_sample_blends: over {MAX_FILE_BYTES // 2**20} MB: {', '.join(too_large)}", file=sys.stderr)
         return 1
     return 0
 

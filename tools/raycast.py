@@ -2,7 +2,7 @@
 diffuse shading with an indirect term from the light volume. Vectorised over rays x triangles in
 chunks (no per-pixel Python), so a 320 x 240 image of a few hundred triangles takes about a second.
 
-Shading is Lambertian, in the units of DESIGN.md: irradiance E in W/m^2, outgoing radiance
+Shading is Lambertian, in the engine's units (docs/physics.md): irradiance E in W/m^2, outgoing radiance
 L = albedo * E / pi in W/(m^2 sr).
 """
 
@@ -18,8 +18,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from addon.engine import SceneData  # noqa: E402
-
-from .procedural import Camera  # noqa: E402
+from sample_scenes.procedural import Camera  # noqa: E402
 
 # Rays x triangles per chunk: about eight float64 arrays of this many elements are alive at once,
 # so 2^21 bounds the working memory near 130 MB.

@@ -1,8 +1,8 @@
 """The GPU propagation kernels against the memory-bandwidth limit. It prints numbers and asserts
 nothing.
 
-    python -m addon.engine.bench_kernels [--grids 64,128] [--kernels buffer,tiled,buffer-half,tiled-half]
-                                         [--iterations 8] [--repeats 5] [--peak-gbps X] [--json PATH]
+    python -m tools.bench.kernels [--grids 64,128] [--kernels buffer,tiled,buffer-half,tiled-half]
+                                  [--iterations 8] [--repeats 5] [--peak-gbps X] [--json PATH]
 
 For every grid and kernel (propagate.GPU_KERNELS: the same maths, read from the storage buffer or
 from shared-memory tiles, with float32 or 16-bit states between steps) it times `iterations` steps
@@ -10,14 +10,14 @@ of a real bake's light (the engine benchmark's sunlit room, RSM 512^2, occlusion
 re-emission), one ctx.finish after the last step, and reports:
 - ms per step (wall clock, and the GPU's own time from a timer query where the driver has one) and
   cells x steps per second;
-- GB/s against the traffic model (bench.step_traffic: the bytes a step must move with ideal caching);
+- GB/s against the traffic model (tools.bench.engine.step_traffic: the bytes a step must move with ideal caching);
 - that as a fraction of the device's copy bandwidth, measured in the same run (a buffer-to-buffer
   copy of >= 256 MB: 2 bytes moved per byte copied), and of the nominal DRAM bandwidth where the
   card is known (NOMINAL_DRAM_GBPS) or given with --peak-gbps;
 - how far each kernel's accumulated volume is from the 'buffer' kernel's (the 16-bit error).
 
 On Mesa llvmpipe the "device" is this machine's CPU cores, and propagation there is bound by
-arithmetic, not memory: the fractions mean something on a real GPU (scripts/gpu_bench.sh).
+arithmetic, not memory: the fractions mean something on a real GPU (tools/gpu_bench.sh).
 """
 
 from __future__ import annotations
@@ -29,12 +29,22 @@ import time
 
 import numpy as np
 
-from . import propagate
-from .backends import GpuBackend
-from .bench import (FLOAT32, OCCLUSION, REEMISSION, bench_scene, bytes_per_cell_step, finish_report, load_average,
-                    cpu_model, run_geometry, run_rsm)
-from .gl import get_gpu
-from .grid import make_grid
+from addon.engine import propagate
+from addon.engine.backends import GpuBackend
+from addon.engine.gl import get_gpu
+from addon.engine.grid import make_grid
+from tools.bench.engine import (
+    FLOAT32,
+    OCCLUSION,
+    REEMISSION,
+    bench_scene,
+    bytes_per_cell_step,
+    cpu_model,
+    finish_report,
+    load_average,
+    run_geometry,
+    run_rsm,
+)
 
 # Nominal DRAM bandwidth (GB/s, 1e9 B/s) of cards this project has been lent, by a substring of
 # GL_RENDERER, from NVIDIA's data sheets: H100 SXM5 80 GB HBM3 3.35 TB/s, H100 PCIe 2.0 TB/s,
@@ -123,7 +133,7 @@ def relative_difference(a: np.ndarray, reference: np.ndarray) -> float:
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m addon.engine.bench_kernels", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m tools.bench.kernels", description=__doc__.split("\n\n")[0])
     parser.add_argument("--grids", default=",".join(map(str, DEFAULT_GRIDS)), help="comma-separated cells per side")
     parser.add_argument("--kernels", default=",".join(propagate.GPU_KERNELS), help="comma-separated propagate.GPU_KERNELS")
     parser.add_argument("--iterations", type=int, default=DEFAULT_ITERATIONS, help="steps per timed run")
@@ -163,7 +173,7 @@ def main(argv=None) -> int:
     info = {"gl_renderer": gpu.renderer, "gl_version": gpu.version, "cpu": cpu_model(), "load_average_at_start": load_average(),
             "nominal_dram_gbps": nominal, "copy_gbps": copy_gbps, "iterations": args.iterations, "repeats": args.repeats,
             "occlusion": OCCLUSION, "reemission": REEMISSION, "rsm_size": RSM_SIZE}
-    print("LPV propagation kernels (python -m addon.engine.bench_kernels)")
+    print("LPV propagation kernels (python -m tools.bench.kernels)")
     print(f"GL renderer: {gpu.renderer} ({gpu.version}); CPU: {info['cpu']}; load average {info['load_average_at_start']}")
     print(f"copy bandwidth measured now: {copy_gbps:.1f} GB/s (a {COPY_BYTES // 2**20} MB buffer copy, read + write); "
           f"nominal DRAM: {f'{nominal:g} GB/s' if nominal else 'unknown (--peak-gbps)'}")

@@ -1,8 +1,8 @@
 """Benchmark of the bake's stages on both backends. It prints numbers and asserts nothing.
 
-    python -m addon.engine.bench [--quick] [--backends cpu,gpu] [--grids 16,32,64,128]
+    python -m tools.bench.engine [--quick] [--backends cpu,gpu] [--grids 16,32,64,128]
                                  [--repeats 5] [--stage-budget 90] [--json PATH]
-    python -m addon.engine.bench --scaling [--quick] [--backends cpu,gpu] [--repeats 3] [--json PATH]
+    python -m tools.bench.engine --scaling [--quick] [--backends cpu,gpu] [--repeats 3] [--json PATH]
 
 Every stage is timed by calling the backend's stage method directly, the way bake.py strings them
 together, so that no full cartesian product has to be baked: geometry is timed once per grid, RSM
@@ -44,13 +44,13 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from . import memory, occlusion, rsm
-from .backends import CpuBackend, GpuBackend
-from .propagate import PropagationGpu
-from .gl import get_gpu
-from .grid import Grid, make_grid
-from .scene import SceneData, Sun
-from .settings import DEFAULT_REEMISSION, Settings
+from addon.engine import memory, occlusion, rsm
+from addon.engine.backends import CpuBackend, GpuBackend
+from addon.engine.gl import get_gpu
+from addon.engine.grid import Grid, make_grid
+from addon.engine.propagate import PropagationGpu
+from addon.engine.scene import SceneData, Sun
+from addon.engine.settings import DEFAULT_REEMISSION, Settings
 
 DEFAULT_GRIDS = (16, 32, 64, 128)
 QUICK_GRIDS = (16, 32)
@@ -60,7 +60,7 @@ DEFAULT_STAGE_BUDGET_S = 90.0
 RSM_SIZES = (512, 1024)
 ITERATION_COUNTS = (8, 32)
 OCCLUSION = True  # the default setting; the traffic model below includes its transmittance reads
-REEMISSION = DEFAULT_REEMISSION  # what a user gets; the README tables say which mode they measured
+REEMISSION = DEFAULT_REEMISSION  # what a user gets; docs/benchmarks.md says which mode each table measured
 
 FLOAT32 = 4
 FLOAT64 = 8
@@ -273,7 +273,7 @@ class Measurement:
     backend: str
     resolution: int
     cells: int
-    stage: str  # rsm, inject, geometry, propagate, step, total
+    stage: str  # rsm, inject, occlusion, propagate, step, total
     variant: str = ""  # '512^2', '32 it', ...
     samples_s: list[float] = field(default_factory=list)
     rsm_size: Optional[int] = None
@@ -367,7 +367,7 @@ class BackendBench:
         grid = make_grid(*self.bounds, n)
         base = dict(backend=backend.name, resolution=n, cells=grid.cell_count)
         samples, transmittance = self.time(lambda: run_geometry(backend, self.scene, grid))
-        geometry = self.record(Measurement(**base, stage="geometry", samples_s=samples))
+        geometry = self.record(Measurement(**base, stage="occlusion", samples_s=samples))
         by_rsm_size = {}  # (stage, rsm size) -> Measurement
         injected_for_propagation = None
         for size in RSM_SIZES:
@@ -522,7 +522,7 @@ def print_header(args, scene: SceneData, renderer: str) -> dict:
         "bytes_per_cell_step": bytes_per_cell_step(OCCLUSION),
         "traffic_model": [{"what": what, "bytes": nbytes} for what, nbytes in traffic],
     }
-    print("LPV engine benchmark (python -m addon.engine.bench)")
+    print("LPV engine benchmark (python -m tools.bench.engine)")
     print(f"CPU: {info['cpu']}; python {info['python']}, numpy {info['numpy']}")
     print(f"load average at start: {load_average()} (other processes on these cores slow every figure down)")
     print(f"GL renderer: {renderer}")
@@ -583,7 +583,7 @@ QUICK_SCALING = {"grids": (8, 16), "rsm_sizes": (64, 128), "triangles": (1_000, 
 GPU_ONLY_GRID = 256  # the largest grid runs on the GPU backend only ...
 GPU_ONLY_GRID_LIMIT_BYTES = 8 * 2**30  # ... and only if its memory estimate fits in 8 GiB
 FIT_POINTS = 3  # growth exponents are fitted over this many of the largest points
-SCALING_STAGES = ("rsm", "inject", "geometry", "propagate", "total")
+SCALING_STAGES = ("rsm", "inject", "occlusion", "propagate", "total")
 POINT_PREFIX = "SCALING_POINT "  # the line a point's subprocess reports its result on
 AXES = {  # axis -> (what the size counts, the size's unit in the fit)
     "grid": ("grid cells", "cells"),
@@ -646,7 +646,7 @@ def timed_bake(backend, scene: SceneData, grid: Grid, rsm_size: int, iterations:
         transmittance = run_geometry(backend, scene, grid)
         live.append(transmittance)
         sync()
-        seconds["geometry"] = time.perf_counter() - start
+        seconds["occlusion"] = time.perf_counter() - start
         start = time.perf_counter()
         backend.propagate(injected, transmittance, grid, iterations, REEMISSION, lambda k, n: None)
         sync()
@@ -747,12 +747,10 @@ def skip_reason(spec: dict, estimate: int) -> Optional[str]:
 
 
 def run_point(spec: dict) -> dict:
-    """The point in a fresh `python -m addon.engine.bench --scaling-point SPEC` process."""
-    root = Path(__file__).resolve().parents[2]
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(root)] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
-    cmd = [sys.executable, "-m", "addon.engine.bench", "--scaling-point", json.dumps(spec)]
-    done = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True)
+    """The point in a fresh `python -m tools.bench.engine --scaling-point SPEC` process."""
+    root = Path(__file__).resolve().parents[2]  # run from the repository root, as this process is
+    cmd = [sys.executable, "-m", "tools.bench.engine", "--scaling-point", json.dumps(spec)]
+    done = subprocess.run(cmd, cwd=root, capture_output=True, text=True)
     lines = [line for line in done.stdout.splitlines() if line.startswith(POINT_PREFIX)]
     if done.returncode != 0 or not lines:
         tail = " | ".join((done.stderr or done.stdout).strip().splitlines()[-3:])
@@ -853,7 +851,7 @@ def run_scaling(args) -> int:
             "repeats": args.repeats, "stage_budget_s": args.stage_budget, "occlusion": OCCLUSION, "reemission": REEMISSION,
             "memory": "peak RSS growth per point: VmHWM after the bake - VmRSS before it, fresh subprocess, high-water mark reset "
                       "before each run (llvmpipe's GPU buffers are process memory and count); estimate = memory.estimate_bake_bytes peak"}
-    print("LPV engine scaling benchmark (python -m addon.engine.bench --scaling)")
+    print("LPV engine scaling benchmark (python -m tools.bench.engine --scaling)")
     print(f"CPU: {info['cpu']}; python {info['python']}, numpy {info['numpy']}; GL renderer: {renderer}")
     print(f"load average at start: {info['load_average_at_start']}")
     print("each point: a fresh subprocess, one untimed warm-up bake (8^3, RSM 64^2), then up to "
@@ -896,8 +894,8 @@ def town_scene(side: float = 200.0, towers: int = 60, seed: int = 1) -> SceneDat
 def run_cascades(args) -> int:
     """--cascades: one cascaded bake per backend (planner.cascade_grids: as many levels as the town
     needs at a 0.1 m finest cell), each in this process with its peak resident set reset before."""
-    from .bake import bake
-    from .settings import Settings
+    from addon.engine.bake import bake
+    from addon.engine.settings import Settings
 
     cells = args.cascade_cells
     scene = town_scene()
@@ -923,7 +921,7 @@ def run_cascades(args) -> int:
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m addon.engine.bench", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m tools.bench.engine", description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help=f"grids {list(QUICK_GRIDS)}, {QUICK_REPEATS} repeats (a smoke run)")
     parser.add_argument("--backends", default="cpu,gpu", help="comma-separated: cpu, gpu (default cpu,gpu)")
     parser.add_argument("--grids", default=None, help=f"comma-separated cells per side (default {','.join(map(str, DEFAULT_GRIDS))})")

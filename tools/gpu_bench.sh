@@ -4,8 +4,8 @@
 # stage benchmark on the GPU backend. That machine has Python 3.12 with numpy but no moderngl
 # and no network, so its two wheels and the GL loader packages travel with the working tree.
 #
-#   here, once:  bash scripts/gpu_bench.sh --prepare      (fills .whl/ and .gl/, both git-ignored)
-#   there:       device run, carry [".whl", ".gl"], command "bash scripts/gpu_bench.sh"
+#   here, once:  bash tools/gpu_bench.sh --prepare      (fills .whl/ and .gl/, both git-ignored)
+#   there:       device run, carry [".whl", ".gl"], command "bash tools/gpu_bench.sh"
 #
 # Writes kernels.json, engine.json and the log under $OUT (or ./gpu_bench_out where $OUT is unset,
 # e.g. to try the script on llvmpipe here: LPV_GPU_BENCH_PYTHON=.venv/bin/python).
@@ -47,5 +47,5 @@ fi
 export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,clocks.max.memory,driver_version --format=csv 2>/dev/null || echo "no nvidia-smi"
 "$PY" -c "from addon.engine.gl import get_gpu; g, why = get_gpu(); print('GL:', g.describe() if g else why)"
-"$PY" -m addon.engine.bench_kernels --grids "${LPV_GPU_BENCH_GRIDS:-64,128}" --repeats 5 --iterations 16 --json "$OUT/kernels.json"
-"$PY" -m addon.engine.bench --backends gpu --grids "${LPV_GPU_BENCH_ENGINE_GRIDS:-32,64,128}" --repeats 3 --json "$OUT/engine.json"
+"$PY" -m tools.bench.kernels --grids "${LPV_GPU_BENCH_GRIDS:-64,128}" --repeats 5 --iterations 16 --json "$OUT/kernels.json"
+"$PY" -m tools.bench.engine --backends gpu --grids "${LPV_GPU_BENCH_ENGINE_GRIDS:-32,64,128}" --repeats 3 --json "$OUT/engine.json"

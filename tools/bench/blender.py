@@ -1,7 +1,7 @@
 """Benchmark of the Blender side: extraction, write-back and the auto-update preview's latency.
 It prints numbers and asserts nothing. Needs bpy (Blender as a module, or a Blender binary).
 
-    python -m addon.blender.bench [--quick] [--backends gpu,cpu] [--scenes cornell_open,...] [--json PATH]
+    python -m tools.bench.blender [--quick] [--backends gpu,cpu] [--scenes cornell_open,...] [--json PATH]
 
 1. Extraction (extract.extract of an evaluated depsgraph) of a million triangles, built four ways:
    one mesh object (a grid written with foreach_set), the same with its triangles made by a
@@ -43,10 +43,10 @@ from typing import Callable, Optional
 import bpy
 import numpy as np
 
-from ..engine import LightVolume, sh
-from ..engine.bench import cpu_model, finish_report, load_average
-from ..engine.gl import get_gpu
-from ..engine.grid import make_grid
+from addon.engine import LightVolume, sh
+from addon.engine.gl import get_gpu
+from addon.engine.grid import make_grid
+from tools.bench.engine import cpu_model, finish_report, load_average
 
 ROOT = Path(__file__).resolve().parents[2]
 SAMPLE_SCENES = ("cornell_open", "window_room", "courtyard")
@@ -205,7 +205,7 @@ def median(values) -> float:
 
 
 def bench_extraction(triangles: int, instances: int, repeats: int) -> list[dict]:
-    from . import extract
+    from addon.blender import extract
 
     print(f"\n== extraction: {triangles:,} triangles, cold call + median of {repeats} warm calls ==", flush=True)
     results = []
@@ -236,12 +236,12 @@ WRITEBACK_PARTS = (
     ("radiance_sh", "radiance"),  # intensity SH -> radiance SH (float32)
     ("atlas_from_volume", "atlas"),  # the three RGBA atlases with gutters
     ("write_exr", "exr"),  # three uncompressed EXR files
-    ("write_vdb", "vdb"),  # the 13 OpenVDB grids' file (writeback._VdbWriter, uncompressed)
-    ("_load_image", "images"),  # three image datablocks
-    ("_build_node_group", "node group"),  # the LPV Indirect group, node by node
-    ("_load_volume_data", "volume"),  # the Volume datablock (loads the VDB file)
-    ("_remove_from_material", "materials"),  # taking the last bake's nodes out of the materials ...
-    ("_insert_into_material", "materials"),  # ... and inserting the new group
+    ("write_vdb", "vdb"),  # the 13 OpenVDB grids' file (formats.vdb.VdbWriter, uncompressed)
+    ("load_image", "images"),  # three image datablocks
+    ("build_node_group", "node group"),  # the LPV Indirect group, node by node
+    ("load_volume_data", "volume"),  # the Volume datablock (loads the VDB file)
+    ("remove_from_material", "materials"),  # taking the last bake's nodes out of the materials ...
+    ("insert_into_material", "materials"),  # ... and inserting the new group
 )
 # "other": the rest of write_back's wall time (file renames, datablock swaps, checks).
 PART_ORDER = ("radiance", "atlas", "exr", "vdb", "images", "node group", "volume", "materials", "other")
@@ -253,7 +253,7 @@ def timing_writeback_parts(seconds: dict):
     write_back looks its helpers up in the module's globals at call time, so the wrappers are what
     it calls; the originals are put back on exit. Nested parts do not occur (none of these calls
     another)."""
-    from . import writeback
+    from addon.blender import writeback
 
     originals = {}
 
@@ -296,7 +296,7 @@ def synthetic_volume(n: int) -> LightVolume:
 
 def writeback_scene(output_dir: str) -> tuple[bpy.types.Scene, list[str]]:
     reset_scene()
-    from . import properties
+    from addon.blender import properties
 
     if not hasattr(bpy.types.Scene, "lpv"):
         properties.register()
@@ -313,7 +313,7 @@ def writeback_scene(output_dir: str) -> tuple[bpy.types.Scene, list[str]]:
 
 
 def bench_writeback(grids, repeats: int) -> list[dict]:
-    from . import properties, writeback
+    from addon.blender import properties, writeback
 
     print(f"\n== write-back: synthetic volume, {WRITEBACK_OBJECTS} materials, one untimed run + median of {repeats} ==", flush=True)
     results = []
@@ -363,7 +363,7 @@ def bench_writeback(grids, repeats: int) -> list[dict]:
 # --- 3. preview latency -----------------------------------------------------------------------
 
 PREVIEW_STAGES = ("depsgraph", "signature", "extract", "bake", "write-back")
-ENGINE_STAGES = ("rsm", "inject", "geometry", "propagate")
+ENGINE_STAGES = ("rsm", "inject", "occlusion", "propagate")
 
 
 def sun_object(scene) -> bpy.types.Object:
@@ -372,7 +372,7 @@ def sun_object(scene) -> bpy.types.Object:
 
 def preview_run(scene, sun, overrides: dict, geometry_cache) -> dict:
     """One auto-update bake after the sun turned, stage by stage, as preview.py runs it."""
-    from . import pipeline, preview
+    from addon.blender import pipeline, preview
 
     sun.rotation_euler.z += math.radians(SUN_TURN_DEGREES)
     seconds = {}
@@ -399,8 +399,7 @@ def preview_run(scene, sun, overrides: dict, geometry_cache) -> dict:
 
 def bench_preview(scenes, backends, preview_settings: dict, repeats: int) -> tuple[list[dict], list[str]]:
     import addon
-
-    from . import preview
+    from addon.blender import preview
 
     print(f"\n== preview latency: sun turned {SUN_TURN_DEGREES:g} degrees, then depsgraph + signature + extract + bake "
           f"+ write-back; one untimed run + median of {repeats} ==", flush=True)
@@ -487,7 +486,7 @@ def writeback_growth(results: list[dict]) -> Optional[float]:
 
 
 def parse_args(argv=None):
-    parser = argparse.ArgumentParser(prog="python -m addon.blender.bench", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m tools.bench.blender", description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="tiny sizes, one sample scene, few repeats (a smoke run)")
     parser.add_argument("--backends", default="gpu,cpu", help="preview backends, comma-separated: gpu, cpu (default gpu,cpu)")
     parser.add_argument("--scenes", default=None, help=f"sample scenes for the preview (default {','.join(SAMPLE_SCENES)})")
@@ -514,11 +513,11 @@ def main(argv=None) -> int:
         "cpu": f"{cpu_model()} ({os.cpu_count()} logical cores)", "load_average_at_start": load_average(),
         "blender": bpy.app.version_string, "python": platform.python_version(), "numpy": np.__version__, "quick": quick,
     }
-    print("LPV Blender-side benchmark (python -m addon.blender.bench)")
+    print("LPV Blender-side benchmark (python -m tools.bench.blender)")
     print(f"CPU: {info['cpu']}; Blender {info['blender']} (bpy module), python {info['python']}, numpy {info['numpy']}")
     print(f"load average at start: {info['load_average_at_start']} (other processes on these cores slow every figure down)")
     report = {"info": info, "extraction": [], "writeback": [], "preview": [], "skipped": []}
-    from . import properties
+    from addon.blender import properties
 
     registered_here = False
     if "extraction" in args.parts:

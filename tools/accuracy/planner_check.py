@@ -37,10 +37,10 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from ..engine import SceneData, Settings, bake
-from ..engine.bake import STAGES
-from ..engine.settings import PLANNED, PRESETS
-from .sweep import Row, ScenePixels
+from addon.engine import SceneData, Settings, bake
+from addon.engine.bake import STAGES
+from addon.engine.settings import PLANNED, PRESETS
+from tools.accuracy.sweep import Row, ScenePixels
 
 TARGET_PP = 1.0  # the issue's "within 1 percentage point of relative RMSE"
 FAMILY_MAIN, FAMILY_DIAGNOSIS, FAMILY_NUMPY = "planner check", "diagnosis", "numpy backend"
@@ -328,14 +328,14 @@ def write(rows: list[Row], run_info: dict, output: Path) -> tuple[Path, Path]:
         "# The bake planner against the fixed maximum-quality bake", "",
         f"`{run_info['command']}` on {run_info['machine']}, {run_info['seconds']} s; Cycles references "
         f"{run_info['width']}x{run_info['height']} px, 2 x {run_info['samples']} spp, one diffuse bounce "
-        "(`addon/accuracy/reference.py`). The code and what each row is: `addon/accuracy/planner_check.py`.", "",
+        "(`tools/accuracy/reference.py`). The code and what each row is: `tools/accuracy/planner_check.py`.", "",
         "The target (engine issue): the planner's bake reaches the error of the fixed maximum-quality bake, the Final "
         f"preset (16 cells, 32 steps, RSM 1024², occlusion on, 1 bounce, the scene's bounds), within {TARGET_PP:g} "
         "percentage point of relative RMSE, in a fraction of its time. The planner row bakes `settings.PLANNED` over the "
         "scene's bounds with bounces 1 (the references hold one bounce): it decides the shadow map size, occlusion and the "
         "iterations. Seconds: the bake's total (`stats['seconds']['total']`, the planner's own `plan` stage included), the "
         f"median of {run_info['repeats']} bakes after a warm-up bake, rows interleaved. Errors over the surface pixels "
-        "(`addon/accuracy/metrics.py`).", "",
+        "(`tools/accuracy/metrics.py`).", "",
         f"## Summary ({run_info['backend_name']})", "",
         summary_table(main),
         f"Met on {len(met)} of {len(main)} scenes" + (f" ({', '.join(met)})" if met else "") + ". "

@@ -25,12 +25,12 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from ..engine import SceneData, Settings, bake
-from ..engine.settings import DEFAULT_REEMISSION
-from ..engine.settings import PRESETS as ENGINE_PRESETS
-from . import metrics
+from addon.engine import SceneData, Settings, bake
+from addon.engine.settings import DEFAULT_REEMISSION
+from addon.engine.settings import PRESETS as ENGINE_PRESETS
+from tools.accuracy import metrics
 
-STAGES = ("rsm", "inject", "geometry", "propagate")
+STAGES = ("rsm", "inject", "occlusion", "propagate")
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,7 @@ class Point:
         return ", ".join(parts)
 
 
-# What a user picks (README). Iterations scale with resolution: light moves one cell per step, so
+# What a user picks (docs/manual.md). Iterations scale with resolution: light moves one cell per step, so
 # crossing the same room takes twice the steps at twice the resolution.
 # The engine's presets (settings.PRESETS) as sweep points: each is a point of the grid below.
 PRESETS = {name: Point("resolution x iterations", **values) for name, values in ENGINE_PRESETS.items()}
@@ -161,7 +161,7 @@ class Row:
 
 
 def expected_seconds(point: Point) -> float:
-    """A rough cost model (llvmpipe on this project's 2-core machine, README benchmark): decides
+    """A rough cost model (llvmpipe on this project's 2-core machine, docs/benchmarks.md): decides
     how many repeats a point can afford, nothing else."""
     per_step = 2.1 if point.backend != "cpu" else 8.8  # seconds per step at 128^3
     return 0.05 + per_step * (point.resolution / 128.0) ** 3 * point.iterations

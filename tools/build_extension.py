@@ -1,13 +1,14 @@
 """Build the Blender extension zip: stage the add-on, bundle its wheels, validate and build with
 Blender's own extension tool.
 
-    .venv/bin/python scripts/build_extension.py [--output-dir build/] [--no-download]
+    .venv/bin/python tools/build_extension.py [--output-dir build/] [--no-download]
 
 The staged extension (<output-dir>/stage/lpv_sun_bounce/) holds the contents of addon/ at its root
 (addon/__init__.py becomes the extension's __init__.py; the add-on uses relative imports only),
 shaders/ beside it (addon/engine/gl.py looks for <package>/shaders), README.md, wheels/ and a
 generated blender_manifest.toml: the repository's manifest plus the `wheels` and `platforms` keys,
-which this script owns.
+which this script owns. Only what users run is staged: the developer tools (tools/: this script,
+the benchmarks, the accuracy tool, the main job, the ray-cast renderer) and tests/ stay out.
 
 Wheels for the pinned versions in requirements.txt are downloaded once per platform into a cache
 (build/wheels/<platform>/) and reused; --no-download uses the cache only. Blender's
@@ -188,7 +189,7 @@ def manifest_with_build_keys(manifest_text: str, wheel_names: list[str], platfor
         if key in existing:
             raise BuildError(f"blender_manifest.toml sets {key!r}; the build script generates it, remove it")
     added = (
-        "# Added by scripts/build_extension.py.\n"
+        "# Added by tools/build_extension.py.\n"
         f"platforms = {toml_string_array(platforms)}\n"
         f"wheels = {toml_string_array('./wheels/' + name for name in wheel_names)}\n\n"
     )

@@ -13,8 +13,8 @@ matplotlib.use("Agg")  # files only: no display on the machines that run the swe
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from . import metrics  # noqa: E402
-from .sweep import Row, cycles_seconds_to_reach  # noqa: E402
+from tools.accuracy import metrics  # noqa: E402
+from tools.accuracy.sweep import Row, cycles_seconds_to_reach  # noqa: E402
 
 
 def write_csv(rows: list[Row], path: Path) -> None:
@@ -55,12 +55,13 @@ def markdown_table(rows: list[Row], scene: str) -> str:
         f"Reference noise (relative RMSE of Cycles' own noise): {_pct(first.reference_noise_rrmse)}; "
         f"image error with no indirect light at all: {_pct(first.image_rrmse_no_indirect)}.",
         "",
-        "| method | settings | bake s | RSM | inject | geometry | propagate | rel. RMSE | bias | p95 rel. | image rel. RMSE | Cycles s for same error |",
+        "| method | settings | bake s | RSM | inject | geometry | propagate | rel. RMSE | bias | p95 rel. | image rel. RMSE "
+        "| Cycles s for same error |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in scene_rows:
         m = r.metrics
-        stages = [_seconds(r.stage_seconds.get(s, math.nan)) if r.stage_seconds else "" for s in ("rsm", "inject", "geometry", "propagate")]
+        stages = [_seconds(r.stage_seconds.get(s, math.nan)) if r.stage_seconds else "" for s in ("rsm", "inject", "occlusion", "propagate")]
         same_error = _seconds(cycles_seconds_to_reach(rows_of(rows, scene), m.rrmse)) if r.method == "lpv" else ""
         rrmse = _pct(m.rrmse) + (" (≈ noise)" if m.within_noise else "")
         lines.append(f"| {r.family} | {r.label} | {_seconds(r.seconds)} | {' | '.join(stages)} | {rrmse} | "
@@ -141,11 +142,12 @@ def presets_table(rows: list[Row]) -> str:
     to no indirect light at all."""
     import dataclasses
 
-    from .sweep import PRESETS
+    from tools.accuracy.sweep import PRESETS
 
     scenes = list(dict.fromkeys(r.scene for r in rows))
     lines = ["### Presets", "",
-             "| preset | settings | scene | bake s | rel. RMSE | bias | p95 rel. | image rel. RMSE (none: no indirect) | classic rel. RMSE at the same settings |",
+             "| preset | settings | scene | bake s | rel. RMSE | bias | p95 rel. | image rel. RMSE (none: no indirect) "
+             "| classic rel. RMSE at the same settings |",
              "|---|---|---|---|---|---|---|---|---|"]
     for name, point in PRESETS.items():
         for scene in scenes:

@@ -1,6 +1,6 @@
 """Ground truth: Cycles renders of a scene's camera with the passes the comparison needs.
 
-DESIGN.md, "Ground truth": with diffuse-only, single-bounce settings and a black world, Cycles'
+Ground truth: with diffuse-only, single-bounce settings and a black world, Cycles'
 Diffuse Indirect pass is the one-bounce indirect irradiance divided by pi with the albedo divided
 out, so the reference indirect irradiance is E_ind = pi * DiffInd. Position and Normal give the
 shading points the light volume is sampled at; Diffuse Direct and Diffuse Color give the shaded
@@ -63,7 +63,7 @@ class Reference:
 
     @property
     def indirect_irradiance(self) -> np.ndarray:
-        """E_ind in W/m^2 (DESIGN.md: pi x DiffInd)."""
+        """E_ind in W/m^2 (pi x DiffInd)."""
         return math.pi * self.diffuse_indirect
 
     @property
@@ -139,7 +139,7 @@ def render_reference(scene, width: int, height: int, samples: int, key: str = ""
 
 
 def configure_cycles(scene, width: int, height: int, samples: int, seed: int) -> None:
-    """Diffuse-only single-bounce path tracing on the CPU, as DESIGN.md's ground truth asks."""
+    """Diffuse-only single-bounce path tracing on the CPU, as the ground truth (docs/accuracy.md) needs."""
     cycles = scene.cycles
     cycles.device = "CPU"
     cycles.samples = samples
@@ -224,7 +224,7 @@ def render_pass_files(scene, layer, sockets) -> tuple[dict, float]:
 
 
 def _black_world(scene) -> None:
-    """DESIGN.md's trap: a new world's background is 0.05 grey and lights the scene."""
+    """A trap: a new world's background is 0.05 grey and lights the scene."""
     import bpy
 
     if scene.world is None:

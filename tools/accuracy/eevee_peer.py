@@ -116,7 +116,7 @@ def eevee_probe_indirect(
 
 
 def _configure_eevee(scene, width: int, height: int) -> None:
-    from .reference import _black_world
+    from tools.accuracy.reference import _black_world
 
     render = scene.render
     render.engine = EEVEE_ENGINE
@@ -193,7 +193,7 @@ def _bake(probe, view_layer) -> float:
 def _render_passes(scene, view_layer) -> tuple[dict, float]:
     """One EEVEE render; returns {socket name: float32 (height, width, 3)} and its seconds
     (through the same File Output node as the Cycles reference)."""
-    from .reference import render_pass_files
+    from tools.accuracy.reference import render_pass_files
 
     view_layer.use_pass_diffuse_direct = True  # EEVEE's "Diffuse Light"
     view_layer.use_pass_diffuse_color = True  # written for pixel-alignment checks against Cycles
@@ -201,7 +201,7 @@ def _render_passes(scene, view_layer) -> tuple[dict, float]:
 
 
 def main(argv=None) -> int:
-    """`python -m addon.accuracy.eevee_peer BLEND WIDTH HEIGHT OUT.npz`: the peer in a process of
+    """`python -m tools.accuracy.eevee_peer BLEND WIDTH HEIGHT OUT.npz`: the peer in a process of
     its own. The sweep runs it so: a segfault seen after EEVEE's probe bake in the sweep's
     process (bpy 5.0.1, llvmpipe, the engine's own EGL context beside EEVEE's) then costs one
     row, not the run."""

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..engine import SceneData, Settings, Sun, bake
+from addon.engine import SceneData, Settings, Sun, bake
 
 ORIENTATIONS = {"facing up": (0.7, 1.01), "vertical": (-0.7, 0.7), "facing down": (-1.01, -0.7)}
 

@@ -1,14 +1,16 @@
 """The main job: bake every sample scene headless and render it before and after the bake.
 
-    .venv/bin/python scripts/main_job.py [--scene NAME] [--renderer eevee|cycles|raycast]
-                                         [--backend auto|gpu|cpu] [--output out/]
+    .venv/bin/python -m tools.main_job [--scene NAME] [--renderer eevee|cycles|raycast]
+                                       [--backend auto|gpu|cpu] [--output out/]
+
+(from the repository root; `bash tools/main_job.sh` sets up first and runs it there)
 
 With the default renderer (eevee; cycles likewise) each sample_scenes/<scene>.blend is opened in
 Blender (the bpy module), the add-on is registered, "Bake LPV" runs exactly as the button would
 (bounds = the scene's "LPV Bounds" empty), and Blender renders the camera before the bake and
 after it. Cycles renders with no light bounces of its own, so the LPV is its only indirect light.
 The raycast renderer skips Blender: it bakes sample_scenes/procedural.py with the engine and
-renders with the numpy ray caster (sample_scenes/raycast.py), adding an indirect-only image.
+renders with the numpy ray caster (tools/raycast.py), adding an indirect-only image.
 
 For each scene it writes, into the output folder:
     <scene>_before.png    direct sun only
@@ -27,18 +29,17 @@ import sys
 import time
 from pathlib import Path
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO_ROOT))  # run as a script from anywhere: the packages live at the root
+import numpy as np
 
-import numpy as np  # noqa: E402
+from addon.engine import Settings, bake
+from addon.engine.bake import STAGES
+from addon.engine.settings import BACKENDS, PRESETS
+from sample_scenes.procedural import SCENES, SampleScene, load
+from tools import raycast
 
-from addon.engine import Settings, bake  # noqa: E402
-from addon.engine.bake import STAGES  # noqa: E402
-from addon.engine.settings import BACKENDS, PRESETS  # noqa: E402
-from sample_scenes import raycast  # noqa: E402
-from sample_scenes.procedural import SCENES, SampleScene, load  # noqa: E402
+REPO_ROOT = Path(__file__).resolve().parents[1]  # for sample_scenes/ and out/
 
-# The "Final" quality preset: the lowest error against Cycles measured on these scenes (README).
+# The "Final" quality preset: the lowest error against Cycles measured on these scenes (docs/accuracy.md).
 BAKE_RESOLUTION = PRESETS["final"]["resolution"]
 BAKE_ITERATIONS = PRESETS["final"]["iterations"]
 RSM_SIZE = PRESETS["final"]["rsm_size"]

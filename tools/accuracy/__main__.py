@@ -1,8 +1,8 @@
-"""`python -m addon.accuracy`: what accuracy costs in time, against Cycles, on the sample scenes.
+"""`python -m tools.accuracy`: what accuracy costs in time, against Cycles, on the sample scenes.
 
-    python -m addon.accuracy                 # the full sweep -> docs/accuracy/ (about an hour here)
-    python -m addon.accuracy --quick --output /tmp/acc   # a few points on tiny references (CI)
-    python -m addon.accuracy --planner       # the bake planner against the Final preset -> planner.md, planner.json
+    python -m tools.accuracy                 # the full sweep -> docs/accuracy/ (about an hour here)
+    python -m tools.accuracy --quick --output /tmp/acc   # a few points on tiny references (CI)
+    python -m tools.accuracy --planner       # the bake planner against the Final preset -> planner.md, planner.json
 
 For each sample scene (sample_scenes/<name>.blend, its camera and its "LPV Bounds" empty): the
 Cycles reference (cached under --cache), Cycles at low sample counts and EEVEE's volume light probe
@@ -31,7 +31,7 @@ SCENES = ("cornell_open", "window_room", "courtyard")
 
 
 def parse(argv):
-    parser = argparse.ArgumentParser(prog="python -m addon.accuracy", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m tools.accuracy", description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="a few points on tiny references (what CI runs)")
     parser.add_argument("--scenes", default=",".join(SCENES), help="comma-separated sample scene names")
     parser.add_argument("--output", type=Path, default=REPO_ROOT / "docs" / "accuracy")
@@ -101,8 +101,8 @@ def sweep_backend(args) -> str:
 def run(args, width: int, height: int, samples: int) -> None:
     import bpy
 
-    from . import reference as reference_module
-    from . import sweep
+    from tools.accuracy import reference as reference_module
+    from tools.accuracy import sweep
 
     scenes = scene_names(args)
     backend = sweep_backend(args)
@@ -151,15 +151,14 @@ def error_sources(args, width: int, height: int, samples: int) -> None:
     import numpy as np
 
     from addon.engine import bake
-
-    from . import report, sources, sweep
+    from tools.accuracy import report, sources, sweep
 
     scenes = scene_names(args)
     backend = sweep_backend(args)
     args.output.mkdir(parents=True, exist_ok=True)
     lines = ["### Near-field self-illumination (lattice diffusion)", "",
              "An 8 m sunlit floor, an upward-facing receiver on it (exact indirect irradiance: 0), "
-             "iterations = resolution, `addon/accuracy/sources.py`. E_up / (ρS):", "",
+             "iterations = resolution, `tools/accuracy/sources.py`. E_up / (ρS):", "",
              "| resolution | floor centre | halfway to the edge |", "|---|---|---|"]
     resolutions = (8,) if args.quick else (16, 32, 64)
     for resolution, (centre, halfway) in sources.floor_self_illumination(resolutions, backend=backend).items():
@@ -192,8 +191,8 @@ def error_sources(args, width: int, height: int, samples: int) -> None:
 def planner_check(args, width: int, height: int, samples: int) -> None:
     """planner.md and planner.json: the bake planner against the Final preset (planner_check.py),
     on the cached references (rendered only where the cache has none)."""
-    from . import planner_check as check
-    from . import sweep
+    from tools.accuracy import planner_check as check
+    from tools.accuracy import sweep
 
     scenes = scene_names(args)
     backend = sweep_backend(args)
@@ -204,7 +203,7 @@ def planner_check(args, width: int, height: int, samples: int) -> None:
         pixels = sweep.ScenePixels.from_reference(ref)
         rows += check.measure_scene(name, scene_data, bounds, pixels, backend, args.repeats,
                                     focus_planes=_camera_focus_planes(), log=_log(name))
-    command = "python -m addon.accuracy --planner" + (" --quick" if args.quick else "")
+    command = "python -m tools.accuracy --planner" + (" --quick" if args.quick else "")
     run_info = {"command": command, "width": width, "height": height, "samples": samples, "scenes": scenes,
                 "repeats": args.repeats, "quick": args.quick, "seconds": round(time.perf_counter() - started),
                 "backend_name": _device(backend) if backend == "cpu" else f"GPU backend, {_device(backend)}",
@@ -218,11 +217,11 @@ def _camera_focus_planes():
     """The open scene's camera frustum as Settings.focus_planes (the add-on's Limit to Camera), or None."""
     import bpy
 
-    from addon.blender import pipeline
+    from addon.blender import camera
     from addon.engine import SceneError
 
     try:
-        return pipeline.camera_focus_planes(bpy.context.scene)
+        return camera.camera_focus_planes(bpy.context.scene)
     except SceneError:
         return None
 
@@ -232,14 +231,14 @@ def _signed_pct(value: float) -> str:
 
 
 def write_reports(rows, run_info: dict, output: Path) -> None:
-    from . import report
+    from tools.accuracy import report
 
     report.write_csv(rows, output / "accuracy.csv")
     scenes = list(dict.fromkeys(r.scene for r in rows))
     header = (f"Sweep against Cycles ({run_info['width']}x{run_info['height']} px, 2 x {run_info['samples']} spp "
-              f"per reference) on {run_info['machine']}: `python -m addon.accuracy{' --quick' if run_info['quick'] else ''}`, "
+              f"per reference) on {run_info['machine']}: `python -m tools.accuracy{' --quick' if run_info['quick'] else ''}`, "
               f"{run_info['seconds']} s. Seconds are median bake times per stage; relative errors over the "
-              f"surface pixels (metrics in `addon/accuracy/metrics.py`).\n\n")
+              f"surface pixels (metrics in `tools/accuracy/metrics.py`).\n\n")
     body = report.presets_table(rows) + "\n" + "\n".join(report.markdown_table(rows, name) for name in scenes)
     (output / "accuracy.md").write_text(header + body)
     report.plot(rows, output / "accuracy.png")
@@ -247,7 +246,7 @@ def write_reports(rows, run_info: dict, output: Path) -> None:
 
 
 def merge(paths, output: Path) -> None:
-    from .sweep import Row
+    from tools.accuracy.sweep import Row
 
     rows: dict = {}
     run_info = None
@@ -266,8 +265,7 @@ def _open_with_reference(name: str, cache: Path, width: int, height: int, sample
     import bpy
 
     import addon
-
-    from . import reference as reference_module
+    from tools.accuracy import reference as reference_module
 
     blend = REPO_ROOT / "sample_scenes" / f"{name}.blend"
     bpy.ops.wm.open_mainfile(filepath=str(blend))
@@ -307,11 +305,11 @@ def _eevee_row(name, blend, width, height, ref, pixels):
 
     import numpy as np
 
-    from .sweep import Row
+    from tools.accuracy.sweep import Row
 
     with tempfile.TemporaryDirectory(prefix="lpv_eevee_") as folder:
         out = Path(folder) / "eevee.npz"
-        done = subprocess.run([sys.executable, "-m", "addon.accuracy.eevee_peer", str(blend), str(width), str(height), str(out)],
+        done = subprocess.run([sys.executable, "-m", "tools.accuracy.eevee_peer", str(blend), str(width), str(height), str(out)],
                               cwd=REPO_ROOT, capture_output=True, text=True, timeout=1800)
         if done.returncode != 0 or not out.exists():
             tail = (done.stderr.strip().splitlines() or [f"exit status {done.returncode}"])[-1]
