@@ -82,3 +82,17 @@ def test_huge_triangles_are_clipped_to_the_volume():
     assert prepared.sample_count < 100_000  # unclipped it would be ~10^13
     inside_area = (4.0 + grid.cell_size) ** 2
     assert prepared.area.sum() == pytest.approx(inside_area, rel=1e-6)
+
+
+def test_geometry_volume_is_the_same_in_any_chunks(monkeypatch):
+    """The samples are made in chunks of whole triangles; each chunk must place its samples on its
+    own triangles (a chunk after the first once took its sample indices from the scene's start)."""
+    from addon.engine.occlusion import geometry_volume_cpu, prepare_triangles
+
+    rng = np.random.default_rng(5)
+    tris = rng.uniform(-1.0, 1.0, (40, 3, 3)).astype(np.float32)
+    grid = make_grid((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0), 12)
+    prepared = prepare_triangles(tris, grid)
+    whole = geometry_volume_cpu(prepared, grid)
+    monkeypatch.setattr("addon.engine.occlusion.SAMPLE_CHUNK", 97)
+    np.testing.assert_allclose(geometry_volume_cpu(prepared, grid), whole, rtol=1e-5, atol=1e-7)

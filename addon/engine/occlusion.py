@@ -136,7 +136,7 @@ def geometry_volume_cpu(prepared: SampledTriangles, grid: Grid) -> np.ndarray:
     h = grid.cell_size
     origin = np.asarray(grid.origin)
     lobe = sh.abs_cosine_sh(prepared.normal) * (prepared.area / (counts * h * h))[:, None]  # (T, 6)
-    for tri, p in sample_points(prepared):
+    for tri, p in sample_points(prepared, SAMPLE_CHUNK):
         corner = np.floor((p - origin) / h + 0.5 + GEOMETRY_NUDGE).astype(np.int64)  # ties: grid.BOUNDARY_NUDGE
         ok = np.all((corner >= 0) & (corner < corner_dims), axis=1)
         flat = corner[ok, 0] + corner_dims[0] * (corner[ok, 1] + corner_dims[1] * corner[ok, 2])
@@ -157,7 +157,9 @@ def sample_points(prepared: SampledTriangles, chunk: int = SAMPLE_CHUNK):
         base = cum[start - 1] if start else 0
         stop = max(int(np.searchsorted(cum, base + chunk, "right")), start + 1)
         tri = np.repeat(np.arange(start, stop), counts[start:stop])
-        q = np.arange(len(tri)) - np.repeat(cum[start:stop] - counts[start:stop], counts[start:stop])
+        # Each sample's index within its triangle: its index in the chunk minus where its
+        # triangle starts in the chunk (the chunk starts at sample `base`).
+        q = np.arange(len(tri)) - np.repeat(cum[start:stop] - counts[start:stop] - base, counts[start:stop])
         u, v = sub_triangle_barycentrics(q, prepared.subdivisions[tri])
         verts = prepared.vertices[tri]
         yield tri, verts[:, 0] + u[:, None] * (verts[:, 1] - verts[:, 0]) + v[:, None] * (verts[:, 2] - verts[:, 0])
