@@ -88,16 +88,19 @@ def test_cycles_time_to_reach_an_error_interpolates_and_extrapolates():
 def test_sweep_points_cover_the_issue_grid_once_each():
     points = sweep.full_points("gpu")
     grid = {(p.resolution, p.iterations) for p in points if p.family == "resolution x iterations"}
-    assert grid == {(r, i) for r in (16, 32, 64, 128) for i in (4, 8, 16, 32, 64)}
-    assert {p.rsm_size for p in points} == {256, 512, 1024, 2048}
+    assert grid == {(r, i) for r in (16, 32, 64) for i in (8, 16, 32, 64)}
+    assert {p.rsm_size for p in points} == {256, 1024, 2048}
     assert {p.occlusion for p in points} == {True, False} and {p.reemission for p in points} == {"directional", "beam", "cosine"}
     assert {p.backend for p in points} == {"gpu", "cpu"}
-    keys = [(p.resolution, p.iterations, p.rsm_size, p.occlusion, p.reemission, p.backend) for p in points]
+    keys = [(p.transport, p.resolution, p.iterations, p.rsm_size, p.occlusion, p.reemission, p.backend, p.rays, p.probe_budget)
+            for p in points]
     assert len(keys) == len(set(keys))
+    assert {p.transport for p in points} == {"rays", "lpv"}
     for preset in sweep.PRESETS.values():  # every preset is measured by the sweep
         assert any(sweep.Row("s", "lpv", "", "", 1.0, settings={
-            "resolution": p.resolution, "iterations": p.iterations, "rsm_size": p.rsm_size, "occlusion": p.occlusion,
-            "reemission": p.reemission, "backend": p.backend}).matches(preset) for p in points)
+            "transport": p.transport, "resolution": p.resolution, "iterations": p.iterations, "rsm_size": p.rsm_size,
+            "occlusion": p.occlusion, "reemission": p.reemission, "backend": p.backend, "rays": p.rays,
+            "probe_budget": p.probe_budget}).matches(preset) for p in points)
 
 
 def test_reports_from_rows(tmp_path):
@@ -105,9 +108,10 @@ def test_reports_from_rows(tmp_path):
     rows = cycles_rows([(1, 0.5, 0.9), (8, 2.0, 0.3)])
     for point, scale in ((sweep.PRESETS["final"], 1.05), (sweep.PRESETS["preview"], 1.3)):
         m = metrics.compare(scale * indirect, indirect, direct, albedo, noise)
-        rows.append(sweep.Row("s", "lpv", point.family, point.label, 0.1 * scale, {"rsm": 0.01},
-                              {"resolution": point.resolution, "iterations": point.iterations, "rsm_size": point.rsm_size,
-                               "occlusion": point.occlusion, "reemission": point.reemission, "backend": "gpu"}, m))
+        rows.append(sweep.Row("s", "lpv", point.family, point.label, 0.1 * scale, {"gather": 0.01},
+                              {"transport": point.transport, "resolution": point.resolution, "iterations": point.iterations,
+                               "rsm_size": point.rsm_size, "occlusion": point.occlusion, "reemission": point.reemission,
+                               "backend": point.backend, "rays": point.rays, "probe_budget": point.probe_budget}, m))
     report.write_csv(rows, tmp_path / "a.csv")
     assert len((tmp_path / "a.csv").read_text().splitlines()) == len(rows) + 1
     text = report.presets_table(rows) + report.markdown_table(rows, "s")

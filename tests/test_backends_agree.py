@@ -59,3 +59,21 @@ def test_final_irradiance(seed):
     assert rel.max() < 1e-3
     for key in ("injected", "occluded", "left_grid", "in_last_step"):
         np.testing.assert_allclose(vol_gpu.stats["flux"][key], vol_cpu.stats["flux"][key], rtol=1e-3, err_msg=key)
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_rays_transport_bakes_alike(seed):
+    """Transport 'rays': the GPU traces the probes' rays in a compute shader over bvh.py's tree,
+    the CPU with Embree; the same rays give the same probes and the same light at receivers."""
+    pytest.importorskip("embreex")
+    scene, bounds = random_scene(seed)
+    common = dict(transport="rays", resolution=(10, 13)[seed], bounds=bounds, rays=64)
+    vol_cpu = bake(scene, Settings(backend="cpu", **common))
+    vol_gpu = bake(scene, Settings(backend="gpu", **common))
+    assert vol_cpu.stats["backend"] == "cpu" and vol_gpu.stats["backend"] == "gpu"
+    assert vol_cpu.stats["rays"] == vol_gpu.stats["rays"] and vol_cpu.stats["shadow_rays"] == vol_gpu.stats["shadow_rays"]
+    band0 = np.abs(vol_cpu.radiance_sh[:, :1]).max()
+    assert np.abs(vol_cpu.radiance_sh - vol_gpu.radiance_sh).max() <= 1e-3 * band0
+    points, normals = receivers(seed)
+    e_cpu, e_gpu = vol_cpu.irradiance(points, normals), vol_gpu.irradiance(points, normals, backend="gpu")
+    np.testing.assert_allclose(e_gpu, e_cpu, rtol=1e-3, atol=1e-4 * e_cpu.max())

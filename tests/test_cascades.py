@@ -1,4 +1,4 @@
-"""Cascaded light volumes (planner.cascade_grids, bake._bake_cascades, LightVolume.cascades):
+"""Cascaded light volumes (cascade_layout.cascade_grids, bake._bake_cascades, LightVolume.cascades):
 nested levels, each twice the cell size, snapped to their own cells, blended at lookup."""
 
 from __future__ import annotations
@@ -7,13 +7,29 @@ import numpy as np
 import pytest
 from test_planner import ground_and_box
 
-from addon.engine import LightVolume, Settings, bake, lookup, planner
+from addon.engine import LightVolume, Settings, bake, cascade_layout, lookup, planner
 from addon.engine.cache import StageCache
 from addon.engine.settings import PLANNED
 
 
 def cascaded(**overrides) -> Settings:
-    return Settings(**{**PLANNED, "backend": "cpu", "bounces": 1, "bounds_rule": "all", "cell_size": 0.1, **overrides})
+    """The planner's settings with automatic cascades, on the 'lpv' transport (any number of
+    levels; the 'rays' transport's cap is tested below)."""
+    return Settings(**{**PLANNED, "transport": "lpv", "probe_budget": None, "cascades": "auto", "backend": "cpu", "bounces": 1,
+                       "bounds_rule": "all", "cell_size": 0.1, **overrides})
+
+
+def test_the_rays_transport_caps_automatic_cascades_and_refuses_more_set_by_hand():
+    """EEVEE cannot compile the node group of more than cascade_layout.MAX_RAYS_CASCADES 'rays' levels:
+    'auto' stops there and says why; a count above it is an error naming the limit."""
+    scene = ground_and_box(60.0)
+    plan = planner.plan(scene, cascaded(transport="rays", rays=32))
+    assert len(plan.levels) == cascade_layout.MAX_RAYS_CASCADES
+    decision = next(d for d in plan.decisions if d.name == "cascades")
+    assert decision.value == cascade_layout.MAX_RAYS_CASCADES and "EEVEE" in decision.reason
+    assert all(b.cell_size == pytest.approx(2 * a.cell_size) for a, b in zip(plan.levels, plan.levels[1:]))
+    with pytest.raises(ValueError, match="at most 2 cascade levels"):
+        planner.plan(scene, cascaded(transport="rays", rays=32, cascades=3))
 
 
 def test_a_scene_far_larger_than_the_cell_gets_nested_snapped_levels():
@@ -52,9 +68,9 @@ def test_the_finest_level_follows_the_cascade_centre():
 
 def test_moving_the_centre_moves_a_level_by_whole_cells_only():
     lo, hi = np.array([-30.0, -30.0, 0.0]), np.array([30.0, 30.0, 1.0])
-    base = planner.cascade_grids(lo, hi, np.array([0.0, 0.0, 0.5]), 16, 0.1, 4)
+    base = cascade_layout.cascade_grids(lo, hi, np.array([0.0, 0.0, 0.5]), 16, 0.1, 4)
     for shift in (0.03, 0.07, 0.13, 0.5):
-        moved = planner.cascade_grids(lo, hi, np.array([shift, 0.0, 0.5]), 16, 0.1, 4)
+        moved = cascade_layout.cascade_grids(lo, hi, np.array([shift, 0.0, 0.5]), 16, 0.1, 4)
         for a, b in zip(base, moved):
             steps = (np.asarray(b.origin) - np.asarray(a.origin)) / a.cell_size
             np.testing.assert_allclose(steps, np.round(steps), atol=1e-9)  # the cells stay where they are

@@ -69,5 +69,5 @@ def test_gpu_lookup_matches_cpu(cpu, gpu):
     got = gpu.irradiance(vol, grid, points, normals)
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-5 * expected.max())
     # The public entry point takes the same path.
-    lv = LightVolume(grid, vol)
+    lv = LightVolume.from_intensity(grid, vol)
     np.testing.assert_allclose(lv.irradiance(points, normals, backend="gpu"), got)

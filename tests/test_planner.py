@@ -66,6 +66,12 @@ def decision(stats_or_plan, name):
 
 
 def planned(**overrides) -> Settings:
+    """The planner's settings on the 'lpv' transport (its bounds, occlusion, iterations and bounces
+    decisions; the 'rays' transport's cell size from the probe budget is tested with rays_planned)."""
+    return Settings(**{**PLANNED, "transport": "lpv", "probe_budget": None, "backend": "cpu", **overrides})
+
+
+def rays_planned(**overrides) -> Settings:
     return Settings(**{**PLANNED, "backend": "cpu", **overrides})
 
 
@@ -211,8 +217,8 @@ def test_iterations_stop_on_convergence_and_are_reported():
 
 
 def test_a_second_bounce_is_added_only_where_it_carries_enough_light():
-    bright = bake(closed_box(0.9), planned(resolution=12))
-    dark = bake(closed_box(0.01), planned(resolution=12))
+    bright = bake(closed_box(0.9), planned(resolution=12, bounces="auto"))
+    dark = bake(closed_box(0.01), planned(resolution=12, bounces="auto"))
     assert bright.stats["bounces"] >= 2 and "adds" in decision(bright.stats, "bounces")["reason"]
     assert dark.stats["bounces"] == 1 and "threshold" in decision(dark.stats, "bounces")["reason"]
     one = bake(closed_box(0.9), planned(resolution=12, bounces=1))
@@ -254,3 +260,41 @@ def test_the_cache_stays_under_its_size(tmp_path):
         cache.store("volume", f"{k:064x}", {"a": np.zeros(100, np.float64)})  # ~1 kB each
     assert sum(p.stat().st_size for p in tmp_path.glob("*.npz")) <= 3000
     assert cache.load("volume", f"{4:064x}") is not None and cache.load("volume", f"{0:064x}") is None
+
+
+# --- the 'rays' transport's grid -------------------------------------------------------------------
+
+
+def test_an_interior_on_a_large_ground_gets_cells_of_its_own_size_from_the_probe_budget():
+    """plane_room (a 6 x 4 x 3 m room of single-sided planes on a 40 m sunlit ground) with the
+    planner's settings: the bounds cut the ground to the part near the room, and the probe budget
+    sizes the cells from the surfaces inside them (the 'lpv' planner gave such a room 3 x 2 cells
+    of 1.67 m); the resolution decision says so."""
+    from sample_scenes import procedural
+
+    scene = procedural.load("plane_room").scene
+    plan = planner.plan(scene, rays_planned())
+    room_cells = 4.0 / plan.grid.cell_size
+    assert room_cells >= 16, plan.grid
+    reason = decision(plan, "resolution")["reason"]
+    assert "probe budget" in reason and decision(plan, "resolution")["automatic"]
+    fewer = planner.plan(scene, rays_planned(probe_budget=10000))
+    assert fewer.grid.cell_size == pytest.approx(2.0 * plan.grid.cell_size, rel=0.05)  # A / h^2 = budget: a quarter, twice h
+
+
+def test_the_rays_grid_keeps_every_axis_aligned_surface_off_the_probe_planes():
+    """A probe on a surface would see both its sides: the planner shifts the grid (by at most half a
+    cell) so that the floor, walls and box faces lie at least PROBE_CLEARANCE cells from every
+    plane of cell centres, and still covers the bounds."""
+    from addon.engine import probe_layout
+
+    scene = scene_of([ground(6.0), box((-1.0, -1.0, 0.0), (1.0, 1.0, 2.0))], 0.5, SUN)
+    for budget in (3000, 10000, 40000):
+        plan = planner.plan(scene, rays_planned(probe_budget=budget, bounds_rule="all"))
+        grid = plan.grid
+        lo, hi = scene.bounds()
+        assert np.all(np.asarray(grid.origin) <= lo + 1e-9) and np.all(np.asarray(grid.upper) >= hi - 1e-9)
+        for axis, coordinates in enumerate(([-1.0, 1.0], [-1.0, 1.0], [0.0, 2.0])):
+            for c in coordinates:
+                phase = ((c - grid.origin[axis]) / grid.cell_size - 0.5) % 1.0
+                assert min(phase, 1.0 - phase) >= probe_layout.PROBE_CLEARANCE - 1e-6, (budget, axis, c, grid)

@@ -51,12 +51,15 @@ PLATFORM_WHEEL_TAGS: dict[str, tuple[str, ...]] = {
         "manylinux_2_5_x86_64",
     ),
     "windows-x64": ("win_amd64",),
-    "macos-arm64": ("macosx_11_0_arm64",),
-    "macos-x64": ("macosx_11_0_x86_64",),
+    # macosx_13_0 after 11_0: a package with an 11.0 wheel gets it (Blender 4.2 runs on 11.2);
+    # embreex 4.4 publishes 13.0 wheels only, which then run on macOS 13 and later (on older ones
+    # the rays transport reports that Embree is unavailable).
+    "macos-arm64": ("macosx_11_0_arm64", "macosx_13_0_arm64"),
+    "macos-x64": ("macosx_11_0_x86_64", "macosx_13_0_x86_64"),
 }
 
 # The Python packages the extension bundles, spelled as in requirements.txt.
-BUNDLED_PACKAGES = ("moderngl", "glcontext", "OpenEXR")
+BUNDLED_PACKAGES = ("moderngl", "glcontext", "OpenEXR", "embreex")
 # The GPU backend is optional at run time: addon/engine/gl.py imports moderngl lazily and the
 # engine falls back to its numpy backend without it. A platform for which PyPI has no wheel of the
 # pinned release (moderngl 5.13.0 and glcontext 3.1.0 publish none for macos-x64) still gets a

@@ -72,8 +72,13 @@ def triangle_mesh(name: str, triangles: np.ndarray) -> bpy.types.Mesh:
     """A mesh of exactly these triangles (T, 3, 3), in their vertex order so that each face's
     normal is the triangle's, with shared corners welded."""
     corners = np.round(triangles.reshape(-1, 3).astype(np.float64), WELD_DECIMALS)
-    vertices, corner_to_vertex = np.unique(corners, axis=0, return_inverse=True)
-    faces = corner_to_vertex.reshape(-1, 3)
+    vertices, first_corner, corner_to_vertex = np.unique(corners, axis=0, return_index=True, return_inverse=True)
+    # Number the vertices in the order the triangles first use them (np.unique sorts them by
+    # position): neighbouring faces then have nearby indices, which compresses far better.
+    order = np.argsort(first_corner)
+    renumber = np.empty_like(order)
+    renumber[order] = np.arange(len(order))
+    vertices, faces = vertices[order], renumber[corner_to_vertex.reshape(-1)].reshape(-1, 3)
     mesh = bpy.data.meshes.new(name)
     mesh.from_pydata(vertices.tolist(), [], faces.tolist())
     mesh.validate()
@@ -163,6 +168,7 @@ def build_blend(sample: SampleScene, path: Path) -> int:
     add_black_world(scene)
     add_bounds_empty(scene, sample)
     path.parent.mkdir(parents=True, exist_ok=True)
+    bpy.context.preferences.filepaths.save_version = 0  # no <name>.blend1 backup beside a rebuilt file
     bpy.ops.wm.save_as_mainfile(filepath=str(path), compress=True, check_existing=False)
     return path.stat().st_size
 

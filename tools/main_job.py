@@ -32,7 +32,6 @@ from pathlib import Path
 import numpy as np
 
 from addon.engine import Settings, bake
-from addon.engine.bake import STAGES
 from addon.engine.settings import BACKENDS, PRESETS
 from sample_scenes.procedural import SCENES, SampleScene, load
 from tools import raycast
@@ -40,19 +39,20 @@ from tools import raycast
 REPO_ROOT = Path(__file__).resolve().parents[1]  # for sample_scenes/ and out/
 
 # The "Final" quality preset: the lowest error against Cycles measured on these scenes (docs/accuracy.md).
-BAKE_RESOLUTION = PRESETS["final"]["resolution"]
-BAKE_ITERATIONS = PRESETS["final"]["iterations"]
-RSM_SIZE = PRESETS["final"]["rsm_size"]
+FINAL = PRESETS["final"]
 
 
 def bake_settings(bounds, backend: str) -> Settings:
-    return Settings(resolution=BAKE_RESOLUTION, iterations=BAKE_ITERATIONS, rsm_size=RSM_SIZE, bounds=bounds, backend=backend)
+    return Settings(**FINAL, bounds=bounds, backend=backend)
 
 
 def stage_summary(stats: dict) -> str:
-    stage_seconds = " ".join(f"{stage}={stats['seconds'][stage]:.2f}s" for stage in STAGES if stage in stats['seconds'])
-    injected = " ".join(f"{watts:.3f}" for watts in stats["flux"]["injected"])
-    return f"backend={stats['backend']} {stage_seconds} bake={stats['seconds']['total']:.2f}s flux_injected_rgb=({injected}) W"
+    stage_seconds = " ".join(f"{stage}={seconds:.2f}s" for stage, seconds in stats["seconds"].items() if stage != "total")
+    if stats.get("transport") == "rays":
+        what = f"probes={stats['probes']} rays={stats['rays']} shadow_rays={stats['shadow_rays']}"
+    else:
+        what = "flux_injected_rgb=(" + " ".join(f"{watts:.3f}" for watts in stats["flux"]["injected"]) + ") W"
+    return f"backend={stats['backend']} {stage_seconds} bake={stats['seconds']['total']:.2f}s {what}"
 
 
 def run_scene_raycast(sample: SampleScene, backend: str, output: Path) -> str:
@@ -97,10 +97,9 @@ def run_scene_blender(name: str, renderer: str, backend: str, output: Path) -> s
     try:
         scene = bpy.context.scene
         lpv = scene.lpv
-        lpv.resolution, lpv.iterations, lpv.rsm_size, lpv.backend = BAKE_RESOLUTION, BAKE_ITERATIONS, RSM_SIZE, backend
-        # The Final preset as a fixed bake (LPV_OT_apply_preset does the same): what the engine-only
-        # bake above runs too.
-        lpv.rsm_size_auto, lpv.converge, lpv.occlusion, lpv.bounces_auto, lpv.bounces = False, False, "ON", False, 1
+        # The Final preset, as the panel's button sets it; the engine-only bake above bakes the same.
+        bpy.ops.lpv.apply_preset(preset="final")
+        lpv.backend = backend
         lpv.bounds_mode, lpv.bounds_object = "OBJECT", bpy.data.objects["LPV Bounds"]
         lpv.output_dir = str(output / f"{name}_lpv") + os.sep
         scene.render.engine = "CYCLES" if renderer == "cycles" else "BLENDER_EEVEE"

@@ -64,7 +64,7 @@ import bpy
 import numpy as np
 from bpy.app.handlers import persistent
 
-from ..engine import BakeCancelled, LightVolume, lookup, planner, sequence
+from ..engine import BakeCancelled, LightVolume, planner, sequence, visibility
 from ..engine.cache import content_key
 from ..engine.grid import Grid
 from ..engine.report import BakeReport
@@ -180,9 +180,19 @@ def no_light(exc: BaseException) -> bool:
     return isinstance(exc, planner.NothingToBake)
 
 
-def empty_volume(levels: list[Grid], message: str) -> LightVolume:
-    """The all-black volume of a frame with nothing to bake, on every level of its layout."""
-    volumes = [LightVolume(grid, np.zeros((3, 4) + grid.shape_zyx, dtype=np.float32)) for grid in levels]
+def empty_volume(levels: list[Grid], message: str, transport: str = "rays") -> LightVolume:
+    """The all-black volume of a frame with nothing to bake, on every level of its layout, of the
+    kind the transport bakes (so that it stays in the sequence): 'rays', 'visible' levels with no
+    probe traced and empty planes; 'lpv', 'offset' levels of no intensity."""
+    volumes = []
+    for grid in levels:
+        if transport == "rays":
+            dual = tuple(max(int(n) - 1, 1) for n in grid.shape_zyx)
+            volumes.append(LightVolume(grid, np.zeros((3, 9) + grid.shape_zyx, dtype=np.float32),
+                                       probe_mask=np.zeros(grid.shape_zyx, dtype=bool), lookup="visible",
+                                       planes=np.zeros((visibility.PLANES_PER_DUAL_CELL, 4) + dual, dtype=np.float32)))
+        else:
+            volumes.append(LightVolume.from_intensity(grid, np.zeros((3, 4) + grid.shape_zyx, dtype=np.float32)))
     finest = volumes[0]
     finest.report = BakeReport.nothing_to_bake(finest.grid.to_json(), sum(g.cell_count for g in levels), message)
     finest.cascades = volumes[1:]
@@ -248,6 +258,7 @@ class BakeRun:
         # up to date): the report of the bake that is in the file.
         self.previous_report: dict = _stored_json_text(scene.lpv.last_report)
         self.started = time.perf_counter()
+        self._progress_so_far = 0.0  # the most progress reported (_report_progress)
         self.index = 0
         self.pending: Optional[_Pending] = None
         self.done = False
@@ -316,7 +327,9 @@ class BakeRun:
 
     def _report_progress(self, label: str, fraction: float) -> None:
         if self.progress is not None:
-            self.progress(label, min(1.0, (self.index + fraction) / len(self.frames)))
+            # Never backwards: the engine's stages may report a little less than before.
+            self._progress_so_far = max(self._progress_so_far, min(1.0, (self.index + fraction) / len(self.frames)))
+            self.progress(label, self._progress_so_far)
 
     def step(self, wait: bool = True) -> bool:
         """Advance; returns True when every frame is done. Raises BakeCancelled or the failure
@@ -410,7 +423,8 @@ class BakeRun:
     def _write_empty(self, job, key: str, message: str, started: float, grid: Optional[Grid] = None) -> None:
         levels = [grid] if grid is not None else self._levels(job)
         log.warning("LPV: frame %d has nothing to bake (%s); its light volume is black", job.frame, message)
-        self._write(job, key, empty_volume(levels, message), {"action": "empty", "reason": message}, started)
+        transport = job.settings.transport if job.settings is not None else self.scene.lpv.transport
+        self._write(job, key, empty_volume(levels, message, transport), {"action": "empty", "reason": message}, started)
 
     def _levels(self, job) -> list[Grid]:
         """The grids the job bakes: its layout's, else those the planner decides for its explicit
@@ -473,7 +487,7 @@ class BakeRun:
         return self.keys.get(frame) == key and frame in _sequence_frames() and self._files_exist(frame)
 
     def _files_exist(self, frame: int) -> bool:
-        """Whether every file of the frame is on disk: every level's atlases (the levels its
+        """Whether every file of the frame is on disk: every level's images (the levels its
         sidecar, frame_files.levels_file_name, lists), the sidecar itself and the OpenVDB file. A
         frame without a readable sidecar counts as missing: its levels are unknown."""
         directory = writeback.output_directory(self.scene)
@@ -487,13 +501,14 @@ class BakeRun:
         return all(os.path.isfile(path) for path in paths)
 
     def _read_back(self, frame: int, job: pipeline.BakeJob) -> Optional[LightVolume]:
-        """The volume of an earlier bake of `frame` from its files, every cascade level (radiance
-        SH back to intensity SH), for a frame whose key is the same. The levels, their grids and
-        atlas layouts come from the frame's sidecar (frame_files.frame_levels), written in the same
-        transaction as its atlases, so they describe the files whatever the node group says now.
-        They must still be the levels this job bakes (_levels): files written since
-        under the same key by something that does not store keys (the live preview, at its own
-        resolution) are then not taken for the bake."""
+        """The volume of an earlier bake of `frame` from its files, every cascade level as it was
+        written (radiance SH, probe mask, planes, lookup: formats.frame_files.read_level), for a
+        frame whose key is the same. The levels, their grids and layouts come from the frame's
+        sidecar (frame_files.frame_levels), written in the same transaction as its images, so
+        they describe the files whatever the node group says now. They must still be the levels
+        this job bakes (_levels), with the lookup of its transport: files written since under the
+        same key by something that does not store keys (the live preview, at its own resolution)
+        are then not taken for the bake."""
         settings = job.settings
         try:
             directory = writeback.output_directory(self.scene)
@@ -503,11 +518,10 @@ class BakeRun:
             expected = self._levels(job)
             if len(levels) != len(expected) or not all(nodegroup.same_grid(a.grid, b) for a, b in zip(levels, expected)):
                 raise ValueError(f"its files hold {len(levels)} level(s) on other grids than the {len(expected)} these settings bake")
-            volumes = []
-            for level in levels:
-                radiance = frame_files.read_level_radiance(level)
-                intensity = (radiance.astype(np.float64) / lookup.irradiance_scale(level.grid)).astype(np.float32)
-                volumes.append(LightVolume(level.grid, intensity))
+            wanted = "visible" if settings.transport == "rays" else "offset"
+            if any(level.lookup != wanted for level in levels):
+                raise ValueError(f"its files hold {levels[0].lookup} levels, the {settings.transport} transport bakes {wanted} ones")
+            volumes = [frame_files.read_level(level) for level in levels]
         except Exception as exc:  # unreadable files: bake instead
             log.warning("LPV: could not read back frame %d (%s); baking it", frame, exc)
             return None
@@ -515,6 +529,7 @@ class BakeRun:
         finest.cascades = volumes[1:]
         finest.report = BakeReport.read_back([(v.grid.to_json(), v.grid.cell_count) for v in volumes], frame,
                                              settings.iterations, settings.rsm_size)
+        finest.report.transport = settings.transport
         return finest
 
     def _finish_run(self) -> None:

@@ -3,9 +3,23 @@ surface as albedo * Irradiance / pi emission, and taken out again.
 
 insert_into_material finds the Principled or Diffuse BSDF that feeds the active output's Surface
 (find_diffuse_bsdf), adds a frame of marked nodes (the group, albedo x irradiance, an Emission
-with strength 1 / pi, an Add Shader per output) and records on the material (custom property
-MARKER) what it relinked: remove_from_material follows that record to restore the Surface links,
-the active node and Cycles' emission sampling exactly.
+with strength 1 / pi that diffuse rays do not see, an Add Shader per output) and records on the
+material (custom property MARKER) what it relinked: remove_from_material follows that record to
+restore the Surface links, the active node and Cycles' emission sampling exactly.
+
+Why diffuse rays must not see it. The emission is the surface's own diffuse bounce light: the
+light the LPV gives every other surface is in that surface's own emission already. Cycles does
+not sample it as a light (emission_sampling NONE), but with Max Bounces 0 it still follows one
+ray from every camera hit: Cycles lights a surface from lamps by next-event estimation and by the
+BSDF-sampled ray its multiple importance sampling needs, which it traces to the next surface and
+stops there ("terminate on next surface") so that the emission it hits still counts as direct
+light. Those rays are diffuse rays; what they hit on an LPV surface is its baked bounce light, so
+every surface received the bounce light twice, once from its own insertion and once more from the
+emission of the surfaces it sees: in a closed room, where every such ray hits an LPV surface,
+Cycles rendered 1.35 times EEVEE's light. The strength is times 1 - Is Diffuse Ray (Light Path),
+so camera, glossy and transmission rays see the baked light and diffuse rays do not (EEVEE's
+render is a camera view, its light probe bakes are diffuse rays: it does not bake the LPV into
+them either).
 """
 
 from __future__ import annotations
@@ -118,8 +132,15 @@ def insert_into_material(material, group) -> Optional[str]:
     tree.links.new(group_node.outputs["Irradiance"], colour_inputs[1])
     emission = add("ShaderNodeEmission", "Emission", (x - 250.0, y))
     tree.links.new(next(s for s in multiply.outputs if s.enabled), emission.inputs["Color"])
-    # Diffuse radiance of irradiance E is albedo * E / pi.
-    emission.inputs["Strength"].default_value = 1.0 / math.pi
+    # Diffuse radiance of irradiance E is albedo * E / pi; diffuse rays see none of it (module
+    # docstring): strength (1 - Is Diffuse Ray) / pi.
+    light_path = add("ShaderNodeLightPath", "Light Path", (x - 450.0, y - 200.0))
+    strength = add("ShaderNodeMath", "Strength", (x - 250.0, y - 200.0))
+    strength.operation = "MULTIPLY_ADD"
+    tree.links.new(light_path.outputs["Is Diffuse Ray"], strength.inputs[0])
+    strength.inputs[1].default_value = -1.0 / math.pi
+    strength.inputs[2].default_value = 1.0 / math.pi
+    tree.links.new(strength.outputs[0], emission.inputs["Strength"])
 
     for out in outputs:
         surface = out.inputs["Surface"]

@@ -21,7 +21,8 @@ from . import frames, pipeline, writeback
 
 log = logging.getLogger(__name__)
 
-STAGE_LABELS = {"rsm": "shadow map", "inject": "injection", "occlusion": "geometry volume", "propagate": "propagation"}
+STAGE_LABELS = {"rsm": "shadow map", "inject": "injection", "occlusion": "geometry volume", "propagate": "propagation",
+                "surfaces": "surfaces", "gather": "rays", "bounces": "bounces"}
 
 
 class LPV_OT_bake(bpy.types.Operator):
@@ -165,20 +166,40 @@ class LPV_OT_clear(bpy.types.Operator):
 # What the Auto preset sets: the planner's settings (engine.settings.PLANNED) in scene.lpv's terms.
 # Explicit bounds (Object, Manual) are the artist's and stay; Scene bounds become Lit Surfaces.
 def planned_properties() -> dict:
-    from ..engine.settings import AUTO, PLANNED, Settings
+    from ..engine.settings import PLANNED, Settings
 
-    return {
-        "resolution": PLANNED["resolution"],
-        "use_cell_size": False,
-        "iterations": PLANNED["iterations"],
-        "converge": PLANNED["converge_fraction"] > 0.0,
-        "converge_fraction": PLANNED["converge_fraction"] or 0.01,
-        "rsm_size_auto": PLANNED["rsm_size"] == AUTO,
-        "occlusion": {AUTO: "AUTO", True: "ON", False: "OFF"}[PLANNED["occlusion"]],
-        "bounces_auto": PLANNED["bounces"] == AUTO,
-        "cascades_auto": PLANNED["cascades"] == AUTO,
-        "bounce_threshold": Settings.bounce_threshold,  # the dataclass default
-    }
+    values = {"use_cell_size": False, "converge": PLANNED.get("converge_fraction", 0.0) > 0.0,
+              "bounce_threshold": Settings.bounce_threshold}  # the dataclass default
+    return {**values, **scene_properties(PLANNED)}
+
+
+def scene_properties(settings: dict) -> dict:
+    """scene.lpv's values for an engine settings dict (PLANNED, a preset), whatever keys it has:
+    an 'auto' value switches the field's Auto toggle on, a number switches it off and sets the
+    field; `occlusion` is the enum's item, `converge_fraction` also sets Converge (on above 0),
+    `probe_budget` None is 0 (off); keys that are a scene.lpv field of the same name are set as
+    they are; others (`bounds_rule`: the bounds mode is the artist's) are left out."""
+    from ..engine.settings import AUTO
+    from .properties import LPV_SceneSettings
+
+    values = {}
+    toggles = {"rsm_size": "rsm_size_auto", "bounces": "bounces_auto", "cascades": "cascades_auto", "rays": "rays_auto"}
+    fields = set(LPV_SceneSettings.__annotations__)
+    for key, value in settings.items():
+        if key in toggles:
+            values[toggles[key]] = value == AUTO
+            if value != AUTO:
+                values[key] = int(value)
+        elif key == "occlusion":
+            values[key] = {AUTO: "AUTO", True: "ON", False: "OFF"}[value]
+        elif key == "converge_fraction":
+            values["converge"] = float(value) > 0.0
+            values[key] = float(value) or 0.01
+        elif key == "probe_budget":
+            values[key] = int(value) if value is not None else 0
+        elif key in fields:
+            values[key] = value
+    return values
 
 
 class LPV_OT_apply_preset(bpy.types.Operator):
@@ -213,8 +234,8 @@ class LPV_OT_apply_preset(bpy.types.Operator):
             # A preset is a fixed bake, the one the accuracy tool measured: its numbers are what
             # runs (no automatic shadow map size, every iteration propagated, the geometry volume
             # built, one bounce).
-            values = {**PRESETS[self.preset], "use_cell_size": False, "rsm_size_auto": False, "converge": False,
-                      "occlusion": "ON", "bounces_auto": False, "bounces": 1, "cascades_auto": False, "cascades": 1}
+            values = {"use_cell_size": False, "rsm_size_auto": False, "converge": False, "occlusion": "ON", "bounces_auto": False,
+                      "bounces": 1, "cascades_auto": False, "cascades": 1, **scene_properties(PRESETS[self.preset])}
         for name, value in values.items():
             setattr(settings, name, value)
         self.report({"INFO"}, f"LPV preset {self.preset}: " + ", ".join(f"{k} {v}" for k, v in values.items()))

@@ -12,7 +12,7 @@ import textwrap
 
 import bpy
 
-from ..engine.bake import STAGES
+from ..engine.bake import RAYS_STAGES, STAGES
 
 PRESET_BUTTONS = (("auto", "Auto"), ("preview", "Preview"), ("balanced", "Balanced"), ("final", "Final"))
 
@@ -63,7 +63,11 @@ def draw_volume(layout, context) -> None:
             col.prop(settings, "cascades")
         col.prop(settings, "resolution", text="Cells per Level")
     else:
-        col.prop(settings, "resolution")
+        if settings.transport == "rays":
+            col.prop(settings, "probe_budget")
+        sub = col.column()
+        sub.active = settings.transport != "rays" or settings.probe_budget == 0
+        sub.prop(settings, "resolution")
         if not settings.cascades_auto:
             col.prop(settings, "cascades")
 
@@ -71,12 +75,21 @@ def draw_volume(layout, context) -> None:
 def draw_simulation(layout, context) -> None:
     settings = context.scene.lpv
     col = _column(layout)
-    row = col.row(heading="Shadow Map")
-    row.prop(settings, "rsm_size_auto", text="Auto")
-    sub = col.column()
-    sub.active = not settings.rsm_size_auto
-    sub.prop(settings, "rsm_size", text="Size")
-    col.prop(settings, "occlusion")
+    col.prop(settings, "transport")
+    rays = settings.transport == "rays"
+    if rays:
+        row = col.row(heading="Rays")
+        row.prop(settings, "rays_auto", text="Auto")
+        sub = col.column()
+        sub.active = not settings.rays_auto
+        sub.prop(settings, "rays", text="Per Probe")
+    else:
+        row = col.row(heading="Shadow Map")
+        row.prop(settings, "rsm_size_auto", text="Auto")
+        sub = col.column()
+        sub.active = not settings.rsm_size_auto
+        sub.prop(settings, "rsm_size", text="Size")
+        col.prop(settings, "occlusion")
     col.separator()
     col.prop(settings, "bounces_auto")
     sub = col.column()
@@ -84,6 +97,8 @@ def draw_simulation(layout, context) -> None:
         sub.prop(settings, "bounce_threshold", text="Threshold")
     else:
         sub.prop(settings, "bounces")
+    if rays:
+        return
     col.separator()
     col.prop(settings, "converge")
     sub = col.column()
@@ -164,6 +179,7 @@ DECISION_LABELS = {
     "iterations": "Iterations",
     "iterations_run": "Iterations run",
     "bounces": "Bounces",
+    "rays": "Rays per probe",
     "nothing to bake": "Nothing to bake",
 }
 REASON_WIDTH = 60  # characters per line of a decision's reason
@@ -234,16 +250,21 @@ def last_report_lines(report_json: str) -> list[tuple[str, str]]:
     lines.append((f"Cells: {' x '.join(map(str, dims))} = {report.get('cells', 0):,}", "NONE"))
     lines.append((f"Objects: {report.get('objects', 0)}, triangles: {report.get('triangles', 0):,}", "NONE"))
     seconds = report.get("seconds", {})
-    stages = ", ".join(f"{name} {seconds[name]:.2f}" for name in STAGES if name in seconds)
+    rays = report.get("transport") == "rays"
+    stages = ", ".join(f"{name} {seconds[name]:.2f}" for name in (RAYS_STAGES if rays else STAGES) if name in seconds)
     lines.append((f"Seconds: {stages}; total {seconds.get('total', 0.0):.2f}", "NONE"))
-    flux = report.get("flux", {})
+    if rays:
+        lines.append((f"Probes traced: {report.get('probes', 0):,}, {report.get('rays_per_probe', 0):,} rays each", "NONE"))
+        lines.append((f"Rays: {report.get('rays', 0):,}, shadow rays {report.get('shadow_rays', 0):,}", "NONE"))
+    else:
+        flux = report.get("flux", {})
 
-    def watts(key):
-        values = flux.get(key, [0.0, 0.0, 0.0])
-        return sum(values) / max(len(values), 1)
+        def watts(key):
+            values = flux.get(key, [0.0, 0.0, 0.0])
+            return sum(values) / max(len(values), 1)
 
-    lines.append((f"Flux injected {watts('injected'):.3g} W", "NONE"))
-    lines.append((f"Occluded {watts('occluded'):.3g} W, left the volume {watts('left_grid'):.3g} W", "NONE"))
+        lines.append((f"Flux injected {watts('injected'):.3g} W", "NONE"))
+        lines.append((f"Occluded {watts('occluded'):.3g} W, left the volume {watts('left_grid'):.3g} W", "NONE"))
     reused = report.get("reused", [])
     if reused:
         lines.append((f"From the stage cache: {', '.join(reused)}", "FILE_CACHE"))

@@ -103,7 +103,7 @@ def backend_name(settings: Settings) -> str:
     """The backend a bake of `settings` runs on ('gpu' or 'cpu'), asked on the worker thread,
     where the engine's GPU context lives (creating it there once, for the bakes that follow):
     what plans the grid for the memory budget must size it for the backend that runs."""
-    return worker().submit(lambda: select_backend(settings.backend)[0].name).result()
+    return worker().submit(lambda: select_backend(settings.backend, settings.transport)[0].name).result()
 
 
 def finish(scene, job: BakeJob, volume: LightVolume, write_volume: bool = True) -> dict:
@@ -146,11 +146,11 @@ def one_line(exc: BaseException) -> str:
 def summary_line(report: dict) -> str:
     seconds = report.get("seconds", {})
     dims = report.get("grid", {}).get("dims", [])
+    head = f"{report.get('backend', '?')} backend, {'x'.join(map(str, dims))} cells, {seconds.get('total', 0.0):.2f} s"
+    if report.get("transport") == "rays":
+        return f"{head}, {report.get('probes', 0):,} probes x {report.get('rays_per_probe', 0)} rays"
     injected = report.get("flux", {}).get("injected", [0.0, 0.0, 0.0])
-    return (
-        f"{report.get('backend', '?')} backend, {'x'.join(map(str, dims))} cells, "
-        f"{seconds.get('total', 0.0):.2f} s, {sum(injected) / 3.0:.3g} W injected"
-    )
+    return f"{head}, {sum(injected) / 3.0:.3g} W injected"
 
 
 def _jsonable(value):

@@ -40,6 +40,8 @@ import numpy as np
 from bpy.app.handlers import persistent
 
 from ..engine import BakeCancelled
+from ..engine.probes import DEFAULT_RAYS
+from ..engine.settings import PLANNED
 from . import camera, extract, frames, marks, pipeline, writeback
 
 log = logging.getLogger(__name__)
@@ -76,6 +78,8 @@ def refinement_steps(lpv_settings) -> list[dict]:
     cornell_open take 3.2 s on llvmpipe instead of 0.6 s (python -m tools.bench.blender --parts
     preview). The last step is the final bake, bounces included. Returns override dicts for
     pipeline.bake_scene / Settings fields."""
+    if getattr(lpv_settings, "transport", "lpv") == "rays":
+        return _rays_refinement_steps(lpv_settings)
     rsm_auto = bool(getattr(lpv_settings, "rsm_size_auto", False))
     final = {"resolution": int(lpv_settings.resolution), "iterations": int(lpv_settings.iterations)}
     current = {
@@ -99,6 +103,23 @@ def refinement_steps(lpv_settings) -> list[dict]:
 
 
 PREVIEW_BOUNCES = 1
+PREVIEW_PROBES, PREVIEW_RAYS = 2000, 32  # the rays transport's first step: 0.1-0.3 s of tracing on two cores
+
+
+def _rays_refinement_steps(lpv_settings) -> list[dict]:
+    """The rays transport's schedule: the probe budget and the rays per probe each doubling from
+    PREVIEW_PROBES and PREVIEW_RAYS (capped at the final values) up to the final bake's. Each step
+    costs about 4x the one before; the last is exactly the final bake."""
+    final = {"probe_budget": int(getattr(lpv_settings, "probe_budget", 0) or PLANNED["probe_budget"]),
+             "rays": DEFAULT_RAYS if getattr(lpv_settings, "rays_auto", True) else int(lpv_settings.rays)}
+    steps = [{"probe_budget": min(PREVIEW_PROBES, final["probe_budget"]), "rays": min(PREVIEW_RAYS, final["rays"])}]
+    if getattr(lpv_settings, "use_cell_size", False):  # the cell size decides the final grid: preview, then final
+        early, last = _bounce_overrides(lpv_settings, 2)
+        return [{**steps[0], "cell_size": None, **early}, {"rays": final["rays"], "cell_size": float(lpv_settings.cell_size), **last}]
+    while steps[-1] != final:
+        steps.append({key: min(final[key], 2 * value) for key, value in steps[-1].items()})
+    early, last = _bounce_overrides(lpv_settings, len(steps))
+    return [{**step, **early} for step in steps[:-1]] + [{**steps[-1], **last}]
 
 
 def _bounce_overrides(lpv_settings, step_count: int) -> tuple[dict, dict]:

@@ -16,7 +16,11 @@ converged (iterations is then the cap). Every such decision has a switch here th
     bounces_auto, bounces            Settings.bounces 'auto' or the int; bounce_threshold as is
     cascades_auto, cascades          Settings.cascades 'auto' or the int (with a cell size: nested
                                      levels of `resolution` cells when the bounds need more),
-                                     centred on the active camera (Settings.cascade_centre)"""
+                                     centred on the active camera (Settings.cascade_centre)
+    transport 'rays' / 'lpv'         Settings.transport (new scenes: PLANNED's, else 'rays')
+    rays_auto, rays                  Settings.rays 'auto' or the int (transport 'rays')
+    probe_budget                     Settings.probe_budget with transport 'rays' (0: None, the
+                                     resolution decides the cells), else None"""
 
 from __future__ import annotations
 
@@ -24,7 +28,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, PointerProperty, StringProperty
 
 from ..engine import Settings
-from ..engine.settings import AUTO, PLANNED
+from ..engine.settings import AUTO, PLANNED, TRANSPORTS
 
 BACKEND_ITEMS = [
     ("auto", "Auto", "GPU compute where an OpenGL 4.3 context can be created, otherwise numpy"),
@@ -56,6 +60,19 @@ FRAME_MODE_ITEMS = [
     ("SCENE", "Scene Range", "Bake every frame of the scene's frame range"),
     ("CUSTOM", "Custom Range", "Bake the frames from Start to End"),
 ]
+
+# Identifiers are the engine's Settings.transport names (settings.TRANSPORTS, in its order).
+TRANSPORT_TEXT = {
+    "rays": ("Rays", "Trace rays from probes (points all through the volume) to the real surfaces: bounce light that "
+                     "follows the geometry and does not leak through walls"),
+    "lpv": ("LPV", "The classic light propagation volume: the sunlit surfaces' light spreads from cell to cell (blurrier, "
+                   "can leak through thin walls; kept to compare with)"),
+}
+TRANSPORT_ITEMS = [(name, *TRANSPORT_TEXT.get(name, (name.title(), f"The engine's '{name}' transport"))) for name in TRANSPORTS]
+DEFAULT_TRANSPORT = PLANNED.get("transport", "rays")  # the add-on bakes with rays unless the planner says otherwise
+DEFAULT_RAYS = PLANNED.get("rays", AUTO)
+FIXED_RAYS = 256  # the Rays field's default, used when Auto Rays is switched off
+DEFAULT_PROBE_BUDGET = PLANNED.get("probe_budget") or 0
 
 REEMISSION_ITEMS = [
     ("directional", "Directional",
@@ -170,6 +187,35 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
         step=0.1,
         subtype="FACTOR",
     )
+    transport: EnumProperty(
+        name="Transport",
+        description="How the bake carries the sun's light from the lit surfaces to the rest of the scene",
+        items=TRANSPORT_ITEMS,
+        default=DEFAULT_TRANSPORT,
+    )
+    rays_auto: BoolProperty(
+        name="Auto Rays",
+        description="With Rays: choose how many rays each probe (a point of the volume where light is gathered) traces",
+        default=DEFAULT_RAYS == AUTO,
+    )
+    rays: IntProperty(
+        name="Rays",
+        description="With Rays, without Auto Rays: rays each probe (a point of the volume where light is gathered) traces "
+                    "(more: less noise, slower)",
+        default=FIXED_RAYS if DEFAULT_RAYS == AUTO else int(DEFAULT_RAYS),
+        min=1,
+        soft_min=16,
+        soft_max=4096,
+        max=65536,
+    )
+    probe_budget: IntProperty(
+        name="Probe Budget",
+        description="With Rays and without Use Cell Size: about how many probes the surfaces get (the cell size follows from "
+                    "it; more: finer light, slower); 0 uses Resolution instead",
+        default=DEFAULT_PROBE_BUDGET,
+        min=0,
+        soft_max=200000,
+    )
     intensity: FloatProperty(
         name="Intensity",
         description="Multiplier on the baked indirect light (1 is physically correct)",
@@ -274,6 +320,9 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
             cascade_centre=cascade_centre,
             backend=self.backend,
             reemission=self.reemission,
+            transport=self.transport,
+            rays=AUTO if self.rays_auto else self.rays,
+            probe_budget=self.probe_budget if self.transport == "rays" and self.probe_budget > 0 else None,
             memory_budget_bytes=int(self.memory_budget_gb * 1e9) if self.memory_budget_gb > 0.0 else None,
         )
 

@@ -2,17 +2,20 @@
 datablock that read them, the "LPV Indirect" node group, the material insertions that add the
 indirect light, and the "LPV Volume" object. This module orchestrates (write_back, clear); the
 jobs are done by
-    addon.formats   the files, bpy-free: atlas packing (atlas), EXR files (exr), the OpenVDB
+    addon.formats   the files, bpy-free: the probes and planes images (atlas), EXR files (exr), the OpenVDB
                     writer (vdb), file names and the levels sidecar (frame_files), the file
                     transaction (staging)
-    nodegroup       the node group: built from the levels' grids, atlas layouts and images, its
-                    signature, the frames and grids it records
+    nodegroup       the node group: built from the levels' grids, lookups, bands, planes and images,
+                    its signature, the frames and levels it records
     materials       inserting the group into materials and removing it
     marks           the marker that tells the datablocks and nodes made here from the artist's
 
-Datablocks. Level 0's images are "LPV Radiance R", "G", "B" (IMAGE_NAMES), level k >= 1's
-"LPV Radiance R Lk" (image_name); each carries its level (LEVEL_PROPERTY). The OpenVDB file and
-the Volume object show level 0 only: they are a display aid, the lighting is in the images.
+Datablocks. Level 0's images are "LPV Probes" and (for a 'visible' level with planes) "LPV Planes"
+(IMAGE_NAMES), level k >= 1's "LPV Probes Lk", "LPV Planes Lk" (image_name); each carries its
+level (LEVEL_PROPERTY) and kind (KIND_PROPERTY). Images: Non-Color, alpha CHANNEL_PACKED (page 0's
+alpha is the probe mask, never premultiplied), float, sequences over the baked frames. The OpenVDB
+file and the Volume object show level 0's band 0-1 only: they are a display aid, the lighting is
+in the images.
 
 Transactions. write_back writes every file under a temporary name first, then moves the frame's
 old files aside and renames the new ones into place, then builds new datablocks under temporary
@@ -28,25 +31,34 @@ from __future__ import annotations
 
 import os
 import time
-from dataclasses import asdict
 from typing import Callable
 
 import bpy
 import numpy as np
 
-from ..formats.atlas import COLOURS, AtlasLayout, atlas_from_volume, radiance_sh
+from ..formats.atlas import planes_image, probes_image, sh_bands
 from ..formats.exr import write_exr
-from ..formats.frame_files import extra_level_files, frame_file_names, level_file_names, levels_record, vdb_file_name, write_levels_file
+from ..formats.frame_files import (
+    frame_file_names,
+    level_file_names,
+    level_images,
+    level_layouts,
+    levels_record,
+    stale_level_files,
+    vdb_file_name,
+    write_levels_file,
+)
 from ..formats.staging import StagedFiles
 from ..formats.vdb import write_vdb
 from .marks import MARKER, PENDING_SUFFIX, is_ours
 from .materials import insert_into_material, materials_of, remove_from_material
-from .nodegroup import GroupLevel, SequenceFrames, build_node_group, group_frames, group_signature, same_grids
+from .nodegroup import GroupLevel, SequenceFrames, build_node_group, group_frames, group_signature, same_sequence, sequence_bands
 
 NODE_GROUP_NAME = "LPV Indirect"
 VOLUME_OBJECT_NAME = "LPV Volume"
-IMAGE_NAMES = {c: f"LPV Radiance {c.upper()}" for c in COLOURS}  # level 0's images
+IMAGE_NAMES = {"probes": "LPV Probes", "planes": "LPV Planes"}  # level 0's images, by kind
 LEVEL_PROPERTY = "lpv_level"  # on every image: the cascade level it holds
+KIND_PROPERTY = "lpv_image"  # on every image: "probes" or "planes"
 
 
 # --- the output folder -------------------------------------------------------------------------
@@ -111,21 +123,23 @@ class _UndoLog:
 # --- datablocks --------------------------------------------------------------------------------
 
 
-def image_name(colour: str, level: int) -> str:
-    """Level 0: "LPV Radiance R" (IMAGE_NAMES); level k >= 1: "LPV Radiance R Lk"."""
-    return IMAGE_NAMES[colour] if level == 0 else f"{IMAGE_NAMES[colour]} L{level}"
+def image_name(kind: str, level: int) -> str:
+    """Level 0: "LPV Probes", "LPV Planes" (IMAGE_NAMES); level k >= 1: "LPV Probes Lk", ..."""
+    return IMAGE_NAMES[kind] if level == 0 else f"{IMAGE_NAMES[kind]} L{level}"
 
 
-def load_image(name: str, path: str, level: int = 0):
-    """A new image datablock `name` reading the atlas sequence at `path` (level `level`'s)."""
+def load_image(name: str, path: str, level: int = 0, kind: str = "probes"):
+    """A new image datablock `name` reading the image sequence at `path` (level `level`'s
+    probes or planes image)."""
     image = bpy.data.images.load(path, check_existing=False)
     image.name = name
     image[MARKER] = True
     image[LEVEL_PROPERTY] = level
+    image[KIND_PROPERTY] = kind
     image.source = "SEQUENCE"
     image.colorspace_settings.name = "Non-Color"
     image.alpha_mode = "CHANNEL_PACKED"
-    image.use_half_precision = False  # band-1 differences need float precision, not half's 11 bits
+    image.use_half_precision = False  # SH differences and plane offsets need float precision, not half's 11 bits
     image.filepath = bpy.path.relpath(path) if bpy.data.filepath else path
     return image
 
@@ -173,17 +187,24 @@ def write_back(scene, volume, frame: int, object_names: list[str], write_volume:
     started = time.perf_counter()
     levels = list(getattr(volume, "levels", [volume]))
     grid = volume.grid
-    layouts = [AtlasLayout.for_grid(level.grid) for level in levels]
-    radiances = [radiance_sh(level) for level in levels]
-    if not all(np.all(np.isfinite(radiance)) for radiance in radiances):
-        raise ValueError("the light volume holds NaN or infinite values")
+    for level in levels:
+        arrays = [level.radiance_sh] + [a for a in (level.planes, level.plane_visibility, level.anchors) if a is not None]
+        if not all(np.all(np.isfinite(a)) for a in arrays):
+            raise ValueError("the light volume holds NaN or infinite values")
+    layouts = [level_layouts(level) for level in levels]  # (probes, planes or None) per level
+    kinds = [level_images(level) for level in levels]
     settings = getattr(scene, "lpv", None)
     intensity = float(settings.intensity) if settings is not None else 1.0
 
     old_group = existing(bpy.data.node_groups, NODE_GROUP_NAME)
-    # A sequence shares its grids (every level's): the node group decodes every frame's atlases
-    # the same way. Another grid or another cascade set restarts the sequence.
-    same_levels = same_grids(old_group, [level.grid for level in levels])
+    # A sequence shares its levels (grid, lookup, planes of each): the node group reads every
+    # frame's images the same way. Other levels restart the sequence; within one, each level
+    # reads the SH bands the frame that needs most of them has.
+    frame_levels = [GroupLevel(level.grid, level.lookup, sh_bands(level.radiance_sh),
+                               level.planes.shape[0] if planes is not None else 0, {}, level.plane_visibility is not None)
+                    for level, (_, planes) in zip(levels, layouts)]
+    same_levels = same_sequence(old_group, frame_levels)
+    bands = sequence_bands(old_group, [g.bands for g in frame_levels]) if same_levels else [g.bands for g in frame_levels]
     frames_baked = sorted(set((group_frames(old_group) if same_levels else []) + [int(frame)]))
     frames = SequenceFrames.for_frames(frames_baked)
 
@@ -193,7 +214,8 @@ def write_back(scene, volume, frame: int, object_names: list[str], write_volume:
     generation = old_generation + 1 if write_volume else old_generation
     names = frame_file_names(frame, generation, len(levels))
     paths = {key: os.path.join(directory, name) for key, name in names.items()}
-    level_paths = [{c: os.path.join(directory, name) for c, name in level_file_names(frame, k).items()} for k in range(len(levels))]
+    level_paths = [{kind: os.path.join(directory, name) for kind, name in level_file_names(frame, k).items() if kind in kinds[k]}
+                   for k in range(len(levels))]
 
     files = StagedFiles()
     undo = _UndoLog()
@@ -201,12 +223,15 @@ def write_back(scene, volume, frame: int, object_names: list[str], write_volume:
         grid_names: list[str] = []
         try:
             files.make_directory(directory)
-            for k, (radiance, layout) in enumerate(zip(radiances, layouts)):
-                for colour, atlas in zip(COLOURS, atlas_from_volume(radiance, layout)):
-                    files.stage(level_paths[k][colour], lambda tmp, atlas=atlas: write_exr(tmp, atlas))
+            for k, (level, (probes, planes)) in enumerate(zip(levels, layouts)):
+                image = probes_image(level.radiance_sh, level.probe_mask, probes)
+                files.stage(level_paths[k]["probes"], lambda tmp, image=image: write_exr(tmp, image))
+                if planes is not None:
+                    image = planes_image(level.planes, planes, level.plane_visibility, level.anchors)
+                    files.stage(level_paths[k]["planes"], lambda tmp, image=image: write_exr(tmp, image))
             files.stage(paths["levels"], lambda tmp: write_levels_file(tmp, levels_record(frame, levels)))
-            if write_volume:  # level 0 only: a display aid
-                files.stage(paths["volume"], lambda tmp: grid_names.extend(write_vdb(tmp, radiances[0], grid)))
+            if write_volume:  # level 0 only, band 0-1: a display aid
+                files.stage(paths["volume"], lambda tmp: grid_names.extend(write_vdb(tmp, levels[0].radiance_sh, grid)))
             files.place()
             # The other frames of the sequence move to this generation's names; this frame's old
             # file goes once the new one is in use.
@@ -214,8 +239,10 @@ def write_back(scene, volume, frame: int, object_names: list[str], write_volume:
                 old_path = os.path.join(directory, vdb_file_name(other, old_generation))
                 if other != frame and os.path.exists(old_path):
                     files.move(old_path, os.path.join(directory, vdb_file_name(other, generation)))
-            # Atlases of deeper levels an earlier bake of this frame wrote go with the new files.
-            for path in extra_level_files(directory, frame, len(levels)):
+            # Images of this frame the new files do not include (deeper levels, planes of a level
+            # that has none now, an earlier format's atlases) go with the new files.
+            written = {os.path.basename(path) for level_path in level_paths for path in level_path.values()}
+            for path in stale_level_files(directory, frame, written):
                 files.delete_on_commit(path)
         except OSError as exc:  # missing, read-only or full: say which folder, in one line
             raise _output_error(directory, exc) from exc
@@ -225,13 +252,14 @@ def write_back(scene, volume, frame: int, object_names: list[str], write_volume:
         images: list[dict] = []
         for k in range(len(levels)):
             images.append({})
-            for colour in COLOURS:
-                image = images[k][colour] = load_image(image_name(colour, k) + PENDING_SUFFIX, level_paths[k][colour], k)
+            for kind in kinds[k]:
+                image = images[k][kind] = load_image(image_name(kind, k) + PENDING_SUFFIX, level_paths[k][kind], k, kind)
                 undo.push(lambda image=image: bpy.data.images.remove(image))
-        group_levels = [GroupLevel(level.grid, layout, level_images) for level, layout, level_images in zip(levels, layouts, images)]
-        # The node group is a function of the grids, the atlas layouts, the sequence's frames and
-        # the intensity, not of the light: when those are unchanged (a re-bake of the same frame,
-        # every step of the live preview) the old group is kept and only its images are swapped.
+        group_levels = [GroupLevel(g.grid, g.lookup, b, g.planes, by_kind, g.pieces) for g, b, by_kind in zip(frame_levels, bands, images)]
+        # The node group is a function of the levels (grids, lookups, bands, planes), the
+        # sequence's frames and the intensity, not of the light: when those are unchanged (a
+        # re-bake of the same frame, every step of the live preview) the old group is kept and
+        # only its images are swapped.
         signature = group_signature(group_levels, frames_baked, intensity)
         reuse_group = old_group is not None and old_group.get("lpv_signature") == signature
         if reuse_group:
@@ -282,13 +310,15 @@ def write_back(scene, volume, frame: int, object_names: list[str], write_volume:
             _replace(displaced_data, volume_data, VOLUME_OBJECT_NAME, bpy.data.volumes)
         if not reuse_group:
             _replace(old_group, group, NODE_GROUP_NAME, bpy.data.node_groups)
-        for k, level_images in enumerate(images):  # a kept group's image nodes follow the remap
-            for colour, image in level_images.items():
-                final = image_name(colour, k)
+        final_names = set()
+        for k, by_kind in enumerate(images):  # a kept group's image nodes follow the remap
+            for kind, image in by_kind.items():
+                final = image_name(kind, k)
+                final_names.add(final)
                 _replace(existing(bpy.data.images, final), image, final, bpy.data.images)
-        # Images of levels this volume does not have (a deeper cascade set baked before): the old
-        # group that read them is gone (another level count never keeps the group).
-        for image in [i for i in bpy.data.images if is_ours(i) and int(i.get(LEVEL_PROPERTY, 0)) >= len(levels)]:
+        # Images this volume does not have (a deeper cascade set, or planes, baked before; an
+        # earlier format's): the old group that read them is gone (other levels never keep it).
+        for image in [i for i in bpy.data.images if is_ours(i) and i.name not in final_names]:
             bpy.data.images.remove(image)
     except BaseException:
         undo.rollback()
@@ -300,18 +330,21 @@ def write_back(scene, volume, frame: int, object_names: list[str], write_volume:
         "frame": int(frame),
         "frames_in_sequence": frames_baked,
         "output_dir": directory,
-        "files": {"exr": [paths[c] for c in COLOURS], "vdb": paths["volume"] if write_volume else None,
-                  "exr_levels": [[level_paths[k][c] for c in COLOURS] for k in range(len(levels))],
+        "files": {"exr": list(level_paths[0].values()), "vdb": paths["volume"] if write_volume else None,
+                  "exr_levels": [list(p.values()) for p in level_paths], "images": level_paths,
                   "levels": paths["levels"]},
         "volume_written": write_volume,
         "levels": len(levels),
-        "images": [image_name(c, k) for k in range(len(levels)) for c in COLOURS],
+        "lookups": [level.lookup for level in levels],
+        "bands": bands,
+        "images": [image_name(kind, k) for k in range(len(levels)) for kind in kinds[k]],
         "node_group": NODE_GROUP_NAME,
         "node_group_reused": reuse_group,
         "volume_object": VOLUME_OBJECT_NAME,
         "vdb_grids": grid_names,
-        "atlas": {**asdict(layouts[0]), "width": layouts[0].width, "height": layouts[0].height},
-        "level_atlases": [{**asdict(layout), "width": layout.width, "height": layout.height} for layout in layouts],
+        "atlas": layouts[0][0].to_json(),
+        "level_layouts": [{"probes": probes.to_json(), "planes": planes.to_json() if planes is not None else None}
+                          for probes, planes in layouts],
         "materials": touched,
         "materials_skipped": skipped,
         "seconds": time.perf_counter() - started,

@@ -9,9 +9,10 @@ from typing import Optional
 
 import numpy as np
 
-from . import inject, lookup, occlusion, propagate, rsm, settings
+from . import inject, lookup, occlusion, probes, probes_gpu, propagate, rsm, settings
 from .gl import get_gpu
 from .grid import Grid
+from .rays import available as rays_available
 
 
 class CpuBackend:
@@ -36,7 +37,17 @@ class CpuBackend:
         return propagate.propagate_cpu(injected, transmittance, iterations, reemission, progress, converge_fraction=converge_fraction)
 
     def irradiance(self, volume: np.ndarray, grid: Grid, points, normals) -> np.ndarray:
+        """The 'lpv' transport's lookup of an accumulated intensity volume (3, 4, nz, ny, nx)."""
         return lookup.irradiance_cpu(volume, grid, points, normals)
+
+    def volume_irradiance(self, level, points, normals) -> np.ndarray:
+        """One LightVolume level read with its own lookup."""
+        return lookup.volume_irradiance_cpu(level, points, normals)
+
+    def gather(self, scene, grid: Grid, probe_mask: np.ndarray, rays: int, progress=None, should_cancel=None, previous=None):
+        """Transport 'rays': the probes' light (probes.gather_cpu, Embree): the first bounce, or
+        with `previous` (a LightVolume level) the bounce after it."""
+        return probes.gather_cpu(scene, grid, probe_mask, rays, progress, should_cancel, previous)
 
     def release(self, *objects) -> None:
         pass
@@ -101,6 +112,25 @@ class GpuBackend:
         finally:
             buf.release()
 
+    def volume_irradiance(self, level, points, normals) -> np.ndarray:
+        """One LightVolume level read with its own lookup: the 'lpv' intensity through lookup.comp,
+        radiance SH9 ('visible' or 'offset') through lookup_probes.comp (probes_gpu.py). A level
+        too large for this GPU's storage buffers is read on the CPU."""
+        if level.lookup == "offset" and level.intensity_sh is not None:
+            return self.irradiance(level.intensity_sh, level.grid, points, normals)
+        try:
+            return probes_gpu.volume_irradiance_gpu(self.gpu, level, points, normals)
+        except probes_gpu.GpuLimitExceeded:
+            return lookup.volume_irradiance_cpu(level, points, normals)
+
+    def gather(self, scene, grid: Grid, probe_mask: np.ndarray, rays: int, progress=None, should_cancel=None, previous=None):
+        """Transport 'rays' in gather_probes.comp over the BVH of bvh.py (probes_gpu.gather_gpu);
+        a scene or volume too large for this GPU's storage buffers is gathered on the CPU."""
+        try:
+            return probes_gpu.gather_gpu(self.gpu, scene, grid, probe_mask, rays, progress, should_cancel, previous)
+        except probes_gpu.GpuLimitExceeded:
+            return probes.gather_cpu(scene, grid, probe_mask, rays, progress, should_cancel, previous)
+
     def release(self, *objects) -> None:
         for obj in objects:
             if isinstance(obj, (list, tuple)):
@@ -145,16 +175,37 @@ class GpuBackend:
         return out
 
 
-def select_backend(requested: str) -> tuple[object, str]:
-    """(backend, reason). 'auto' takes the GPU where an OpenGL 4.3 context can be had; 'gpu'
-    without one is an error, since the user asked for it."""
+# Software OpenGL renderers (Mesa's llvmpipe and softpipe run the compute shaders on the CPU).
+SOFTWARE_RENDERERS = ("llvmpipe", "softpipe", "swrast")
+
+
+def is_software(gpu) -> bool:
+    return any(name in gpu.renderer.lower() for name in SOFTWARE_RENDERERS)
+
+
+def select_backend(requested: str, transport: str = "lpv") -> tuple[object, str]:
+    """(backend, reason). 'auto' takes the GPU where an OpenGL 4.3 context can be had, except
+    for the 'rays' transport on a software renderer: there Embree traces the probes' rays on the
+    same cores about twice as fast as the compute shader does (tests/test_probes_gpu.py's
+    measurement on llvmpipe: 0.7 against 0.3 M primary rays/s). 'gpu' without a context is an
+    error, since the user asked for it."""
+    embree, no_embree = rays_available()
     if requested == "cpu":
+        if transport == "rays" and not embree:
+            raise RuntimeError(f"the CPU backend cannot trace the rays transport here: {no_embree}; use the GPU backend or transport 'lpv'")
         return CpuBackend(), "cpu backend requested"
     gpu, failure = get_gpu()
     if gpu is not None:
-        return GpuBackend(gpu), ("gpu backend requested" if requested == "gpu" else f"OpenGL 4.3 context available: {gpu.describe()}")
+        if requested == "gpu":
+            return GpuBackend(gpu), "gpu backend requested"
+        if transport == "rays" and is_software(gpu) and embree:
+            return CpuBackend(), f"{gpu.describe()} is a software renderer: Embree traces the rays faster on the same cores"
+        return GpuBackend(gpu), f"OpenGL 4.3 context available: {gpu.describe()}"
     if requested == "gpu":
         raise RuntimeError(f"the GPU backend was requested but is unavailable: {failure}")
+    if transport == "rays" and not embree:
+        raise RuntimeError(f"the rays transport needs Embree or an OpenGL 4.3 GPU, and neither is here ({no_embree}; {failure}): "
+                           "use transport 'lpv'")
     return CpuBackend(), f"fell back to numpy: {failure}"
 
 

@@ -10,7 +10,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from . import bounce, memory, occlusion, planner, propagate, rsm
+from . import bounce, memory, occlusion, planner, propagate, rsm, visibility
 from .backends import CpuBackend, select_backend
 from .cache import StageCache, content_key
 from .report import BakeReport, FluxReport, LevelReport
@@ -18,7 +18,8 @@ from .scene import SceneData, SceneError
 from .settings import AUTO, Settings
 from .volume import LightVolume
 
-STAGES = ("plan", "rsm", "inject", "occlusion", "propagate", "bounces")  # in the order they run
+STAGES = ("plan", "rsm", "inject", "occlusion", "propagate", "bounces")  # transport 'lpv', in the order they run
+RAYS_STAGES = ("plan", "surfaces", "gather", "bounces")  # transport 'rays' (visibility.py, probes.py)
 
 
 class BakeCancelled(Exception):
@@ -45,7 +46,7 @@ def bake(
     settings = settings or Settings()
     if len(scene.triangles) == 0:
         raise SceneError("the scene has no triangles: there is nothing for the sun to light (add a mesh)")
-    backend, reason = select_backend(settings.backend)
+    backend, reason = select_backend(settings.backend, settings.transport)
     try:
         return _bake_on(backend, reason, scene, settings, progress, should_cancel, cache, layout)
     except (BakeCancelled, SceneError):
@@ -66,14 +67,20 @@ def _is_gl_error(exc: Exception) -> bool:
 
 def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache, layout=None) -> LightVolume:
     seconds: dict[str, float] = {}
-    # Progress weights: propagation dominates; the rest share what is left.
+    # Progress weights: propagation (the gather) dominates; the rest share what is left.
     # Extra bounces take the share of propagation they may need only when they may run.
     more = settings.bounces == AUTO or settings.bounces > 1
-    weights = {"plan": 0.02, "rsm": 0.04, "inject": 0.04, "occlusion": 0.1, "propagate": 0.6 if more else 0.8, "bounces": 0.2 if more else 0.0}
+    if settings.transport == "rays":
+        order = RAYS_STAGES
+        weights = {"plan": 0.02, "surfaces": 0.08, "gather": 0.6 if more else 0.9, "bounces": 0.3 if more else 0.0}
+    else:
+        order = STAGES
+        weights = {"plan": 0.02, "rsm": 0.04, "inject": 0.04, "occlusion": 0.1, "propagate": 0.6 if more else 0.8,
+                   "bounces": 0.2 if more else 0.0}
 
     def report(stage: str, fraction: float) -> None:
         if progress is not None:
-            done = sum(weights[s] for s in STAGES[: STAGES.index(stage)])
+            done = sum(weights[s] for s in order[: order.index(stage)])
             progress(stage, done + weights[stage] * fraction)
 
     def check_cancel() -> None:
@@ -89,6 +96,8 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache, l
         seconds[name] = seconds.get(name, 0.0) + time.perf_counter() - start
         report(name, 1.0)
 
+    stage.report, stage.check_cancel = report, check_cancel  # for the transports' inner loops
+
     with stage("plan"):
         the_plan = planner.plan(scene, settings, backend.name, layout)
     if the_plan.levels:
@@ -96,7 +105,6 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache, l
     settings, grid = the_plan.settings, the_plan.grid
     # Before anything is allocated: refuse a bake that cannot fit (memory.BakeTooLarge).
     estimate = memory.check_budget(grid, settings, scene, backend.name)
-    reused: list[str] = []
     triangles, albedo, suns, grid_json = scene.triangles, scene.albedo, scene.sun_parameters(), grid.to_json()
     result_fields = {k: v for k, v in dataclasses.asdict(settings).items() if k not in ("memory_budget_bytes", "backend")}
     volume_key = content_key("volume", triangles, albedo, suns, grid_json, result_fields, backend.name)
@@ -104,9 +112,23 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache, l
         hit = cache.load("volume", volume_key)
         if hit is not None:
             hit = LightVolume.from_arrays(hit, "the stage cache")
-            report = dataclasses.replace(hit.report, reused=["volume"], seconds={"plan": seconds["plan"], "total": seconds["plan"]},
-                                         backend_reason=reason, plan=the_plan.to_json() + hit.report.plan[len(the_plan.decisions):])
-            return LightVolume(grid, hit.intensity_sh, report)
+            hit.report = dataclasses.replace(hit.report, reused=["volume"], seconds={"plan": seconds["plan"], "total": seconds["plan"]},
+                                             backend_reason=reason, plan=the_plan.to_json() + hit.report.plan[len(the_plan.decisions):])
+            return hit
+    if settings.transport == "rays":
+        volume = _bake_rays(backend, reason, scene, settings, the_plan, estimate, seconds, stage, report, should_cancel, cache)
+    else:
+        volume = _bake_lpv(backend, reason, scene, settings, the_plan, estimate, seconds, stage, cache)
+    if cache is not None:
+        cache.store("volume", volume_key, volume.to_arrays())
+    return volume
+
+
+def _bake_lpv(backend, reason, scene, settings, the_plan, estimate, seconds, stage, cache) -> LightVolume:
+    """Transport 'lpv': shadow maps, injection, geometry volume, propagation, further bounces."""
+    grid = the_plan.grid
+    reused: list[str] = []
+    triangles, albedo, suns, grid_json = scene.triangles, scene.albedo, scene.sun_parameters(), grid.to_json()
 
     live = []  # GPU objects to release whatever happens
     try:
@@ -159,8 +181,8 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache, l
 
         def propagate_bounce(start, stage_name: str):
             def step_done(k: int, total: int) -> None:
-                report(stage_name, k / total)
-                check_cancel()
+                stage.report(stage_name, k / total)
+                stage.check_cancel()
 
             return backend.propagate(start, transmittance, grid, settings.iterations, settings.reemission, step_done,
                                      converge_fraction=settings.converge_fraction)
@@ -207,14 +229,94 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache, l
             in_last_step=_rgb(propagate.total_flux(result.final)),
         ),
     )
-    volume = LightVolume(grid, accumulated, report)
-    if cache is not None:
-        cache.store("volume", volume_key, volume.to_arrays())
+    return LightVolume.from_intensity(grid, accumulated, report)
+
+
+def _bake_rays(backend, reason, scene, settings, the_plan, estimate, seconds, stage, report, should_cancel, cache) -> LightVolume:
+    """Transport 'rays': the surfaces' probe mask and planes (visibility.py), the probes' first
+    bounce traced against the triangles (probes.py), further bounces traced again from the
+    probes with the previous bounce's light on the surfaces they hit."""
+    grid = the_plan.grid
+    reused: list[str] = []
+    with stage("surfaces"):
+        surfaces_key = content_key("surfaces", scene.triangles, grid.to_json())
+        cached = cache.load("surfaces", surfaces_key) if cache is not None else None
+        if cached is not None:
+            reused.append("surfaces")
+            surfaces = visibility.SurfaceData(cached["probe_mask"], cached["planes"], int(cached["dropped_planes"]), int(cached["samples"]),
+                                              cached.get("plane_visibility"), cached.get("anchors"))
+        else:
+            surfaces = visibility.analyse(scene.triangles, grid)
+            if cache is not None:
+                arrays = {"probe_mask": surfaces.probe_mask, "planes": surfaces.planes,
+                          "dropped_planes": np.array(surfaces.dropped_planes), "samples": np.array(surfaces.samples)}
+                if surfaces.plane_visibility is not None:
+                    arrays["plane_visibility"] = surfaces.plane_visibility
+                    arrays["anchors"] = surfaces.anchors
+                cache.store("surfaces", surfaces_key, arrays)
+
+    def gathered(stage_name: str, previous=None):
+        result = backend.gather(scene, grid, surfaces.probe_mask, settings.rays, lambda f: report(stage_name, f), should_cancel, previous)
+        if result is None:
+            raise BakeCancelled("the bake was cancelled")
+        return result
+
+    with stage("gather"):
+        first = gathered("gather")
+    if not np.any(first.radiance_sh[:, 0] > 0.0):
+        raise planner.NothingToBake(planner.nothing_lit_message(scene))
+
+    def level(radiance_sh) -> LightVolume:
+        return LightVolume(grid, radiance_sh, probe_mask=surfaces.probe_mask, planes=surfaces.planes, lookup="visible",
+                           plane_visibility=surfaces.plane_visibility, anchors=surfaces.anchors if surfaces.plane_visibility is not None else None)
+
+    results = [first]
+    total = first.radiance_sh.astype(np.float64)
+    wanted = settings.bounces
+    limit = planner.MAX_AUTO_BOUNCES if wanted == AUTO else wanted
+    why = "set in the settings"
+    if limit > 1:
+        with stage("bounces"):
+            so_far = _band0_total(first.radiance_sh)
+            while len(results) < limit:
+                result = gathered("bounces", level(results[-1].radiance_sh))
+                added = _band0_total(result.radiance_sh)
+                fraction = added / so_far if so_far > 0.0 else 0.0
+                if wanted == AUTO and fraction < settings.bounce_threshold:
+                    why = (f"bounce {len(results) + 1} would add {fraction:.1%} of the light so far, under the "
+                           f"{settings.bounce_threshold:.0%} threshold: not added")
+                    break
+                results.append(result)
+                total += result.radiance_sh
+                so_far += added
+                if wanted == AUTO:
+                    why = f"bounce {len(results)} adds {fraction:.1%} of the light before it"
+                    if len(results) == limit:
+                        why += f"; {limit} is the most the planner adds (planner.MAX_AUTO_BOUNCES)"
+    the_plan.decide("bounces", len(results), why, wanted == AUTO and limit > 1)
+    seconds["total"] = sum(seconds.get(s, 0.0) for s in RAYS_STAGES)
+    volume = level(total.astype(np.float32))
+    volume.report = BakeReport(
+        backend=backend.name, backend_reason=reason, device=backend.device, grid=grid.to_json(), cells=grid.cell_count,
+        bounces=len(results), bounce_flux=[_band0_rgb(r.radiance_sh) for r in results], suns=len(scene.suns),
+        triangles=int(len(scene.triangles)), seconds=seconds, memory_estimate_bytes=estimate["peak"],
+        warnings=list(getattr(scene, "warnings", [])), plan=the_plan.to_json(), reused=reused, transport="rays",
+        probes=first.probes, rays_per_probe=int(settings.rays), rays=sum(r.rays for r in results),
+        shadow_rays=sum(r.shadow_rays for r in results), dropped_planes=surfaces.dropped_planes)
     return volume
 
 
+def _band0_total(radiance_sh: np.ndarray) -> float:
+    """A bounce's light summed over its probes: band 0 (the mean radiance) over colours and cells."""
+    return float(np.sum(radiance_sh[:, 0], dtype=np.float64))
+
+
+def _band0_rgb(radiance_sh: np.ndarray) -> list[float]:
+    return _rgb(np.sum(radiance_sh[:, 0].reshape(3, -1), axis=1, dtype=np.float64))
+
+
 def _bake_cascades(backend, reason, scene, settings, the_plan, plan_seconds, progress, should_cancel, cache) -> LightVolume:
-    """Each cascade level (planner.cascade_grids) baked as a grid of its own, finest first, with
+    """Each cascade level (cascade_layout.cascade_grids) baked as a grid of its own, finest first, with
     the same settings otherwise (its shadow map, occlusion and iterations decided for it); the
     finest level's volume carries the coarser ones in `cascades`."""
     volumes = []

@@ -5,6 +5,8 @@ beside its output files).
     light      the shadow maps and their injection: triangles, albedo, suns, grid, shadow map size
     geometry   the face transmittances: triangles and grid (the sun does not matter: a moving sun
                reuses them every frame)
+    surfaces   transport 'rays': the probe mask and the dual cells' planes (visibility.py): triangles
+               and grid (a moving sun reuses them)
     volume     the finished light volume: every input and every setting that changes the result
 
 Keys hash the engine's own code too (code_fingerprint): a new version of the add-on never reads an
@@ -29,7 +31,7 @@ from .volume import write_atomically
 
 log = logging.getLogger(__name__)
 
-CACHED_STAGES = ("light", "occlusion", "volume")
+CACHED_STAGES = ("light", "occlusion", "surfaces", "volume")
 DEFAULT_MAX_BYTES = 2 * 1024**3
 
 _fingerprint: Optional[str] = None

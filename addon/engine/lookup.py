@@ -120,3 +120,160 @@ def irradiance_gpu(gpu, volume_buffer, grid: Grid, points, normals) -> np.ndarra
     inputs.release()
     result.release()
     return out
+
+
+# --- transport 'rays': probes of incident radiance, read only where the surfaces allow ----------
+# A shading point x (normal n) reads the 8 probes at the corners of its dual cell with trilinear
+# weights w_i times a visibility weight v_i (visibility.py):
+#   v_i = m_i * b_i * prod_j p_ij   (without plane_visibility; with it, below)
+#   m_i   1 for a traced probe, 0 for one never traced (visibility.probe_mask);
+#   b_i   = clamp((c_i - x) . n / TOLERANCE, 0, 1): the probe must lie in front of x's own surface
+#         (a probe behind it, or on it, sees the other side);
+#   p_ij  = 1 - a_j (1 - clamp(sgn(s_j(x)) s_j(c_i) / TOLERANCE, 0, 1)), a_j = clamp(|s_j(x)| /
+#         TOLERANCE - 1, 0, 1): for each plane j of the dual cell, with x clearly on one side
+#         (|s_j(x)| >= 2 TOLERANCE), the probe must be clearly on the same side; the ramps make
+#         the weights continuous. A plane x lies on (its own surface) or an unused slot (s = 0)
+#         drops nothing.
+# With plane_visibility (traced segments from each plane's surface piece to the dual cell's corner
+# probes, visibility.py), a point on a piece uses the piece's traced fraction V_ji instead of the
+# plane tests, which stand for the whole plane and so also drop probes past a free edge or a convex
+# corner: with o_j = clamp(2 - 2 |s_j(x)| / TOLERANCE, 0, 1) clamp((|n . n_j| - 0.7) / 0.2, 0, 1) q_j
+# (x on piece j: within half the tolerance of its plane, facing along its normal, and on the same
+# side of every other plane k as the piece's anchor: q_j = prod_k (1 - a'_k (1 - clamp(sgn(s_k(x))
+# s_k(anchor_j) / TOLERANCE, 0, 1))), a'_k = clamp(|s_k(x)| / (ANCHOR_RAMP TOLERANCE), 0, 1). A point
+# on a ceiling where it meets a wall lies near the wall's plane too, a point on a cabinet 2 cm from
+# a wall near the wall's, and a floor inside a room is coplanar with the ground outside it, but the
+# wall's piece, or the ground's, sees the wall's other side), o = min(1, sum_j o_j),
+#   v'_i = b_i (o sum_j o_j V_ji / sum_j o_j + (1 - o) prod_j p_ij).
+# E(x, n) = sum_i u_i E_i(n) / max(sum_i u_i, FALLBACK sum_i w_i m_i) with u_i = w_i m_i v'_i,
+# v'_i = b_i prod_j p_ij: only visible probes count (a hidden probe adds nothing, not even a little:
+# through a wall a little is a leak); where the visible ones hold less than FALLBACK of the traced
+# probes' trilinear weight (a point in a gap narrower than a cell, such as behind a cabinet 2 cm
+# from its wall, where every probe lies through a surface) E fades to 0 with their weight: such a
+# point is shut off from the light, and the fade keeps E continuous.
+# TOLERANCE is in cells: planes stand for curved surfaces to within it (a radius of 5 cells bends
+# away from its tangent plane by 0.01 cell across half a cell), and float32 positions hold it.
+TOLERANCE = 0.05
+FALLBACK = 1e-2
+ON_PIECE_ALIGNMENT = 0.7  # |n . n_j| from which a point starts to count as on piece j (full at 0.9)
+ANCHOR_RAMP = 0.1  # x's distance to a plane (in TOLERANCEs) from which its side decides which piece x is on
+
+
+def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes: np.ndarray, grid: Grid, points, normals,
+                         plane_visibility: np.ndarray | None = None, anchors: np.ndarray | None = None) -> np.ndarray:
+    """Indirect irradiance (N, 3) float32 from probes: radiance_sh (3, 9, nz, ny, nx) incident
+    radiance SH (sh.SH9_ORDER), probe_mask (nz, ny, nx), planes (K, 4, dz, dy, dx), and
+    plane_visibility (K, 8, dz, dy, dx) with anchors (K, 3, dz, dy, dx), or None, of
+    visibility.analyse; the weights above."""
+    from .visibility import dual_cell, dual_centre
+
+    p, n = _check_points(points, normals)
+    h = grid.cell_size
+    tolerance = TOLERANCE * h
+    dims = np.asarray(grid.dims)
+    u = np.clip((p - np.asarray(grid.origin)) / h - 0.5, 0.0, dims - 1)
+    i0 = dual_cell(grid, p)
+    f = u - i0
+    plane = planes[:, :, i0[:, 2], i0[:, 1], i0[:, 0]].astype(np.float64)  # (K, 4, N)
+    centre = dual_centre(grid, i0)
+    side_x = np.einsum("kjn,nj->kn", plane[:, :3], p - centre) + plane[:, 3]
+    a = np.clip(np.abs(side_x) / tolerance - 1.0, 0.0, 1.0)
+    sign_x = np.sign(side_x)
+    if plane_visibility is not None:
+        used = np.any(plane[:, :3] != 0.0, axis=1)  # (K, N)
+        facing = np.abs(np.einsum("kjn,nj->kn", plane[:, :3], n))
+        on = used * np.clip(2.0 - 2.0 * np.abs(side_x) / tolerance, 0.0, 1.0) * np.clip((facing - ON_PIECE_ALIGNMENT) / 0.2, 0.0, 1.0)
+        if anchors is not None:
+            anchor = anchors[:, :, i0[:, 2], i0[:, 1], i0[:, 0]].astype(np.float64)  # (K, 3, N), from the centre
+            side_anchor = np.einsum("kjn,mjn->mkn", plane[:, :3], anchor) + plane[None, :, 3]  # (piece m, plane k, N)
+            sharp = np.clip(np.abs(side_x) / (ANCHOR_RAMP * tolerance), 0.0, 1.0)  # (K, N)
+            same_side = np.clip(sign_x[None] * side_anchor / tolerance, 0.0, 1.0)
+            on = on * np.prod(1.0 - sharp[None] * (1.0 - same_side), axis=1)
+        on_total = on.sum(axis=0)
+        on_share = np.minimum(on_total, 1.0)
+        traced = plane_visibility[:, :, i0[:, 2], i0[:, 1], i0[:, 0]].astype(np.float64)  # (K, 8, N)
+        piece = np.einsum("kn,kcn->cn", on, traced) / np.maximum(on_total, 1e-30)  # (8, N)
+    basis = sh.irradiance_basis(n)  # (N, 9)
+    flat_sh = radiance_sh.reshape(3, 9, -1)
+    flat_mask = probe_mask.reshape(-1).astype(np.float64)
+    nx, ny = int(dims[0]), int(dims[1])
+    corners = []
+    for corner in range(8):
+        pick = np.array([(corner >> k) & 1 for k in range(3)])
+        c_index = np.minimum(i0 + pick, dims - 1)
+        w = np.prod(np.where(pick, f, 1.0 - f), axis=1)
+        c = np.asarray(grid.origin) + (c_index + 0.5) * h
+        flat = c_index[:, 0] + nx * (c_index[:, 1] + ny * c_index[:, 2])
+        v = np.clip(np.einsum("ij,ij->i", c - p, n) / tolerance, 0.0, 1.0)
+        side_c = np.einsum("kjn,nj->kn", plane[:, :3], c - centre) + plane[:, 3]
+        tests = np.prod(1.0 - a * (1.0 - np.clip(sign_x * side_c / tolerance, 0.0, 1.0)), axis=0)
+        if plane_visibility is not None:
+            tests = on_share * piece[corner] + (1.0 - on_share) * tests
+        v = v * tests
+        corners.append((w * flat_mask[flat], v, flat))
+    total = np.zeros((len(p), 3))
+    visible = np.zeros(len(p))
+    for wm, v, flat in corners:
+        u_i = wm * v
+        total += u_i[:, None] * np.einsum("cjn,nj->nc", flat_sh[:, :, flat], basis)
+        visible += u_i
+    weight = np.maximum(visible, FALLBACK * sum(wm for wm, _, _ in corners))
+    e = np.divide(total, weight[:, None], out=np.zeros_like(total), where=weight[:, None] > 0.0)
+    e[~np.any(n != 0.0, axis=1)] = 0.0
+    return np.maximum(e, 0.0).astype(np.float32)
+
+
+# --- a volume's own lookup ----------------------------------------------------------------------
+
+
+def intensity_to_radiance(intensity_sh: np.ndarray, grid: Grid) -> np.ndarray:
+    """The 'lpv' transport's accumulated intensity A (3, 4, ...; band 0-1 over the direction light
+    travels) as incident radiance SH9 (3, 9, ...; over the direction it arrives from): L = <1/P> A
+    / h^2 (irradiance_scale), band 1 negated (light arriving from w travels along -w), band 2 zero.
+    offset_irradiance_cpu of the result is irradiance_cpu of A."""
+    scale = np.float32(irradiance_scale(grid))
+    a = np.asarray(intensity_sh, dtype=np.float32)
+    out = np.zeros((3, 9) + a.shape[2:], dtype=np.float32)
+    out[:, 0] = a[:, 0] * scale
+    out[:, 1:4] = a[:, 1:4] * -scale
+    return out
+
+
+def offset_irradiance_cpu(radiance_sh: np.ndarray, grid: Grid, points, normals) -> np.ndarray:
+    """The classic lookup on incident radiance SH9: trilinear between cell centres at the point
+    moved half a cell along its normal, E = sum_lm A_l L_lm Y_lm(n), clamped at 0."""
+    p, n = _check_points(points, normals)
+    flat = radiance_sh.reshape(27, -1)
+    h = grid.cell_size
+    dims = np.asarray(grid.dims)
+    u = np.clip((p + 0.5 * h * n - np.asarray(grid.origin)) / h - 0.5, 0.0, dims - 1)
+    i0 = np.minimum(np.floor(u).astype(np.int64), np.maximum(dims - 2, 0))
+    f = u - i0
+    i1 = np.minimum(i0 + 1, dims - 1)
+    coefficients = np.zeros((len(p), 27))
+    nx, ny = int(dims[0]), int(dims[1])
+    for corner in range(8):
+        pick = [(corner >> a) & 1 for a in range(3)]
+        idx = [np.where(pick[a], i1[:, a], i0[:, a]) for a in range(3)]
+        w = np.prod([np.where(pick[a], f[:, a], 1.0 - f[:, a]) for a in range(3)], axis=0)
+        coefficients += w[:, None] * flat[:, idx[0] + nx * (idx[1] + ny * idx[2])].T
+    e = np.einsum("ncj,nj->nc", coefficients.reshape(-1, 3, 9), sh.irradiance_basis(n))
+    e[~np.any(n != 0.0, axis=1)] = 0.0
+    return np.maximum(e, 0.0).astype(np.float32)
+
+
+def volume_irradiance_cpu(volume, points, normals) -> np.ndarray:
+    """Irradiance (N, 3) float32 from one level of a LightVolume, with its own lookup: 'visible'
+    (probe_irradiance_cpu) or 'offset' (irradiance_cpu of its intensity where it has it, which is
+    what offset_irradiance_cpu of its radiance gives)."""
+    if volume.lookup == "visible":
+        mask = volume.probe_mask if volume.probe_mask is not None else np.ones(volume.grid.shape_zyx, dtype=bool)
+        planes = volume.planes
+        if planes is None:
+            dual = tuple(int(n) for n in np.maximum(np.asarray(volume.grid.shape_zyx) - 1, 1))
+            planes = np.zeros((1, 4) + dual, dtype=np.float32)
+        return probe_irradiance_cpu(volume.radiance_sh, mask, planes, volume.grid, points, normals, volume.plane_visibility,
+                                    volume.anchors)
+    if volume.intensity_sh is not None:
+        return irradiance_cpu(volume.intensity_sh, volume.grid, points, normals)
+    return offset_irradiance_cpu(volume.radiance_sh, volume.grid, points, normals)

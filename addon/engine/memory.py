@@ -20,7 +20,7 @@ from __future__ import annotations
 import os
 from typing import Optional
 
-from . import bounce, inject, occlusion, propagate, rsm
+from . import bounce, inject, occlusion, probes, propagate, rsm, visibility
 from .grid import Grid
 
 # The stages in the order a bake runs them, each with its memory_bytes.
@@ -56,6 +56,8 @@ def stage_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> dict[str, 
 def estimate_bake_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> dict:
     """Bytes per buffer of a bake of `scene` on `grid` with `settings`, and "peak", the most held
     at once (what the budget is checked against). backend: 'cpu' (numpy) or 'gpu'."""
+    if getattr(settings, "transport", "lpv") == "rays":
+        return _rays_estimate(grid, settings, scene, backend)
     stages = stage_bytes(grid, settings, scene, backend)
     out: dict = {}
     for terms in stages.values():
@@ -84,6 +86,21 @@ def estimate_bake_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> di
     # stay while each bounce is re-injected and propagated like the first.
     bounce_stage = propagate_stage + sum(stages["bounce"].values())
     out["peak"] = int(max(rsm_stage, inject_stage, geometry_stage, propagate_stage, bounce_stage))
+    return {k: int(v) for k, v in out.items()}
+
+
+# The rays transport's stages, in the order a bake runs them (each with its memory_bytes).
+RAYS_STAGE_MODULES = (visibility, probes)
+
+
+def _rays_estimate(grid: Grid, settings, scene, backend: str) -> dict:
+    surfaces = visibility.memory_bytes(grid, settings, scene, backend)
+    gather = probes.memory_bytes(grid, settings, scene, backend)
+    out = {**surfaces, **gather}
+    # The surfaces' samples are gone before the gather starts; their results stay.
+    surfaces_stage = sum(surfaces.values())
+    gather_stage = surfaces["surface_data"] + sum(gather.values())
+    out["peak"] = int(max(surfaces_stage, gather_stage))
     return {k: int(v) for k, v in out.items()}
 
 

@@ -42,8 +42,11 @@ from typing import Any, Optional
 import numpy as np
 
 from . import memory, rsm
+from .cascade_layout import cascade_decision_for, focus_box
+from .decision import Decision
 from .grid import Grid, grid_for, make_grid
 from .occlusion import clip_polygon_to_box
+from .probe_layout import MAX_CLIPPED, align_to_surfaces, budget_cell_size
 from .scene import SceneData, SceneError
 from .settings import AUTO, Settings
 
@@ -70,7 +73,6 @@ PLANNING_RSM_SIZE = 256
 # Above this many distinct planes (curved meshes), the pairwise analysis is skipped: the volume
 # covers every triangle and occlusion is built (both conservative, stated in the plan).
 MAX_PLANES = 4096
-MAX_CLIPPED = 20000
 MAX_AUTO_BOUNCES = 4
 # Planes are told apart to 1e-4 in the normal and 1e-5 of the scene's size in offset; "in front of"
 # needs more than 1e-5 of the scene's size (float32 vertices hold ~6e-8 relative).
@@ -85,17 +87,6 @@ PLANE_TILES = 8
 
 class NothingToBake(SceneError):
     """The scene has no light to bounce; the message says why, in one line for the artist."""
-
-
-@dataclass
-class Decision:
-    name: str
-    value: Any
-    reason: str
-    automatic: bool
-
-    def to_json(self) -> dict:
-        return {"decision": self.name, "value": _jsonable(self.value), "reason": self.reason, "automatic": self.automatic}
 
 
 @dataclass
@@ -166,6 +157,11 @@ def plan(scene: SceneData, settings: Settings, backend: str = "cpu", layout: Opt
         return Plan(resolved, first, decisions, list(layout.levels))
     grid = layout.grid
     resolved = dataclasses.replace(settings, bounds=(tuple(grid.origin), tuple(grid.upper)), resolution=grid.dims)
+    if settings.transport == "rays":
+        # No shadow map, geometry volume or propagation: the probes trace the triangles.
+        rays, why = rays_decision(settings)
+        decisions.append(Decision("rays", rays, why, settings.rays == AUTO))
+        return Plan(dataclasses.replace(resolved, rays=rays), grid, decisions)
 
     if settings.rsm_size == AUTO:
         size = auto_rsm_size(grid, scene)
@@ -198,6 +194,16 @@ def plan(scene: SceneData, settings: Settings, backend: str = "cpu", layout: Opt
         decisions.append(Decision("iterations", iterations, "set in the settings (converge_fraction 0: every step runs)", False))
     resolved = dataclasses.replace(resolved, iterations=iterations)
     return Plan(resolved, grid, decisions)
+
+
+def rays_decision(settings: Settings) -> tuple[int, str]:
+    """Rays per probe (transport 'rays') and why: the settings' count, or for 'auto'
+    probes.DEFAULT_RAYS."""
+    from .probes import DEFAULT_RAYS
+
+    if settings.rays == AUTO:
+        return DEFAULT_RAYS, f"{DEFAULT_RAYS} rays per probe"
+    return int(settings.rays), "set in the settings"
 
 
 def require_light(scene: SceneData) -> None:
@@ -434,33 +440,6 @@ def lit_bounds(scene: SceneData, planes: PlaneGroups, focus_planes=None):
     return region_lo, region_hi, len(senders_seen), pairs
 
 
-def focus_box(planes: np.ndarray, lower, upper):
-    """The box of {x in [lower, upper] : a x + b y + c z + d >= 0 for every plane}, from the
-    polytope's vertices (every triple of its planes, the box's six included, that meets inside
-    all of them), or None when the region is empty."""
-    faces = [np.asarray(p, dtype=np.float64) for p in planes]
-    for axis in range(3):
-        unit = np.eye(3)[axis]
-        faces.append(np.concatenate([unit, [-float(lower[axis])]]))
-        faces.append(np.concatenate([-unit, [float(upper[axis])]]))
-    faces = np.asarray(faces)
-    scale = max(float(np.max(np.abs(np.concatenate([lower, upper])))), 1.0)
-    vertices = []
-    for i in range(len(faces)):
-        for j in range(i + 1, len(faces)):
-            for k in range(j + 1, len(faces)):
-                m = faces[[i, j, k], :3]
-                if abs(np.linalg.det(m)) < 1e-12:
-                    continue
-                x = np.linalg.solve(m, -faces[[i, j, k], 3])
-                if np.all(faces[:, :3] @ x + faces[:, 3] >= -1e-9 * scale):
-                    vertices.append(x)
-    if not vertices:
-        return None
-    v = np.asarray(vertices)
-    return v.min(axis=0), v.max(axis=0)
-
-
 def nothing_lit_message(scene: SceneData) -> str:
     if all(s.direction[2] > 0.0 for s in scene.suns):
         return "the sun is below the horizon and lights no surface that reflects light: nothing to bake"
@@ -474,12 +453,40 @@ def nothing_lit_message(scene: SceneData) -> str:
 def grid_decision(lower, upper, auto_margin: bool, scene: SceneData, settings: Settings, backend: str):
     """The grid over [lower, upper] (plus a margin cell per axis for automatic bounds) from the
     resolution, or the cell size within the memory budget; with its Decision."""
+    grid, decision = _grid_decision(lower, upper, auto_margin, scene, settings, backend)
+    if settings.transport != "rays":
+        return grid, decision
+    aligned, shifts = align_to_surfaces(grid, lower, upper, scene)
+    if aligned != grid:
+        grown = [a for a, n, m in zip("xyz", grid.dims, aligned.dims) if m > n]
+        moved = ", ".join(f"{s:+.2f} along {a}" for a, s in zip("xyz", shifts) if s)
+        what = "; ".join(part for part in (f"grown by a cell along {', '.join(grown)}" if grown else "",
+                                           f"shifted by {moved} cells" if moved else "") if part)
+        decision.reason += f"; {what} so that axis-aligned surfaces lie between the probes"
+        decision.value = list(aligned.dims)
+    return aligned, decision
+
+
+def _grid_decision(lower, upper, auto_margin: bool, scene: SceneData, settings: Settings, backend: str):
     margin = 1 if auto_margin else 0
-    if settings.cell_size is None:
+    budgeted = settings.transport == "rays" and settings.cell_size is None and settings.probe_budget is not None
+    if settings.cell_size is None and not budgeted:
         grid = grid_for((lower, upper), None if auto_margin else (lower, upper), settings.resolution)
         return grid, Decision("resolution", list(grid.dims), f"{settings.resolution} cells along the longest side (set in the settings)", False)
     extent = np.asarray(upper) - np.asarray(lower)
-    cell = float(settings.cell_size)
+    if budgeted:
+        cell, why = budget_cell_size(scene, lower, upper, settings.probe_budget)
+        grid, decision = _sized_grid(lower, upper, extent, cell, margin, scene, settings, backend)
+        if grid.cell_size <= cell * (1.0 + 1e-9):
+            decision.reason = f"{grid.cell_size:.3g} m cells: {why}"
+        else:
+            decision.reason = f"{why}; {decision.reason}"
+        return grid, decision
+    return _sized_grid(lower, upper, extent, float(settings.cell_size), margin, scene, settings, backend)
+
+
+def _sized_grid(lower, upper, extent, cell: float, margin: int, scene: SceneData, settings: Settings, backend: str):
+    """The grid of cells of about `cell` over the box, coarsened until it fits the memory budget."""
     budget = settings.memory_budget_bytes or memory.available_memory_bytes()
     asked = cell
     for _ in range(64):
@@ -500,73 +507,6 @@ def grid_decision(lower, upper, auto_margin: bool, scene: SceneData, settings: S
         reason = (f"the cell size {asked:.3g} m needs more than the memory budget ({budget / 1e9:.2g} GB): "
                   f"coarsened to {grid.cell_size:.3g} m")
     return grid, Decision("resolution", list(grid.dims), reason, True)
-
-
-def cascade_decision_for(lower, upper, auto_margin: bool, settings: Settings) -> tuple[list[Grid], Decision]:
-    """The cascade levels (finest first; [] for one grid) and the Decision."""
-    n = settings.resolution if isinstance(settings.resolution, int) else max(settings.resolution)
-    extent = float(np.max(np.asarray(upper) - np.asarray(lower)))
-    wanted = settings.cascades
-    if wanted == 1:
-        return [], Decision("cascades", 1, "one grid (set in the settings)", False)
-    if wanted == AUTO:
-        if settings.cell_size is None:
-            return [], Decision("cascades", 1, "one grid: the resolution spreads over the bounds (cascades need a cell size)", True)
-        needed = extent / settings.cell_size
-        if needed <= n:
-            return [], Decision("cascades", 1, f"one grid: the bounds need {math.ceil(needed)} cells of {settings.cell_size:.3g} m, "
-                                                f"no more than the {n} of a level", True)
-        count = 1 + math.ceil(math.log2(needed / n) - 1e-9)
-        cell = settings.cell_size
-    else:
-        count = int(wanted)
-        # The coarsest level must span the bounds with its n cells; each finer one halves the cell.
-        # A cell size finer than that allows is coarsened (the reason gives the cells used).
-        cell = max(settings.cell_size or 0.0, extent / n / 2 ** (count - 1))
-    if n < 4:
-        raise ValueError("cascades need a resolution of at least 4 cells per level")
-    centre = (np.clip(np.asarray(settings.cascade_centre), lower, upper) if settings.cascade_centre is not None
-              else focus_centre(lower, upper, settings.focus_planes))
-    levels = cascade_grids(lower, upper, centre, n, cell, count, auto_margin)
-    reason = (f"{count} nested levels of {n} cells around ({', '.join(f'{c:.3g}' for c in centre)}), cells "
-              + ", ".join(f"{g.cell_size:.3g}" for g in levels) + " m" + (" (set in the settings)" if wanted != AUTO else
-              f": the bounds span {extent:.3g} m, {extent / cell:.0f} cells of {cell:.3g} m"))
-    return levels, Decision("cascades", count, reason, wanted == AUTO)
-
-
-def focus_centre(lower, upper, focus_planes) -> np.ndarray:
-    """Where the finest cascade level is centred: the middle of the focus region (the camera's
-    view within the bounds) where one is given, else the middle of the bounds."""
-    lower, upper = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
-    if focus_planes is not None:
-        box = focus_box(np.asarray(focus_planes, dtype=np.float64), lower, upper)
-        if box is not None:
-            return 0.5 * (box[0] + box[1])
-    return 0.5 * (lower + upper)
-
-
-def cascade_grids(lower, upper, centre, n: int, cell: float, count: int, margin: bool = True) -> list[Grid]:
-    """`count` nested grids, finest first. Level k has cells of cell * 2^k; its box is the cube of
-    n cells around `centre`, its corner snapped down to a multiple of its cell (so a moving centre
-    changes a level only when it crosses one of that level's cells, and the cells of every level
-    stay at fixed world positions: no flicker), clipped to the bounds (grown by a cell with
-    `margin`, snapped outwards to the level's cells); the coarsest level is that whole box. Level k holds level k-1: its cube is twice as
-    wide around the same centre and, for n >= 4, the snapping moves either by less than the
-    difference; a coarser snap of the bounds is wider."""
-    lower, upper, centre = (np.asarray(v, dtype=np.float64) for v in (lower, upper, centre))
-    grids = []
-    for k in range(count):
-        h = cell * 2.0**k
-        lo = np.floor((centre - 0.5 * n * h) / h) * h
-        hi = lo + n * h
-        pad = h if margin else 0.0
-        bound_lo = np.floor((lower - pad) / h + 1e-9) * h
-        bound_hi = np.ceil((upper + pad) / h - 1e-9) * h
-        # The coarsest level covers the whole bounds, wherever the centre is.
-        lo, hi = (bound_lo, bound_hi) if k == count - 1 else (np.maximum(lo, bound_lo), np.minimum(hi, bound_hi))
-        dims = tuple(max(1, int(round((b - a) / h))) for a, b in zip(lo, hi))
-        grids.append(Grid(tuple(float(v) for v in lo), float(h), dims))
-    return grids
 
 
 def auto_rsm_size(grid: Grid, scene: SceneData) -> int:
@@ -659,13 +599,3 @@ def _clipped_points(planes: PlaneGroups, groups: np.ndarray, lo: np.ndarray, hi:
 
 def _fmt(v) -> str:
     return "(" + ", ".join(f"{x:.2f}" for x in v) + ")"
-
-
-def _jsonable(value):
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, (np.floating, np.integer, np.bool_)):
-        return value.item()
-    return value

@@ -70,7 +70,9 @@ class BakeReport:
     'numpy'. grid: Grid.to_json() of the finest level; cells: over every level. iterations: the
     propagation steps that ran (iterations_cap: the most allowed). plan: the planner's decisions,
     Decision.to_json() each, in order. reused: the stage-cache stages taken instead of computed.
-    levels: per cascade level (empty for one grid)."""
+    levels: per cascade level (empty for one grid). transport: 'rays' or 'lpv' (Settings.transport);
+    the flux bookkeeping and the shadow map, occlusion and iteration fields are the 'lpv'
+    transport's, the probe and ray counts the 'rays' transport's."""
 
     backend: str = ""
     backend_reason: str = ""
@@ -93,6 +95,14 @@ class BakeReport:
     reused: list = field(default_factory=list)
     flux: FluxReport = field(default_factory=FluxReport)
     levels: list = field(default_factory=list)
+    # Transport 'rays' (probes.py): the probes traced, rays per probe, primary and shadow rays of
+    # every bounce, the plane groups visibility.analyse dropped over its per-dual-cell limit.
+    transport: str = "lpv"
+    probes: int = 0
+    rays_per_probe: int = 0
+    rays: int = 0
+    shadow_rays: int = 0
+    dropped_planes: int = 0
 
     def __post_init__(self) -> None:
         if isinstance(self.flux, dict):

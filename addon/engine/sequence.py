@@ -26,9 +26,10 @@ from typing import Optional
 
 import numpy as np
 
-from . import planner
+from . import cascade_layout, planner
+from .decision import Decision
 from .grid import Grid
-from .planner import Decision, VolumeLayout
+from .planner import VolumeLayout
 from .scene import SceneData
 from .settings import Settings
 
@@ -55,7 +56,8 @@ def frame_region(scene: SceneData, settings: Settings) -> FrameRegion:
 def sizing(settings: Settings) -> dict:
     """What a sequence grid was sized with: a stored grid is kept only for the same sizing."""
     resolution = list(settings.resolution) if isinstance(settings.resolution, (tuple, list)) else int(settings.resolution)
-    return {"rule": settings.bounds_rule, "resolution": resolution, "cell_size": settings.cell_size}
+    return {"rule": settings.bounds_rule, "resolution": resolution, "cell_size": settings.cell_size,
+            "probe_budget": settings.probe_budget, "transport": settings.transport}
 
 
 @dataclass
@@ -147,7 +149,7 @@ def plan_sequence(regions: dict[int, FrameRegion], frames, settings: Settings, s
 
     if settings.cell_size is not None and settings.cascades != 1:
         bounds = (tuple(lower - settings.cell_size), tuple(upper + settings.cell_size))
-        levels, decision = planner.cascade_decision_for(
+        levels, decision = cascade_layout.cascade_decision_for(
             bounds[0], bounds[1], False, dataclasses.replace(settings, bounds=bounds, cascade_centre=centre))
         if len(levels) > 1:
             value = [list(bounds[0]), list(bounds[1])]
@@ -167,7 +169,7 @@ def plan_sequence(regions: dict[int, FrameRegion], frames, settings: Settings, s
         grid, resolution = planner.grid_decision(lower, upper, True, scene, settings, backend)
         value = [lower.tolist(), upper.tolist()]
         note = f"; widened to the union over frames {frame_ranges(frames)}, one grid for the sequence" if several else ""
-    _, cascades = planner.cascade_decision_for(lower, upper, True, settings)
+    _, cascades = cascade_layout.cascade_decision_for(lower, upper, True, settings)
     empty = "nothing to bake at this frame: the sequence's box"
     per_frame = {f: [bounds_of(f, value, note, empty), resolution, cascades] for f in frames}
     return SequencePlan([grid], (tuple(grid.origin), tuple(grid.upper)), per_frame, wanted, is_kept,

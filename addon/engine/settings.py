@@ -13,33 +13,43 @@ AUTO = "auto"  # a setting the planner decides from the scene (planner.py)
 BOUNDS_RULES = ("all", "lit")  # what automatic bounds cover (planner.py)
 REEMISSION_MODES = ("directional", "beam", "cosine")  # how propagated light is re-emitted (propagate.py)
 DEFAULT_REEMISSION = "directional"
+# How the light gets from the sunlit surfaces into the cells: 'rays' (probes.py: rays from every
+# cell against the real triangles, read with visibility, lookup.probe_irradiance_cpu) or 'lpv'
+# (the light propagation volume: shadow-map injection and cell-to-cell propagation).
+TRANSPORTS = ("rays", "lpv")
+DEFAULT_TRANSPORT = "lpv"  # the engine API default for now; the add-on bakes with "rays"
 
 Bounds = tuple[tuple[float, float, float], tuple[float, float, float]]
 
-# The quality presets a user picks from (panel buttons, docs/manual.md): points of the accuracy sweep's
-# resolution x iterations grid on its measured Pareto front against Cycles on all three sample
-# scenes (docs/accuracy/accuracy.md). All are 16 cells: on every sample scene 32^3 to 128^3 had a
-# higher error (the lattice's near-field self-illumination grows with the cells across a lit
-# floor, docs/accuracy/sources.md); they differ in how far light travels (iterations).
+# The quality presets a user picks from (panel buttons, docs/manual.md): points of the accuracy
+# sweep (python -m tools.accuracy, docs/accuracy.md) on the rays transport's measured front against
+# Cycles. They fix the probe budget (the cell size follows from the surfaces in the bounds:
+# probe_layout.budget_cell_size) and the rays per probe, and bake one bounce; `resolution` and
+# `iterations` are the 'lpv' transport's, unused by 'rays'.
 PRESETS = {
-    "preview": {"resolution": 16, "iterations": 8, "rsm_size": 1024},
-    "balanced": {"resolution": 16, "iterations": 16, "rsm_size": 1024},
-    "final": {"resolution": 16, "iterations": 32, "rsm_size": 1024},  # finer grids measured worse (docs/accuracy.md)
+    "preview": {"transport": "rays", "probe_budget": 5000, "rays": 64, "resolution": 16, "iterations": 8, "rsm_size": 1024},
+    "balanced": {"transport": "rays", "probe_budget": 20000, "rays": 128, "resolution": 32, "iterations": 16, "rsm_size": 1024},
+    "final": {"transport": "rays", "probe_budget": 40000, "rays": 256, "resolution": 32, "iterations": 32, "rsm_size": 1024},
 }
 
-# The planner's settings (planner.py): Final's 16 cells, and everything the scene can decide left to
-# it. `iterations` is only the cap: propagation stops when the flux still to come is under 1% of
+# The planner's settings (planner.py): the rays transport with Final's probe budget and rays per
+# probe left to the planner, one bounce, bounds from the lit surfaces. The add-on's defaults for a
+# new scene are these. `iterations` etc. are the 'lpv' transport's, for a user who switches to it:
+# there `iterations` is only the cap: propagation stops when the flux still to come is under 1% of
 # what is baked (the tail bound in propagate.converged), or when light has crossed the occupied
-# cells. The add-on's defaults for a new scene are these.
+# cells.
 PLANNED = {
+    "transport": "rays",
+    "probe_budget": 40000,
+    "rays": AUTO,
     "resolution": 16,
     "iterations": 64,
     "rsm_size": AUTO,
     "occlusion": AUTO,
     "converge_fraction": 0.01,
-    "bounces": AUTO,
+    "bounces": 1,
     "bounds_rule": "lit",
-    "cascades": AUTO,  # only with a cell size: as many levels as the bounds need
+    "cascades": 1,
 }
 
 
@@ -69,7 +79,7 @@ class Settings:
     cascades: nested grids (Kaplanyan & Dachsbacher 2010): level 0 has `resolution` cells along
     each axis around the centre of the focus (or of the bounds), each further level twice the cell
     size, every level snapped to its own cells; 1: one grid over the bounds; 'auto': as many as
-    the bounds need at `cell_size` (one grid without a cell size). planner.cascade_grids.
+    the bounds need at `cell_size` (one grid without a cell size). cascade_layout.cascade_grids.
     cascade_centre: where the finest level is centred (the add-on passes the camera's position);
     None: the middle of the focus region, else of the bounds.
     backend: 'gpu' (moderngl compute), 'cpu' (numpy), or 'auto' (gpu where an OpenGL 4.3 context
@@ -78,6 +88,13 @@ class Settings:
     with its spread of directions inside the face's solid angle; the default), 'beam' (spread evenly
     over the face's solid angle) or 'cosine' (Kaplanyan's cosine lobe along the face normal, the
     classic scheme); see propagate.py.
+    transport: 'rays' (the first bounce traced from every probe against the real triangles,
+    probes.py; further bounces traced again from the probes) or 'lpv' (shadow-map injection and
+    cell-to-cell propagation, the classic light propagation volume; kept to compare against).
+    rays: rays per probe (transport 'rays'), or 'auto' (planner.rays_decision).
+    probe_budget: transport 'rays' without a cell size: the cell size is chosen so that about
+    this many probes cover the surfaces inside the bounds (probe_layout.budget_cell_size); None: the
+    resolution decides.
     memory_budget_bytes: the most memory the bake may need (memory.estimate_bake_bytes, checked
     before anything is allocated; over it bake() raises memory.BakeTooLarge). None: the machine's
     available memory (/proc/meminfo MemAvailable, else os.sysconf free pages; see memory.py)."""
@@ -98,6 +115,9 @@ class Settings:
     bounce_threshold: float = 0.02
     cascades: Union[int, str] = 1
     cascade_centre: Optional[tuple] = None
+    transport: str = DEFAULT_TRANSPORT
+    rays: Union[int, str] = 256
+    probe_budget: Optional[int] = None
 
     def __post_init__(self) -> None:
         res = np.asarray(self.resolution).reshape(-1)
@@ -134,6 +154,14 @@ class Settings:
             object.__setattr__(self, "focus_planes", tuple(tuple(map(float, p)) for p in planes))
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+        if self.transport not in TRANSPORTS:
+            raise ValueError(f"transport must be one of {TRANSPORTS}, got {self.transport!r}")
+        if self.rays != AUTO and (int(self.rays) != self.rays or not 1 <= int(self.rays) <= 1 << 16):
+            raise ValueError("rays must be an integer from 1 to 65536 or 'auto'")
+        if self.probe_budget is not None:
+            if int(self.probe_budget) != self.probe_budget or int(self.probe_budget) < 8:
+                raise ValueError("probe_budget must be an integer of at least 8, or None")
+            object.__setattr__(self, "probe_budget", int(self.probe_budget))
         if self.reemission not in REEMISSION_MODES:
             raise ValueError(f"reemission must be one of {REEMISSION_MODES}, got {self.reemission!r}")
         if self.memory_budget_bytes is not None:
@@ -156,5 +184,7 @@ class Settings:
             object.__setattr__(self, "bounces", int(self.bounces))
         if self.cascades != AUTO:
             object.__setattr__(self, "cascades", int(self.cascades))
+        if self.rays != AUTO:
+            object.__setattr__(self, "rays", int(self.rays))
         if self.cell_size is not None:
             object.__setattr__(self, "cell_size", float(self.cell_size))

@@ -93,6 +93,42 @@ def eval_band02(directions: np.ndarray) -> np.ndarray:
     return out
 
 
+# --- band 0-2 radiance and irradiance (the rays transport's probes) -------------------------------
+# SH9_ORDER: [Y00, Y1-1, Y10, Y11, Y2-2, Y2-1, Y20, Y21, Y22] = [1, y, z, x, xy, yz, 3z^2 - 1, xz,
+# x^2 - y^2] with the normalisations above. A probe holds the incident radiance L(w) (w: the
+# direction it arrives from, towards which the probe looks); the irradiance on a receiver with
+# normal n is E(n) = integral L(w) max(0, n.w) dw. By the Funk-Hecke theorem the clamped cosine
+# acts on band l as the factor A_l = 2 pi integral_0^1 P_l(t) t dt (Ramamoorthi & Hanrahan 2001):
+#     A_0 = pi,   A_1 = 2 pi / 3,   A_2 = pi / 4,
+# so E(n) = sum_lm A_l L_lm Y_lm(n). (A_0 Y00 and A_1 Y1 are COSINE_LOBE_BAND0 and _BAND1.)
+# tests/test_sh_constants.py recomputes A_l by quadrature and checks E against direct integration.
+SH9_ORDER = ("Y00", "Y1-1", "Y10", "Y11", "Y2-2", "Y2-1", "Y20", "Y21", "Y22")
+IRRADIANCE_BAND = (math.pi, 2.0 * math.pi / 3.0, math.pi / 4.0)
+IRRADIANCE_SH9 = np.array([IRRADIANCE_BAND[0]] + [IRRADIANCE_BAND[1]] * 3 + [IRRADIANCE_BAND[2]] * 5)
+
+
+def eval_band2(directions: np.ndarray) -> np.ndarray:
+    """Basis values in SH9_ORDER at unit directions (..., 3) -> (..., 9)."""
+    w = np.asarray(directions, dtype=np.float64)
+    x, y, z = w[..., 0], w[..., 1], w[..., 2]
+    out = np.empty(w.shape[:-1] + (9,), dtype=np.float64)
+    out[..., 0] = Y00
+    out[..., 1] = Y1 * y
+    out[..., 2] = Y1 * z
+    out[..., 3] = Y1 * x
+    out[..., 4] = Y2_XY * x * y
+    out[..., 5] = Y2_XY * y * z
+    out[..., 6] = Y2_ZZ * (3.0 * z * z - 1.0)
+    out[..., 7] = Y2_XY * x * z
+    out[..., 8] = Y2_XX_YY * (x * x - y * y)
+    return out
+
+
+def irradiance_basis(normals: np.ndarray) -> np.ndarray:
+    """(..., 9): E(n) = irradiance_basis(n) . L for incident radiance SH L in SH9_ORDER."""
+    return eval_band2(normals) * IRRADIANCE_SH9
+
+
 def abs_cosine_sh(normals: np.ndarray) -> np.ndarray:
     """SH (band 0 and 2) of the two-sided projected area |n.w| -> (..., 6)."""
     out = ABS_COSINE_BAND2 * eval_band02(normals)

@@ -1,4 +1,5 @@
-"""Atlases as EXR files: one RGBA float32 scanline image each, uncompressed (OpenEXR module)."""
+"""The probes and planes images as EXR files: one RGBA float32 scanline image each, uncompressed
+(OpenEXR module)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ def write_exr(path: str, rgba_bottom_up: np.ndarray) -> None:
     # data hardly compresses) for 1.5 s of the write-back's 3.6 s (python -m tools.bench.blender).
     header = {"compression": OpenEXR.NO_COMPRESSION, "type": OpenEXR.scanlineimage}
     # EXR scanlines run top to bottom; Blender's pixel rows run bottom to top. For an atlas from
-    # atlas_from_volume (a bottom-up view of a top-down array) this is that array, not a copy.
+    # atlas.probes_image or planes_image (a bottom-up view of a top-down array) this is that array, not a copy.
     pixels = np.ascontiguousarray(rgba_bottom_up[::-1], dtype=np.float32)
     try:
         OpenEXR.File(header, {"RGBA": pixels}).write(path)

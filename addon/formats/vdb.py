@@ -13,16 +13,18 @@ import numpy as np
 
 from ..engine import sh
 from ..engine.grid import Grid
-from .atlas import COLOURS
 
-SH_GRID_NAMES = ("Y00", "Y1-1", "Y10", "Y11")  # grid "<colour>_<name>" holds SH coefficient k
+COLOURS = ("r", "g", "b")
+SH_GRID_NAMES = ("Y00", "Y1-1", "Y10", "Y11")  # grid "<colour>_<name>" holds SH coefficient k (band 0-1)
 REC709_LUMINANCE = (0.2126, 0.7152, 0.0722)
 
 
 def write_vdb(path: str, radiance: np.ndarray, grid: Grid) -> list[str]:
-    """One float grid per colour and SH coefficient (radiance SH) plus 'density', the luminance of
-    the mean radiance (L00 * Y00), for display. Voxel (i, j, k) is cell (i, j, k): the transform
-    scales by the cell size and puts voxel centres on cell centres, so the object needs no matrix.
+    """One float grid per colour and SH coefficient of band 0-1 of the incident radiance SH
+    (radiance[:, :4] of a LightVolume's radiance_sh: a display aid, band 2 is left out) plus
+    'density', the luminance of the mean radiance (L00 * Y00), for display. Voxel (i, j, k) is
+    cell (i, j, k): the transform scales by the cell size and puts voxel centres on cell centres,
+    so the object needs no matrix.
     Every cell is an active voxel (zeros included), so the grids' extent is the bake's extent.
     Returns the grid names.
 

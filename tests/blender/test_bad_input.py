@@ -21,6 +21,7 @@ import pytest
 import addon
 from addon.blender import extract, frames, marks, panels, pipeline, writeback
 from addon.engine import BakeCancelled
+from addon.formats import frame_files
 from blender_testing import snapshot
 from lpv_testing import ROOT
 
@@ -80,6 +81,7 @@ def scene(tmp_path):
         setattr(current.lpv, key, value)
     current.lpv.rsm_size_auto = False  # SMALL's shadow map size, the same whatever the suns
     current.lpv.backend = "cpu"
+    current.lpv.transport = "lpv"  # SMALL's settings and the flux the tests compare are the LPV's
     yield current
     addon.unregister()
     bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -128,12 +130,14 @@ def assert_bake_works(scene) -> None:
     """The bake in the file is complete: its images' files, its volume's grids and its node group
     are all there and used by the materials."""
     group = bpy.data.node_groups[writeback.NODE_GROUP_NAME]
-    for name in writeback.IMAGE_NAMES.values():
-        image = bpy.data.images[name]
+    for image in [i for i in bpy.data.images if writeback.is_ours(i)]:
         assert os.path.isfile(bpy.path.abspath(image.filepath).replace("####", "0001")) or image.source == "SEQUENCE"
+    assert writeback.IMAGE_NAMES["probes"] in bpy.data.images
     for frame in group["lpv_frames"]:
-        for colour in writeback.COLOURS:
-            assert os.path.isfile(os.path.join(out_dir(scene), f"lpv_{colour}_{int(frame):04d}.exr"))
+        levels = frame_files.frame_levels(out_dir(scene), int(frame))
+        assert levels is not None
+        for level in levels:
+            assert all(os.path.isfile(path) for path in level.paths.values())
     data = bpy.data.objects[writeback.VOLUME_OBJECT_NAME].data
     assert os.path.isfile(bpy.path.abspath(data.filepath))
     evaluated = bpy.data.objects[writeback.VOLUME_OBJECT_NAME].evaluated_get(bpy.context.evaluated_depsgraph_get())
@@ -456,7 +460,7 @@ def test_three_bakes_leave_one_of_everything(room):
         room.lpv.iterations = iterations  # a real re-bake each time
         assert bpy.ops.lpv.bake() == {"FINISHED"}
     assert [g.name for g in bpy.data.node_groups] == [writeback.NODE_GROUP_NAME]
-    assert sorted(i.name for i in bpy.data.images) == sorted(writeback.IMAGE_NAMES.values())
+    assert [i.name for i in bpy.data.images] == [writeback.IMAGE_NAMES["probes"]]  # the 'lpv' transport's levels have no planes
     assert [o.name for o in bpy.data.objects if o.type == "VOLUME"] == [writeback.VOLUME_OBJECT_NAME]
     assert [v.name for v in bpy.data.volumes] == [writeback.VOLUME_OBJECT_NAME]
     assert {m.name: _insertions(m) for m in bpy.data.materials} == {"Floor": 1, "Red": 1}

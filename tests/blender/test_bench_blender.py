@@ -11,7 +11,7 @@ import sys
 from lpv_testing import ROOT
 
 PREVIEW_STAGES = ("depsgraph", "signature", "extract", "bake", "write-back", "total")
-WRITEBACK_PARTS = ("radiance", "atlas", "exr", "vdb", "images", "node group", "volume", "materials", "other")
+WRITEBACK_PARTS = ("images", "exr", "vdb", "datablocks", "node group", "volume", "materials", "other")
 
 
 def positive(value) -> bool:

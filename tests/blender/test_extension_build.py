@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[2]
 EXTENSION_ID = "lpv_sun_bounce"
 PLATFORMS = ["linux-x64", "windows-x64", "macos-arm64", "macos-x64"]
 WHEEL_SITE_PACKAGES = Path("extensions", ".local", "lib", "python3.11", "site-packages")
-BUNDLED_MODULES = ("moderngl", "glcontext", "OpenEXR")
+BUNDLED_MODULES = ("moderngl", "glcontext", "OpenEXR", "embreex")
 
 # Installs the zip given as argv[1] into the user folder BLENDER_USER_RESOURCES names and enables
 # it, printing JSON. Enabling errors are reported rather than raised so that the test can show
@@ -48,7 +48,7 @@ import bpy
 engine = importlib.import_module("bl_ext.user_default.lpv_sun_bounce.engine")
 gl = importlib.import_module("bl_ext.user_default.lpv_sun_bounce.engine.gl")
 report = {"engine": engine.__file__, "modules": {}}
-for name in ("moderngl", "glcontext", "OpenEXR"):
+for name in ("moderngl", "glcontext", "OpenEXR", "embreex"):
     try:
         report["modules"][name] = importlib.import_module(name).__file__
     except ImportError as error:
@@ -153,9 +153,10 @@ def test_each_platform_gets_its_wheels(manifest):
     wheel_names = [wheel.rsplit("/", 1)[-1] for wheel in manifest["wheels"]]
     for platform in PLATFORMS:
         packages = {name.split("-")[0] for name in wheel_names if platform in wheel_platforms(name)}
-        # OpenEXR writes the baked images, so every platform needs it. moderngl 5.13.0 and
-        # glcontext 3.1.0 publish no macOS x86-64 wheels; there the engine uses its numpy backend.
-        expected = {"openexr"} if platform == "macos-x64" else {"openexr", "moderngl", "glcontext"}
+        # OpenEXR writes the baked images and embreex traces the rays transport on the CPU, so
+        # every platform needs them. moderngl 5.13.0 and glcontext 3.1.0 publish no macOS x86-64
+        # wheels; there the engine uses its numpy backend.
+        expected = {"openexr", "embreex"} if platform == "macos-x64" else {"openexr", "embreex", "moderngl", "glcontext"}
         assert packages == expected, f"{platform}: {sorted(packages)}"
 
 

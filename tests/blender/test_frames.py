@@ -26,6 +26,7 @@ def small_scene(build, tmp_path, animated_sun=True):
     scene.lpv.output_dir = str(tmp_path / "lpv") + "/"
     scene.lpv.resolution, scene.lpv.iterations, scene.lpv.rsm_size = SMALL.values()
     scene.lpv.rsm_size_auto = False  # SMALL's shadow map size, not the planner's
+    scene.lpv.probe_budget = 0  # SMALL's resolution decides the cells (the rays transport's too)
     scene.lpv.backend = "cpu"
     scene.frame_start, scene.frame_end = 1, 3
     floor = build.mesh_object("Floor", [(-2, -2, 0), (2, -2, 0), (2, 2, 0), (-2, 2, 0)], [(0, 1, 2, 3)])
@@ -44,7 +45,8 @@ def small_scene(build, tmp_path, animated_sun=True):
 def frame_atlases(scene, frame):
     directory = writeback.output_directory(scene)
     names = writeback.frame_file_names(frame, 0)
-    return [exr.read_exr(os.path.join(directory, names[c])) for c in writeback.COLOURS]
+    # The probes image, then the planes image where the frame has one ('visible' levels).
+    return [exr.read_exr(os.path.join(directory, names[k])) for k in ("probes", "planes") if os.path.isfile(os.path.join(directory, names[k]))]
 
 
 def group():

@@ -30,6 +30,7 @@ def sample(tmp_path):
     scene.lpv.rsm_size = 256
     scene.lpv.rsm_size_auto = False  # these numbers are what runs, not the planner's
     scene.lpv.converge = False
+    scene.lpv.probe_budget = 0  # the rays transport (the default) on Resolution's cells, not a probe budget's
     scene.lpv.bounds_mode = "OBJECT"
     scene.lpv.bounds_object = bpy.data.objects["LPV Bounds"]
     yield scene
@@ -54,7 +55,7 @@ def test_bake_then_clear_through_the_operators(sample):
     assert writeback.NODE_GROUP_NAME in bpy.data.node_groups
     assert writeback.VOLUME_OBJECT_NAME in bpy.data.objects
     assert all(name in bpy.data.images for name in writeback.IMAGE_NAMES.values())
-    assert bpy.data.images[writeback.IMAGE_NAMES["r"]].source == "SEQUENCE"
+    assert bpy.data.images[writeback.IMAGE_NAMES["probes"]].source == "SEQUENCE"
     assert bpy.ops.lpv.clear() == {"FINISHED"}
     assert writeback.NODE_GROUP_NAME not in bpy.data.node_groups
     assert writeback.VOLUME_OBJECT_NAME not in bpy.data.objects
@@ -63,10 +64,12 @@ def test_bake_then_clear_through_the_operators(sample):
 
 def test_scripting_api_runs_the_same_bake_with_overrides(sample):
     scene = sample
-    volume = api.bake(scene, resolution=8, iterations=4, backend="cpu")
-    assert volume.stats["backend"] == "cpu" and volume.stats["iterations"] == 4
-    assert scene.lpv.resolution == 16  # overrides apply to that bake only
-    assert json.loads(scene.lpv.last_report)["iterations"] == 4
+    volume = api.bake(scene, resolution=8, rays=16, backend="cpu")
+    assert volume.stats["backend"] == "cpu" and volume.stats["rays_per_probe"] == 16 and volume.stats["transport"] == "rays"
+    assert scene.lpv.resolution == 16 and scene.lpv.rays_auto  # overrides apply to that bake only
+    assert json.loads(scene.lpv.last_report)["rays_per_probe"] == 16
+    volume = api.bake(scene, resolution=8, iterations=4, transport="lpv", backend="cpu")
+    assert volume.stats["iterations"] == 4 and scene.lpv.transport == "rays"
     assert writeback.NODE_GROUP_NAME in bpy.data.node_groups
     with pytest.raises(ValueError, match="unknown bake settings"):
         api.bake(scene, resolutoin=8)
@@ -126,5 +129,5 @@ def test_quality_presets_set_the_measured_settings(sample):
         assert not scene.lpv.rsm_size_auto and not scene.lpv.converge
         assert {k: getattr(scene.lpv, k) for k in values} == values
     engine = scene.lpv.to_engine_settings(None)
-    assert (engine.resolution, engine.iterations, engine.rsm_size) == tuple(PRESETS["final"].values())
+    assert {k: getattr(engine, k) for k in PRESETS["final"]} == PRESETS["final"]
     assert engine.converge_fraction == 0.0  # a preset is a fixed bake: every iteration runs

@@ -53,7 +53,8 @@ def add_camera(scene, location=(0.0, -8.0, 3.0), rotation=(70.0, 0.0, 0.0)):
 def frame_atlases(scene, frame):
     directory = writeback.output_directory(scene)
     names = writeback.frame_file_names(frame, 0)
-    return [exr.read_exr(os.path.join(directory, names[c])) for c in writeback.COLOURS]
+    # The probes image, then the planes image where the frame has one ('visible' levels).
+    return [exr.read_exr(os.path.join(directory, names[k])) for k in ("probes", "planes") if os.path.isfile(os.path.join(directory, names[k]))]
 
 
 def actions(report):
@@ -75,7 +76,8 @@ def registered(tmp_path):
 
 def test_new_scenes_get_the_planners_settings(blender):
     lpv = bpy.context.scene.lpv
-    assert (lpv.bounds_mode, lpv.occlusion, lpv.rsm_size_auto, lpv.bounces_auto, lpv.converge) == ("LIT", "AUTO", True, True, True)
+    assert (lpv.bounds_mode, lpv.occlusion, lpv.rsm_size_auto, lpv.converge) == ("LIT", "AUTO", True, True)
+    assert (lpv.transport, lpv.rays_auto, lpv.bounces_auto) == (PLANNED["transport"], PLANNED["rays"] == AUTO, PLANNED["bounces"] == AUTO)
     assert not lpv.use_cell_size and not lpv.limit_to_camera
     settings = lpv.to_engine_settings()
     for name, value in PLANNED.items():
@@ -248,6 +250,8 @@ def draw_every_panel(scene):
 
 def test_the_report_holds_the_plan_and_the_panel_shows_it(registered, build, tmp_path):
     scene = small_scene(build, tmp_path)
+    scene.lpv.transport = "lpv"  # the LPV's decisions first; the rays transport's below
+    scene.lpv.bounces_auto = True  # its threshold is drawn then
     log = draw_every_panel(scene)  # no bake yet
     assert ("label", "No bake yet") in log
     drawn = {name for kind, name in log if kind == "prop"}
@@ -280,6 +284,21 @@ def test_the_report_holds_the_plan_and_the_panel_shows_it(registered, build, tmp
     assert bpy.ops.lpv.bake() == {"FINISHED"}
     rows = {name: (value, automatic) for name, value, automatic, _ in panels.plan_rows(scene.lpv.last_report)}
     assert rows["Occlusion"] == ("skipped", False) and rows["Shadow map"] == ("64", False)
+
+    # The rays transport: its own settings in the Simulation panel (not the LPV's), its rays per
+    # probe in the plan, its probes and rays in the report lines.
+    scene.lpv.transport, scene.lpv.use_cell_size, scene.lpv.probe_budget = "rays", False, 2000
+    drawn = {name for kind, name in draw_every_panel(scene) if kind == "prop"}
+    assert {"transport", "rays_auto", "rays", "probe_budget", "bounces_auto"} <= drawn
+    assert not {"rsm_size_auto", "rsm_size", "occlusion", "converge", "iterations"} & drawn
+    assert bpy.ops.lpv.bake() == {"FINISHED"}
+    report = json.loads(scene.lpv.last_report)
+    assert report["transport"] == "rays" and report["probes"] > 0 and report["rays_per_probe"] > 0
+    rows = {name: (value, automatic) for name, value, automatic, _ in panels.plan_rows(scene.lpv.last_report)}
+    assert rows["Rays per probe"] == (str(report["rays_per_probe"]), True)
+    lines = [text for text, _ in panels.last_report_lines(scene.lpv.last_report)]
+    assert f"Probes traced: {report['probes']:,}, {report['rays_per_probe']:,} rays each" in lines
+    assert not any(line.startswith("Flux injected") for line in lines)
 
 
 def test_long_reasons_are_wrapped_and_cut():
@@ -324,6 +343,7 @@ def test_a_rotating_sun_bakes_every_frame(build, tmp_path):
 
 def test_a_moving_sun_reuses_the_geometry_volume(build, tmp_path):
     scene = small_scene(build, tmp_path)
+    scene.lpv.transport = "lpv"  # the geometry volume is the LPV's
     scene.lpv.occlusion = "ON"
     rotating_sun(scene)
     report = frames.bake_frames(scene, [1, 2, 3])
@@ -477,6 +497,7 @@ def test_a_cascaded_sequence_bakes_every_frame_on_one_set_of_levels(build, tmp_p
     the camera; a rotating sun bakes each frame, and every frame keeps the same levels, so all of
     them stay in the sequence."""
     scene = small_scene(build, tmp_path)
+    scene.lpv.transport = "lpv"  # the levels' sizes below are the LPV's (the rays transport sizes them by its probe budget)
     add_camera(scene, location=(0.5, -1.5, 1.0))
     scene.lpv.use_cell_size, scene.lpv.cell_size, scene.lpv.cascades_auto = True, 0.125, True
     scene.lpv.bounds_mode = "SCENE"

@@ -40,6 +40,8 @@ def sample(tmp_path, monkeypatch):
     lpv.output_dir = str(tmp_path / "lpv") + "/"
     lpv.resolution, lpv.iterations, lpv.rsm_size = 8, 8, 64
     lpv.rsm_size_auto, lpv.converge = False, False  # the steps' numbers are what runs
+    lpv.transport = "lpv"  # STEPS are the LPV's schedule (the rays transport's doubles its probe budget and rays)
+    lpv.bounces_auto = True
     lpv.preview_resolution, lpv.preview_iterations, lpv.preview_rsm_size = 4, 2, 32
     lpv.bounds_mode = "OBJECT"
     lpv.bounds_object = bpy.data.objects["LPV Bounds"]
@@ -295,7 +297,8 @@ def test_the_write_back_does_not_trigger_another_bake(sample, engine_calls, monk
 def test_the_viewport_gets_new_image_datablocks(sample):
     scene = sample
     enable_and_settle(scene)
-    before = {name: bpy.data.images[name].session_uid for name in writeback.IMAGE_NAMES.values()}
+    before = {image.name: image.session_uid for image in bpy.data.images if writeback.is_ours(image)}
+    assert writeback.IMAGE_NAMES["probes"] in before
     bpy.data.lights["Sun"].energy *= 2.0
     update()
     drain()

@@ -3,6 +3,7 @@ the same triangles, albedos, sun, camera and bake bounds as procedural.py."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import subprocess
 import sys
@@ -46,6 +47,13 @@ def test_file_is_small(opened):
     assert path.stat().st_size < MAX_FILE_BYTES
 
 
+@pytest.mark.parametrize("name", sorted(procedural.SCENES))
+def test_every_scene_has_its_blend_in_the_repository(name):
+    path = ROOT / "sample_scenes" / f"{name}.blend"
+    assert path.is_file(), f"run: python -m tools.build_sample_blends --scene {name}"
+    assert path.stat().st_size < MAX_FILE_BYTES
+
+
 def world_axis(obj, axis: int) -> np.ndarray:
     """The object's local axis (0 = X, 1 = Y, 2 = Z) in world space, unit length."""
     return np.array(obj.matrix_world.to_3x3().col[axis].normalized())
@@ -65,9 +73,18 @@ def test_sun_matches(opened):
 def mesh_triangles_by_colour(obj) -> tuple[tuple[float, ...], np.ndarray]:
     """The object's material Base Color (RGB) and its faces as world-space triangles (T, 3, 3)."""
     mesh = obj.data
-    assert all(len(polygon.vertices) == 3 for polygon in mesh.polygons), f"{obj.name} has non-triangles"
-    vertices = np.array([obj.matrix_world @ v.co for v in mesh.vertices])
-    faces = np.array([polygon.vertices[:] for polygon in mesh.polygons])
+    loop_total = np.empty(len(mesh.polygons), dtype=np.int32)
+    mesh.polygons.foreach_get("loop_total", loop_total)
+    assert np.all(loop_total == 3), f"{obj.name} has non-triangles"
+    loop_start = np.empty(len(mesh.polygons), dtype=np.int32)
+    mesh.polygons.foreach_get("loop_start", loop_start)
+    corner_vertex = np.empty(len(mesh.loops), dtype=np.int32)
+    mesh.loops.foreach_get("vertex_index", corner_vertex)
+    local = np.empty(3 * len(mesh.vertices), dtype=np.float32)
+    mesh.vertices.foreach_get("co", local)
+    matrix = np.array(obj.matrix_world)
+    vertices = local.reshape(-1, 3).astype(np.float64) @ matrix[:3, :3].T + matrix[:3, 3]
+    faces = corner_vertex[loop_start[:, None] + np.arange(3)]
     principled = next(n for n in mesh.materials[0].node_tree.nodes if n.type == "BSDF_PRINCIPLED")
     assert principled.inputs["Roughness"].default_value == 1.0
     assert principled.inputs["Specular IOR Level"].default_value == 0.0
@@ -83,6 +100,36 @@ def total_area(triangles: np.ndarray) -> float:
     return float(0.5 * np.linalg.norm(doubled_area_normals(triangles), axis=1).sum())
 
 
+def nearest_within(points: np.ndarray, candidates: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """For each of `points` (N, 3): the index of the nearest of `candidates` (M, 3) and its
+    distance, exact wherever that nearest lies within `radius` (-1 and inf where no candidate lies
+    in the 27 grid cells of side `radius` around the point). A grid, not an N x M distance table:
+    the atrium has 10^5 triangles."""
+    cells = np.floor(candidates / radius).astype(np.int64)
+    low = cells.min(axis=0) - 1
+    shape = cells.max(axis=0) - low + 2
+
+    def cell_key(c: np.ndarray) -> np.ndarray:
+        c = np.clip(c - low, 0, shape - 1)
+        return (c[:, 0] * shape[1] + c[:, 1]) * shape[2] + c[:, 2]
+
+    order = np.argsort(cell_key(cells), kind="stable")
+    sorted_keys = cell_key(cells)[order]
+    best_index = np.full(len(points), -1)
+    best_distance = np.full(len(points), np.inf)
+    own = np.floor(points / radius).astype(np.int64)
+    for offset in itertools.product((-1, 0, 1), repeat=3):
+        key = cell_key(own + np.array(offset))
+        first, stop = np.searchsorted(sorted_keys, key, "left"), np.searchsorted(sorted_keys, key, "right")
+        for rank in range(int((stop - first).max(initial=0))):
+            present = first + rank < stop
+            index = order[np.minimum(first + rank, len(order) - 1)]
+            distance = np.linalg.norm(points - candidates[index], axis=1)
+            better = present & (distance < best_distance)
+            best_index[better], best_distance[better] = index[better], distance[better]
+    return best_index, best_distance
+
+
 def test_meshes_hold_the_scene_triangles_per_albedo(opened):
     sample, _ = opened
     meshes = [mesh_triangles_by_colour(obj) for obj in bpy.data.objects if obj.type == "MESH"]
@@ -94,9 +141,8 @@ def test_meshes_hold_the_scene_triangles_per_albedo(opened):
         assert total_area(triangles) == pytest.approx(total_area(expected), rel=1e-5)
         # Every triangle is there, facing the same way (the winding says which side is the front):
         # pair each with the nearest by centroid, one to one.
-        distances = np.linalg.norm(expected.mean(axis=1)[:, None] - triangles.mean(axis=1)[None], axis=2)
-        nearest = distances.argmin(axis=1)
-        assert len(set(nearest)) == len(expected) and distances.min(axis=1).max() < 1e-4
+        nearest, distance = nearest_within(expected.mean(axis=1), triangles.mean(axis=1), radius=1e-3)
+        assert np.all(nearest >= 0) and len(np.unique(nearest)) == len(expected) and distance.max() < 1e-4
         np.testing.assert_allclose(doubled_area_normals(triangles[nearest]), doubled_area_normals(expected), atol=1e-4)
 
 

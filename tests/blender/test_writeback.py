@@ -18,10 +18,11 @@ import pytest
 from mathutils import Vector  # ships with bpy
 
 from addon.blender import frames, marks, nodegroup, properties, writeback
-from addon.engine import LightVolume, lookup, planner, sh
+from addon.engine import LightVolume, lookup, planner, sh, visibility
 from addon.engine.grid import Grid, make_grid
 from addon.formats import atlas, exr, frame_files, vdb
 from blender_testing import render_to_array, snapshot
+from lpv_testing import ROOT
 
 # nx != ny != nz, several z slices, an origin off the integers.
 GRID = Grid(origin=(-1.0, -0.8, -0.2), cell_size=0.25, dims=(10, 7, 5))
@@ -40,9 +41,10 @@ def scene(tmp_path):
 
 
 def smooth_volume(grid: Grid = GRID, seed: int = 0, scale: float = 1.0) -> LightVolume:
-    """A smooth, non-trivial light volume: per colour a positive band 0 with low-frequency
-    variation and a band-1 vector up to 0.4 of it (so irradiance is positive everywhere), given
-    as radiance and converted back to the intensity SH the engine stores."""
+    """A smooth, non-trivial 'offset' light volume (the 'lpv' transport's): per colour a positive
+    band 0 with low-frequency variation and a band-1 vector up to 0.4 of it (so irradiance is
+    positive everywhere), given as radiance and converted back to the intensity SH that transport
+    accumulates (LightVolume.from_intensity)."""
     rng = np.random.default_rng(seed)
     z, y, x = np.meshgrid(*(np.arange(n, dtype=np.float64) for n in grid.shape_zyx), indexing="ij")
     radiance = np.zeros((3, 4) + grid.shape_zyx)
@@ -56,7 +58,45 @@ def smooth_volume(grid: Grid = GRID, seed: int = 0, scale: float = 1.0) -> Light
         for k in range(1, 4):
             radiance[colour, k] = 0.23 * radiance[colour, 0] * wave()
     intensity = radiance * grid.cell_size**2 / sh.MEAN_INVERSE_PROJECTED_AREA
-    return LightVolume(grid, intensity.astype(np.float32))
+    return LightVolume.from_intensity(grid, intensity.astype(np.float32))
+
+
+def _quad_triangles(corners) -> list:
+    a, b, c, d = (tuple(map(float, p)) for p in corners)
+    return [(a, b, c), (a, c, d)]
+
+
+def visibility_triangles() -> np.ndarray:
+    """What the 'visible' test volumes' probe mask and planes are analysed from: the render scene's
+    planes (PLANES, as build_render_scene makes them) and two walls that are not in the render
+    scene: one across the first plane's strip, one slanted across the second's, so that shading
+    points near them lose the probes behind them."""
+    triangles = []
+    for plane in PLANES:
+        (x0, x1), (y0, y1) = plane[0], plane[1]
+        triangles += _quad_triangles([(x, y, _plane_height(plane, x, y)) for x, y in ((x0, y0), (x1, y0), (x1, y1), (x0, y1))])
+    triangles += _quad_triangles([(-0.83, -1.2, -0.4), (-0.83, 1.2, -0.4), (-0.83, 1.2, 1.6), (-0.83, -1.2, 1.6)])
+    triangles += _quad_triangles([(-0.05, -1.2, -0.4), (0.45, 1.2, -0.4), (0.45, 1.2, 1.6), (-0.05, -1.2, 1.6)])
+    return np.array(triangles, dtype=np.float64)
+
+
+def visible_volume(grid: Grid = GRID, seed: int = 0, scale: float = 1.0) -> LightVolume:
+    """A 'visible' light volume (the 'rays' transport's): probe mask, planes and pieces from
+    visibility.analyse of visibility_triangles, random SH9 radiance whose irradiance is positive
+    for every normal (band 1 up to 0.15 and band 2 up to 0.1 of band 0), and a large radiance on
+    the probes outside the mask (which the lookup must never read)."""
+    surfaces = visibility.analyse(visibility_triangles(), grid)
+    rng = np.random.default_rng(seed)
+    band0 = scale * rng.uniform(0.5, 1.5, (3, 1) + grid.shape_zyx)
+    radiance = np.concatenate([band0, band0 * rng.uniform(-0.15, 0.15, (3, 3) + grid.shape_zyx),
+                               band0 * rng.uniform(-0.1, 0.1, (3, 5) + grid.shape_zyx)], axis=1)
+    radiance[:, 0][:, ~surfaces.probe_mask] = 50.0
+    assert surfaces.plane_visibility is not None, "the pieces' visibility needs Embree (embreex)"
+    return LightVolume(grid, radiance.astype(np.float32), probe_mask=surfaces.probe_mask, planes=surfaces.planes, lookup="visible",
+                       plane_visibility=surfaces.plane_visibility, anchors=surfaces.anchors)
+
+
+VOLUME_KINDS = {"offset": smooth_volume, "visible": visible_volume}
 
 
 # The finest level of the cascaded test volumes: small enough that the camera's shading points
@@ -77,23 +117,29 @@ def coarser_grid(grid: Grid, keep_floor: bool = False) -> Grid:
     return coarser
 
 
-def cascaded_volume(count: int, seed: int = 0, grid: Grid = CASCADE_GRID) -> LightVolume:
-    """`count` levels from `grid` out, each with its own smooth light; with three levels, level 1
-    keeps level 0's floor (so one of level 0's faces does not count)."""
+def cascaded_volume(count: int, seed: int = 0, grid: Grid = CASCADE_GRID, kind: str = "offset") -> LightVolume:
+    """`count` levels from `grid` out, each with its own light; with three levels, level 1 keeps
+    level 0's floor (so one of level 0's faces does not count)."""
     grids = [grid]
     for k in range(1, count):
         grids.append(coarser_grid(grids[-1], keep_floor=(count == 3 and k == 1)))
-    return volume_on(grids, seed)
+    return volume_on(grids, seed, kind)
 
 
-def volume_on(grids: list[Grid], seed: int = 0) -> LightVolume:
-    """A volume with a level on each grid (finest first), each with its own smooth light."""
-    levels = [smooth_volume(g, seed=seed + 10 * k, scale=LEVEL_SCALES[k % len(LEVEL_SCALES)]) for k, g in enumerate(grids)]
-    return LightVolume(grids[0], levels[0].intensity_sh, cascades=levels[1:])
+def volume_on(grids: list[Grid], seed: int = 0, kind: str = "offset") -> LightVolume:
+    """A volume with a level on each grid (finest first), each with its own light."""
+    levels = [VOLUME_KINDS[kind](g, seed=seed + 10 * k, scale=LEVEL_SCALES[k % len(LEVEL_SCALES)]) for k, g in enumerate(grids)]
+    finest = levels[0]
+    finest.cascades = levels[1:]
+    return finest
 
 
-def volume_with_levels(count: int, seed: int = 0) -> LightVolume:
-    return cascaded_volume(count, seed) if count > 1 else smooth_volume(CASCADE_GRID, seed=seed)
+def volume_with_levels(count: int, seed: int = 0, kind: str = "offset") -> LightVolume:
+    return cascaded_volume(count, seed, kind=kind) if count > 1 else VOLUME_KINDS[kind](CASCADE_GRID, seed=seed)
+
+
+def finest_only(volume: LightVolume) -> LightVolume:
+    return dataclasses.replace(volume, cascades=[])
 
 
 def quad_object(name: str, corners, material=None):
@@ -147,34 +193,47 @@ def insertion_scene():
 # --- files -----------------------------------------------------------------------------------
 
 
-def test_exr_files_load_as_rgba_float_images(scene):
-    volume = smooth_volume()
+@pytest.mark.parametrize("kind", ["offset", "visible"])
+def test_exr_files_load_as_rgba_float_images(scene, kind):
+    volume = VOLUME_KINDS[kind]()
     report = writeback.write_back(scene, volume, 7, [])
-    layout = atlas.AtlasLayout.for_grid(volume.grid)
-    assert [os.path.basename(p) for p in report["files"]["exr"]] == ["lpv_r_0007.exr", "lpv_g_0007.exr", "lpv_b_0007.exr"]
+    kinds = ("probes",) if kind == "offset" else ("probes", "planes")
+    assert [os.path.basename(p) for p in report["files"]["exr"]] == [f"lpv_{k}_0007.exr" for k in kinds]
     assert not [name for name in os.listdir(report["output_dir"]) if name.endswith((".tmp", ".old"))]
+    probes, planes = frame_files.level_layouts(volume)
 
-    atlases = []
-    for colour, path in zip(writeback.COLOURS, report["files"]["exr"]):
-        image = bpy.data.images[writeback.IMAGE_NAMES[colour]]
+    pixels = {}
+    for image_kind, path, layout in zip(kinds, report["files"]["exr"], (probes, planes)):
+        image = bpy.data.images[writeback.IMAGE_NAMES[image_kind]]
         assert image.source == "SEQUENCE"
         assert image.colorspace_settings.name == "Non-Color"
         assert image.alpha_mode == "CHANNEL_PACKED"
+        assert image[writeback.KIND_PROPERTY] == image_kind and image[writeback.LEVEL_PROPERTY] == 0
         assert bpy.path.abspath(image.filepath) == path
-        # The same file loaded as a still, the way Blender decodes it: plain RGBA float.
+        # The same file loaded as a still, the way Blender decodes it: plain RGBA float, the mask's
+        # zero alpha leaving the colour alone.
         still = bpy.data.images.load(path, check_existing=False)
         still.colorspace_settings.name = "Non-Color"
+        still.alpha_mode = "CHANNEL_PACKED"
         assert still.type == "IMAGE" and still.is_float and still.channels == 4
         assert tuple(still.size) == (layout.width, layout.height)
-        pixels = np.empty(layout.width * layout.height * 4, dtype=np.float32)
-        still.pixels.foreach_get(pixels)
-        atlases.append(pixels.reshape(layout.height, layout.width, 4))
+        values = np.empty(layout.width * layout.height * 4, dtype=np.float32)
+        still.pixels.foreach_get(values)
+        pixels[image_kind] = values.reshape(layout.height, layout.width, 4)
         bpy.data.images.remove(still)
-    np.testing.assert_allclose(atlas.volume_from_atlas(atlases, layout), atlas.radiance_sh(volume), rtol=1e-6, atol=1e-7)
+    radiance, mask = atlas.volume_from_probes(pixels["probes"], probes)
+    np.testing.assert_allclose(radiance, volume.radiance_sh, rtol=1e-6, atol=1e-7)
+    if kind == "visible":
+        np.testing.assert_array_equal(mask, volume.probe_mask)
+        assert not mask.all()
+        np.testing.assert_allclose(atlas.planes_from_image(pixels["planes"], planes), volume.planes, rtol=1e-6, atol=1e-7)
+    else:
+        assert mask.all()
 
     group = bpy.data.node_groups[writeback.NODE_GROUP_NAME]
     textures = [n for n in group.nodes if n.bl_idname == "ShaderNodeTexImage"]
-    assert len(textures) == 24
+    # 8 corner probes x the pages of the bands that hold light (4: band 0-1; 9: band 0-2), and the planes.
+    assert len(textures) == (8 * 4 if kind == "offset" else 8 * 9 + 4)
     for node in textures:
         assert node.interpolation == "Closest" and node.extension == "EXTEND"
         assert node.image_user.use_auto_refresh
@@ -182,7 +241,7 @@ def test_exr_files_load_as_rgba_float_images(scene):
     assert group["lpv_cell_size"] == volume.grid.cell_size
 
 
-def _evaluated_file_frame(scene, frame: int, node: str = "Lower R 00") -> int:
+def _evaluated_file_frame(scene, frame: int, node: str = "Probe 000 Page 0") -> int:
     scene.frame_set(frame)
     group = bpy.data.node_groups[writeback.NODE_GROUP_NAME].evaluated_get(bpy.context.evaluated_depsgraph_get())
     return group.nodes[marks.NODE_PREFIX + node].image_user.frame_current
@@ -290,8 +349,12 @@ def _max_relative_error(rendered: np.ndarray, expected: np.ndarray) -> float:
 
 
 @pytest.mark.parametrize("engine", ["CYCLES", "BLENDER_EEVEE"])
-def test_node_group_irradiance_matches_engine(scene, tmp_path, engine):
-    volume = smooth_volume(scale=0.8)
+@pytest.mark.parametrize("kind", ["offset", "visible"])
+def test_node_group_irradiance_matches_engine(scene, tmp_path, engine, kind):
+    """The node group computes lookup.volume_irradiance_cpu: the 'offset' lookup of an 'lpv'
+    volume and the 'visible' lookup (mask, back-face ramp, the dual cells' planes) of a 'rays'
+    one, within 2% at every pixel centre."""
+    volume = VOLUME_KINDS[kind](scale=0.8)
     scene.lpv.intensity = 1.25
     writeback.write_back(scene, volume, 1, [])
     group = bpy.data.node_groups[writeback.NODE_GROUP_NAME]
@@ -300,8 +363,13 @@ def test_node_group_irradiance_matches_engine(scene, tmp_path, engine):
     rendered, seconds = render_to_array(scene, engine, str(tmp_path / f"render_{engine}.exr"))
     points, normals, pixels, _ = shading_points()
     expected = 1.25 * volume.irradiance(points, normals).astype(np.float64)
+    if kind == "visible":  # the visibility changes the light: a test of it, not of trilinear light
+        plain = LightVolume(volume.grid, volume.radiance_sh, lookup="visible")
+        assert _max_relative_error(1.25 * plain.irradiance(points, normals), expected) > 0.2
+        planes_only = dataclasses.replace(volume, plane_visibility=None, anchors=None)  # and the pieces change it too
+        print(f"\npieces change the light by up to {_max_relative_error(1.25 * planes_only.irradiance(points, normals), expected):.2f}")
     error = _max_relative_error(rendered[pixels[:, 0], pixels[:, 1]], expected)
-    print(f"\n{engine}: {len(points)} points, max relative error {error:.2e}, render {seconds:.2f} s")
+    print(f"\n{engine} {kind}: {len(points)} points, max relative error {error:.2e}, render {seconds:.2f} s, {len(group.nodes)} nodes")
     assert error < RENDER_TOLERANCE
     # Outside the planes the camera sees the black background.
     assert np.all(rendered[:, 0] == 0.0)
@@ -366,6 +434,52 @@ def test_inserted_material_adds_albedo_irradiance_over_pi(scene, tmp_path):
     assert error < RENDER_TOLERANCE
 
 
+def _render_mean(scene, engine: str, path: str) -> float:
+    """The mean pixel of the scene's own render in `engine` (its camera, lights and materials):
+    Cycles with Max Bounces 0 as the README says, 16 samples each."""
+    if engine == "CYCLES":
+        scene.cycles.device = "CPU"
+        scene.cycles.samples = 16
+        scene.cycles.use_adaptive_sampling = False
+        scene.cycles.use_denoising = False
+        scene.cycles.max_bounces = 0
+    else:
+        scene.eevee.taa_render_samples = 16
+    rgb, _ = render_to_array(scene, engine, path, configure=False)
+    return float(rgb.mean())
+
+
+def test_eevee_and_cycles_agree_in_a_closed_room(scene, tmp_path):
+    """sample_scenes/window_room.blend (a room lit through a window: every ray from a surface hits
+    another) baked with the add-on's settings, rendered in EEVEE and in Cycles with Max Bounces 0:
+    the means agree within 3%. The inserted emission is not seen by diffuse rays: Cycles follows one
+    BSDF-sampled ray from every camera hit even with Max Bounces 0 (for the emission it meets), and
+    when those rays saw the baked light each surface got the bounce light of the surfaces around it
+    on top of its own (measured: 1.32 x EEVEE's mean)."""
+    bpy.ops.wm.open_mainfile(filepath=str(ROOT / "sample_scenes" / "window_room.blend"))
+    room = bpy.context.scene
+    room.lpv.output_dir = str(tmp_path / "lpv") + os.sep
+    room.lpv.backend = "cpu"
+    room.render.resolution_percentage = 25
+    direct = _render_mean(room, "CYCLES", str(tmp_path / "direct.exr"))
+    report = frames.bake_frames(room, [room.frame_current])
+    assert report["transport"] == "rays" and report["write_back"]["lookups"] == ["visible"]
+    eevee = _render_mean(room, "BLENDER_EEVEE", str(tmp_path / "eevee.exr"))
+    cycles = _render_mean(room, "CYCLES", str(tmp_path / "cycles.exr"))
+    # What it was: the emission at full strength for every ray.
+    for material in bpy.data.materials:
+        emission = material.node_tree.nodes.get(marks.NODE_PREFIX + "Emission") if material.node_tree else None
+        if emission is not None:
+            material.node_tree.links.remove(emission.inputs["Strength"].links[0])
+            emission.inputs["Strength"].default_value = 1.0 / math.pi
+    seen_by_every_ray = _render_mean(room, "CYCLES", str(tmp_path / "cycles_old.exr"))
+    print(f"\nwindow_room: mean direct only {direct:.5f}, EEVEE {eevee:.5f}, Cycles {cycles:.5f} ({cycles / eevee:.4f} x), "
+          f"Cycles with diffuse rays seeing the bake {seen_by_every_ray:.5f} ({seen_by_every_ray / eevee:.4f} x)")
+    assert cycles > 1.2 * direct  # the bounce light is a good part of the picture
+    assert abs(cycles / eevee - 1.0) < 0.03
+    assert seen_by_every_ray > 1.15 * eevee
+
+
 # --- insertion, clear, transactions ----------------------------------------------------------
 
 
@@ -393,15 +507,20 @@ def test_insertion_and_clear_restore_everything(scene):
     albedo = mixed.nodes[marks.NODE_PREFIX + "Albedo"].outputs[0].default_value
     assert tuple(albedo) == pytest.approx((0.9, 0.1, 0.3, 1.0))
     assert json.loads(bpy.data.materials["Mixed"][marks.MARKER])["outputs"][0]["from_node"] == "Mix Shader"
-    # The baked light is seen, never sampled as a light by Cycles (it would light other surfaces).
+    # The baked light is seen, never sampled as a light by Cycles, and diffuse rays do not see it
+    # (either would light other surfaces with it a second time).
     assert all(bpy.data.materials[m].cycles.emission_sampling == "NONE" for m in report["materials"])
+    strength = plain.nodes[marks.NODE_PREFIX + "Emission"].inputs["Strength"].links[0].from_node
+    assert strength.inputs[0].links[0].from_socket.name == "Is Diffuse Ray"
+    assert (strength.operation, strength.inputs[1].default_value, strength.inputs[2].default_value) == \
+        ("MULTIPLY_ADD", pytest.approx(-1.0 / math.pi), pytest.approx(1.0 / math.pi))
 
     once = {m: _inserted_nodes(bpy.data.materials[m]) for m in report["materials"]}
     writeback.write_back(scene, smooth_volume(seed=1), 1, names)
     writeback.write_back(scene, smooth_volume(seed=2), 2, names)
     assert {m: _inserted_nodes(bpy.data.materials[m]) for m in report["materials"]} == once
     assert [g.name for g in bpy.data.node_groups] == [writeback.NODE_GROUP_NAME]
-    assert sorted(i.name for i in bpy.data.images) == sorted(writeback.IMAGE_NAMES.values())
+    assert [i.name for i in bpy.data.images] == [writeback.IMAGE_NAMES["probes"]]  # an 'offset' volume has no planes
     assert [v.name for v in bpy.data.volumes] == [writeback.VOLUME_OBJECT_NAME]
 
     files = sorted(os.listdir(report["output_dir"]))
@@ -428,41 +547,45 @@ def _fail_on_call(monkeypatch, module, name: str, call: int):
     monkeypatch.setattr(module, name, failing)
 
 
-# (levels of the failing write-back, the module and function that fails, on which call). Cascaded
-# volumes fail in a coarser level's atlas, its sidecar entry, its image and its part of the node
-# group.
+# (levels of the failing write-back and their lookup, the module and function that fails, on which
+# call). Cascaded volumes fail in a coarser level's images, its sidecar entry, its image datablock
+# and its part of the node group.
 FAILURES = [
-    (1, writeback, "insert_into_material", 2),
-    (1, writeback, "load_volume_data", 1),
-    (1, writeback, "write_vdb", 1),
-    (2, writeback, "write_exr", 5),  # level 1's green atlas
-    (3, writeback, "write_exr", 9),  # level 2's blue atlas, the last one
-    (2, writeback, "write_levels_file", 1),
-    (2, writeback, "load_image", 6),  # level 1's blue image
-    (3, nodegroup, "_level_irradiance", 3),  # level 2's sub-tree of the node group
-    (3, nodegroup, "_cascade_weight", 2),  # level 1's blend weight
-    (2, writeback, "insert_into_material", 2),
-    (3, writeback, "load_volume_data", 1),
+    (1, "offset", writeback, "insert_into_material", 2),
+    (1, "visible", writeback, "load_volume_data", 1),
+    (1, "offset", writeback, "write_vdb", 1),
+    (2, "offset", writeback, "write_exr", 2),  # level 1's probes image
+    (2, "visible", writeback, "write_exr", 4),  # level 1's planes image
+    (3, "visible", writeback, "write_exr", 6),  # level 2's planes image, the last one
+    (2, "visible", writeback, "write_levels_file", 1),
+    (2, "visible", writeback, "load_image", 3),  # level 1's probes image
+    (3, "offset", nodegroup, "_level_irradiance", 3),  # level 2's sub-tree of the node group
+    (3, "visible", nodegroup, "_visibility_factors", 2),  # level 1's visibility weights
+    (3, "offset", nodegroup, "_cascade_weight", 2),  # level 1's blend weight
+    (2, "visible", writeback, "insert_into_material", 2),
+    (3, "offset", writeback, "load_volume_data", 1),
 ]
-GROUP_BUILDING = {"_level_irradiance", "_cascade_weight"}  # not called when the group is kept
+GROUP_BUILDING = {"_level_irradiance", "_cascade_weight", "_visibility_factors"}  # not called when the group is kept
 
 
-@pytest.mark.parametrize("levels, module, failing, call", FAILURES, ids=[f"{n}-levels-{f}-{c}" for n, _, f, c in FAILURES])
-def test_failure_leaves_everything_as_it_was(scene, monkeypatch, levels, module, failing, call):
-    """With nothing baked, after a bake with as many levels and after one with another number of
-    levels: the failed write-back leaves every file and datablock as it was."""
+@pytest.mark.parametrize("levels, kind, module, failing, call", FAILURES, ids=[f"{n}-{k}-levels-{f}-{c}" for n, k, _, f, c in FAILURES])
+def test_failure_leaves_everything_as_it_was(scene, monkeypatch, levels, kind, module, failing, call):
+    """With nothing baked, after a bake with as many levels of the same lookup and after one with
+    another number of levels of the other lookup: the failed write-back leaves every file and
+    datablock as it was."""
     names = insertion_scene()
     directory = writeback.output_directory(scene)
-    for earlier in (None, levels, 3 if levels == 1 else 1):
+    other = (3 if levels == 1 else 1, "visible" if kind == "offset" else "offset")
+    for earlier in (None, (levels, kind), other):
         if earlier is not None:  # bake for real, then fail a re-bake of the same frame
-            writeback.write_back(scene, volume_with_levels(earlier), 1, names)
-            if earlier == levels and failing in GROUP_BUILDING:
-                continue  # the same grids keep the node group: nothing is built that could fail
+            writeback.write_back(scene, volume_with_levels(earlier[0], kind=earlier[1]), 1, names)
+            if earlier == (levels, kind) and failing in GROUP_BUILDING:
+                continue  # the same levels keep the node group: nothing is built that could fail
         before = snapshot(directory)
         with monkeypatch.context() as patch:
             _fail_on_call(patch, module, failing, call)
             with pytest.raises(InjectedFailure):
-                writeback.write_back(scene, volume_with_levels(levels, seed=5), 1, names)
+                writeback.write_back(scene, volume_with_levels(levels, seed=5, kind=kind), 1, names)
         assert snapshot(directory) == before, f"after a bake with {earlier} levels"
 
 
@@ -498,20 +621,20 @@ def _vdb_metadata(openvdb, path: str, name: str) -> dict:
 @pytest.mark.parametrize("dims", [(8, 16, 8), (130, 5, 9)])
 def test_vdb_file_holds_the_radiance_sh(scene, tmp_path, dims):
     """The VDB file (formats.vdb.VdbWriter, not openvdb.write) read back with Blender's bundled
-    openvdb: every grid holds its colour and SH coefficient of the radiance SH at voxel (i, j, k)
+    openvdb: every grid holds its colour and band 0-1 SH coefficient of the radiance SH at voxel (i, j, k)
     = cell (i, j, k) bit for bit, 'density' the luminance of L00 * Y00, and a grid has the
     topology, transform and metadata that openvdb.write gives the same values (compression
     aside)."""
     grid = Grid((-1.0, 0.5, -0.25), 0.2, dims)
-    volume = smooth_volume(grid)
+    volume = visible_volume(grid)
     report = writeback.write_back(scene, volume, 1, [])
     path = report["files"]["vdb"]
-    radiance = atlas.radiance_sh(volume)
+    radiance = volume.radiance_sh  # band 0-1 of the incident radiance
     openvdb = writeback.import_openvdb()
     grids = {g.name: g for g in openvdb.readAll(path)[0]}
     assert sorted(grids) == sorted(report["vdb_grids"]) and len(grids) == 13
 
-    expected = {f"{colour}_{coefficient}": radiance[c, k] for c, colour in enumerate(writeback.COLOURS)
+    expected = {f"{colour}_{coefficient}": radiance[c, k] for c, colour in enumerate(vdb.COLOURS)
                 for k, coefficient in enumerate(vdb.SH_GRID_NAMES)}
     for name, values in expected.items():
         read = np.full(dims, np.nan, dtype=np.float32)  # [x, y, z]
@@ -556,12 +679,12 @@ def _weights_from_every_face(grid: Grid, points: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.parametrize("engine", ["CYCLES", "BLENDER_EEVEE"])
-@pytest.mark.parametrize("count", [2, 3])
-def test_cascaded_node_group_irradiance_matches_engine(scene, tmp_path, engine, count):
+@pytest.mark.parametrize("kind, count", [("offset", 2), ("offset", 3), ("visible", 3)])
+def test_cascaded_node_group_irradiance_matches_engine(scene, tmp_path, engine, kind, count):
     """The node group blends the levels as LightVolume.irradiance does, at points inside each finer
     level, in its blend band and outside it (three levels: level 1 shares level 0's floor, so that
-    face of level 0 does not count)."""
-    volume = cascaded_volume(count)
+    face of level 0 does not count), for levels of either lookup."""
+    volume = cascaded_volume(count, kind=kind)
     scene.lpv.intensity = 1.25
     report = writeback.write_back(scene, volume, 1, [])
     assert report["levels"] == count and len(report["files"]["exr_levels"]) == count
@@ -575,20 +698,19 @@ def test_cascaded_node_group_irradiance_matches_engine(scene, tmp_path, engine, 
     expected = 1.25 * volume.irradiance(points, normals).astype(np.float64)
     got = rendered[pixels[:, 0], pixels[:, 1]]
     # The blend shows: the finest level alone is far from the blended light.
-    finest_only = 1.25 * LightVolume(volume.grid, volume.intensity_sh).irradiance(points, normals).astype(np.float64)
-    assert _max_relative_error(finest_only, expected) > 0.2
+    assert _max_relative_error(1.25 * finest_only(volume).irradiance(points, normals).astype(np.float64), expected) > 0.2
     lines = []
     for k, (level, outer) in enumerate(zip(volume.levels, volume.levels[1:])):
         weight = lookup.cascade_weight(level.grid, outer.grid, points)
-        kinds = {"inside": weight == 1.0, "blend band": (weight > 0.0) & (weight < 1.0), "outside": weight == 0.0}
+        regions = {"inside": weight == 1.0, "blend band": (weight > 0.0) & (weight < 1.0), "outside": weight == 0.0}
         if count == 3 and k == 0:  # where the shared floor would have lowered the weight
-            kinds["by the shared floor"] = _weights_from_every_face(level.grid, points) < weight - 0.05
-        for kind, where in kinds.items():
-            assert where.sum() >= 3, f"level {k}: only {where.sum()} points {kind}"
-            lines.append(f"level {k} {kind} ({where.sum()} points): {_max_relative_error(got[where], expected[where]):.2e}")
+            regions["by the shared floor"] = _weights_from_every_face(level.grid, points) < weight - 0.05
+        for region, where in regions.items():
+            assert where.sum() >= 3, f"level {k}: only {where.sum()} points {region}"
+            lines.append(f"level {k} {region} ({where.sum()} points): {_max_relative_error(got[where], expected[where]):.2e}")
     error = _max_relative_error(got, expected)
-    print(f"\n{engine}, {count} levels: {len(points)} points, max relative error {error:.2e}, render {seconds:.2f} s; "
-          + "; ".join(lines))
+    print(f"\n{engine}, {count} {kind} levels: {len(points)} points, max relative error {error:.2e}, render {seconds:.2f} s, "
+          f"{len(group.nodes)} nodes; " + "; ".join(lines))
     assert error < RENDER_TOLERANCE
     assert np.all(rendered[:, 0] == 0.0)
 
@@ -612,45 +734,57 @@ def _our_images() -> list[str]:
     return sorted(i.name for i in bpy.data.images if marks.is_ours(i))
 
 
-def _level_image_names(count: int) -> list[str]:
-    return sorted(writeback.image_name(c, k) for k in range(count) for c in writeback.COLOURS)
+KINDS_OF_IMAGES = {"offset": ("probes",), "visible": ("probes", "planes")}
+TEXTURES_PER_LEVEL = {"offset": 8 * 4, "visible": 8 * 9 + 4}  # 8 corners x the pages of the bands with light, + the planes
+
+
+def _level_image_names(count: int, kind: str = "offset") -> list[str]:
+    return sorted(writeback.image_name(i, k) for k in range(count) for i in KINDS_OF_IMAGES[kind])
 
 
 def test_levels_replace_cleanly_and_clear_removes_every_level(scene):
-    """Single level, two, three and back to one: each write-back leaves exactly its levels' images
-    (no leftover level datablocks), one node group reading them, the frame's files for its levels
-    only; a changed cascade set restarts the sequence; clear() removes every level's datablocks."""
+    """Single level, two, three and back to one, of either lookup: each write-back leaves exactly
+    its levels' images (no leftover level datablocks, no planes image of a level that has none
+    now), one node group reading them, the frame's files for its levels only; a changed cascade set
+    or lookup restarts the sequence; clear() removes every level's datablocks."""
     names = insertion_scene()
     before = snapshot()
     directory = writeback.output_directory(scene)
     for frame in (1, 2):
         assert writeback.write_back(scene, volume_with_levels(1, seed=frame), frame, names)["frames_in_sequence"][-1] == frame
     inserted = {m: _inserted_nodes(bpy.data.materials[m]) for m in ("Plain", "Textured", "Mixed")}
-    for count, frame, sequence in ((2, 2, [2]), (2, 3, [2, 3]), (3, 3, [3]), (1, 3, [3]), (3, 3, [3])):
-        report = writeback.write_back(scene, volume_with_levels(count, seed=frame), frame, names)
+    steps = ((2, 2, "offset", [2]), (2, 3, "offset", [2, 3]), (3, 3, "visible", [3]), (3, 4, "visible", [3, 4]),
+             (3, 4, "offset", [4]), (1, 4, "visible", [4]), (3, 4, "visible", [4]))
+    for count, frame, kind, sequence in steps:
+        report = writeback.write_back(scene, volume_with_levels(count, seed=frame, kind=kind), frame, names)
         assert (report["levels"], report["frames_in_sequence"], report["node_group_reused"]) == (count, sequence, False)
-        assert report["images"] == [writeback.image_name(c, k) for k in range(count) for c in writeback.COLOURS]
+        assert report["images"] == [writeback.image_name(i, k) for k in range(count) for i in KINDS_OF_IMAGES[kind]]
+        assert report["lookups"] == [kind] * count
         assert [g.name for g in bpy.data.node_groups] == [writeback.NODE_GROUP_NAME]
         group = bpy.data.node_groups[writeback.NODE_GROUP_NAME]
-        assert sorted(i.name for i in bpy.data.images) == _our_images() == _level_image_names(count)
+        assert sorted(i.name for i in bpy.data.images) == _our_images() == _level_image_names(count, kind)
         textures = [n for n in group.nodes if n.bl_idname == "ShaderNodeTexImage"]
-        assert len(textures) == 24 * count
-        assert sorted({n.image.name for n in textures}) == _level_image_names(count)
+        assert len(textures) == TEXTURES_PER_LEVEL[kind] * count
+        assert sorted({n.image.name for n in textures}) == _level_image_names(count, kind)
         assert group["lpv_level_count"] == count and len(nodegroup.group_grids(group)) == count
+        assert [level["lookup"] for level in nodegroup.group_levels(group)] == [kind] * count
         for k in range(count):
-            for colour, path in frame_files.level_file_names(frame, k).items():
-                image = bpy.data.images[writeback.image_name(colour, k)]
-                assert image[writeback.LEVEL_PROPERTY] == k and image.users > 0
+            for image_kind in KINDS_OF_IMAGES[kind]:
+                image = bpy.data.images[writeback.image_name(image_kind, k)]
+                assert image[writeback.LEVEL_PROPERTY] == k and image[writeback.KIND_PROPERTY] == image_kind and image.users > 0
+                path = frame_files.level_file_names(frame, k)[image_kind]
                 assert bpy.path.abspath(image.filepath) == os.path.join(directory, path)
-        # The frame's atlases are its levels' (deeper levels of an earlier bake of it are gone).
+        # The frame's images are its levels' (deeper levels or planes of an earlier bake of it are gone).
         on_disk = {n for n in os.listdir(directory) if n.endswith(f"_{frame:04d}.exr")}
-        assert on_disk == {name for k in range(count) for name in frame_files.level_file_names(frame, k).values()}
+        assert on_disk == {frame_files.level_file_names(frame, k)[i] for k in range(count) for i in KINDS_OF_IMAGES[kind]}
         assert len(frame_files.frame_levels(directory, frame)) == count
         if sequence == [2, 3]:  # every level's images follow the sequence
-            assert [_evaluated_file_frame(scene, f, "L1 Lower G 11") for f in (2, 3, 9)] == [2, 3, 3]
+            assert [_evaluated_file_frame(scene, f, "L1 Probe 110 Page 1") for f in (2, 3, 9)] == [2, 3, 3]
+        if sequence == [3, 4]:
+            assert [_evaluated_file_frame(scene, f, "L2 Plane 3") for f in (3, 4, 9)] == [3, 4, 4]
     assert {m: _inserted_nodes(bpy.data.materials[m]) for m in inserted} == inserted
     cleared = writeback.clear(scene)
-    assert sorted(cleared["images"]) == _level_image_names(3)
+    assert sorted(cleared["images"]) == _level_image_names(3, "visible")
     assert snapshot() == before
     assert not [i for i in bpy.data.images if marks.is_ours(i) or i.name.startswith("LPV")]
 
@@ -669,17 +803,21 @@ def _frames_scene(scene):
     return floor, block
 
 
-def test_frames_read_back_a_cascaded_frame_with_every_level(scene, monkeypatch):
+@pytest.mark.parametrize("transport", ["rays", "lpv"])
+def test_frames_read_back_a_cascaded_frame_with_every_level(scene, monkeypatch, transport):
     """frames.py reuses a frame with the same key from its files: every level (from the frame's
-    sidecar) comes back, and a frame missing one level's file is not on disk. The engine is
-    replaced by one that returns smooth light on the three levels the planner decides."""
+    sidecar) comes back as it was written (radiance SH, probe mask, planes, lookup), and a frame
+    missing one level's file is not on disk. The engine is replaced by one that returns light on
+    the three levels the planner decides, of the lookup the transport gives."""
     _frames_scene(scene)
+    scene.lpv.transport = transport
+    kind = "visible" if transport == "rays" else "offset"
     baked = []
 
     def cascaded_engine(job, progress=None, should_cancel=None):
         grids = job.layout.levels if job.layout is not None else planner.volume_layout(job.extraction.scene, job.settings).levels
         assert len(grids) == 3
-        volume = volume_on(grids, seed=len(baked))
+        volume = volume_on(grids, seed=len(baked), kind=kind)
         baked.append(volume)
         future = concurrent.futures.Future()
         future.set_result(volume)
@@ -696,24 +834,35 @@ def test_frames_read_back_a_cascaded_frame_with_every_level(scene, monkeypatch):
     one, two = frame_files.frame_levels(directory, 1), frame_files.frame_levels(directory, 2)
     assert len(one) == len(two) == 3
     for a, b in zip(one, two):
-        assert nodegroup.same_grid(a.grid, b.grid)
-        np.testing.assert_allclose(frame_files.read_level_radiance(b), frame_files.read_level_radiance(a), rtol=1e-6, atol=1e-12)
+        assert nodegroup.same_grid(a.grid, b.grid) and a.lookup == b.lookup == kind
+        for name in ("radiance_sh", "probe_mask", "planes"):
+            x, y = getattr(frame_files.read_level(a), name), getattr(frame_files.read_level(b), name)
+            assert (x is None) == (y is None) and (x is None or np.array_equal(x, y)), name
 
-    # The read-back volume itself: every level's grid and SH.
+    # The read-back volume itself: every level bit for bit.
     run = frames.BakeRun(scene, [2], three)
     job = run._prepare_frame(2)
     back = run._read_back(1, job)
-    assert len(back.levels) == 3 and len(back.stats["levels"]) == 3
+    assert len(back.levels) == 3 and len(back.stats["levels"]) == 3 and back.report.transport == transport
     for read, written in zip(back.levels, baked[0].levels):
-        assert nodegroup.same_grid(read.grid, written.grid)
-        np.testing.assert_allclose(read.intensity_sh, written.intensity_sh, rtol=1e-5, atol=1e-12)
-    # Files on other grids than the settings bake (another resolution, or one level) are not taken.
-    for other in ({"resolution": 10}, {"cascades": 1}, {"cascades": 2}):
+        assert nodegroup.same_grid(read.grid, written.grid) and read.lookup == written.lookup == kind
+        np.testing.assert_array_equal(read.radiance_sh, written.radiance_sh)
+        for name in ("probe_mask", "planes"):
+            x, y = getattr(read, name), getattr(written, name)
+            assert (x is None) == (y is None) and (x is None or np.array_equal(x, y)), name
+        points = np.random.default_rng(0).uniform(written.grid.origin, written.grid.upper, (300, 3))
+        normals = np.random.default_rng(1).normal(size=(300, 3))
+        np.testing.assert_allclose(lookup.volume_irradiance_cpu(read, points, normals),
+                                   lookup.volume_irradiance_cpu(written, points, normals), rtol=1e-5, atol=1e-6)
+    # Files on other grids than the settings bake (another resolution, or one level), or of the
+    # other transport's lookup, are not taken.
+    other_transport = "lpv" if transport == "rays" else "rays"
+    for other in ({"resolution": 10}, {"cascades": 1}, {"cascades": 2}, {"transport": other_transport}):
         assert run._read_back(1, dataclasses.replace(job, settings=dataclasses.replace(job.settings, **other))) is None
 
     assert frames.bake_frames(scene, [1, 2], three)["summary"] == "2 frames: 0 baked, 0 reused, 2 already up to date"
     # Without one level's file the frame is not on disk: it is written again (from frame 2).
-    missing = one[2].paths["b"]
+    missing = one[2].paths["planes" if kind == "visible" else "probes"]
     os.remove(missing)
     assert run._files_exist(2) and not run._files_exist(1)
     again = frames.bake_frames(scene, [1], three)

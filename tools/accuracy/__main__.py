@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Optional, Sequence
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-SCENES = ("cornell_open", "window_room", "courtyard")
+SCENES = ("cornell_open", "window_room", "courtyard", "plane_room", "sealed_room", "atrium")
 
 
 def parse(argv):

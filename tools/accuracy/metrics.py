@@ -11,6 +11,9 @@ All metrics run over the surface pixels only and over the three colour channels 
 - image relative RMSE: the same RMSE of the shaded diffuse image a user sees,
   albedo x (E_direct + E_indirect) / pi, with Cycles' direct pass in both; next to it the same
   figure with no indirect light at all, the bar any bounce-light method must clear;
+- mean estimate and mean reference (W/m^2): where the reference has no indirect light at all (a
+  sealed room, exact answer 0) the relative figures are infinite and the mean estimate is the
+  light that leaked in;
 - reference noise: the relative RMSE that the reference's own Monte Carlo noise alone gives. A
   measured relative RMSE is sqrt(true^2 + noise^2) in expectation, so errors near the noise are
   reported with `within_noise` (noise-corrected error at most the noise), and `rrmse_noise_corrected` removes the noise in quadrature.
@@ -38,6 +41,8 @@ class Metrics:
     rrmse_noise_corrected: float
     within_noise: bool
     pixels: int
+    mean_estimate: float = 0.0
+    mean_reference: float = 0.0
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -94,6 +99,8 @@ def compare(
         rrmse_noise_corrected=corrected,
         within_noise=corrected <= noise,  # the error the reference can resolve is below its noise
         pixels=int(len(estimate)),
+        mean_estimate=float(estimate.mean()) if len(estimate) else 0.0,
+        mean_reference=float(reference_indirect.mean()) if len(estimate) else 0.0,
     )
 
 

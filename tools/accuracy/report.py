@@ -55,16 +55,17 @@ def markdown_table(rows: list[Row], scene: str) -> str:
         f"Reference noise (relative RMSE of Cycles' own noise): {_pct(first.reference_noise_rrmse)}; "
         f"image error with no indirect light at all: {_pct(first.image_rrmse_no_indirect)}.",
         "",
-        "| method | settings | bake s | RSM | inject | geometry | propagate | rel. RMSE | bias | p95 rel. | image rel. RMSE "
-        "| Cycles s for same error |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| method | settings | bake s | stages (s) | rel. RMSE | bias | p95 rel. | image rel. RMSE | Cycles s for same error |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in scene_rows:
         m = r.metrics
-        stages = [_seconds(r.stage_seconds.get(s, math.nan)) if r.stage_seconds else "" for s in ("rsm", "inject", "occlusion", "propagate")]
+        stages = ", ".join(f"{name} {_seconds(value)}" for name, value in r.stage_seconds.items()) if r.stage_seconds else ""
         same_error = _seconds(cycles_seconds_to_reach(rows_of(rows, scene), m.rrmse)) if r.method == "lpv" else ""
         rrmse = _pct(m.rrmse) + (" (≈ noise)" if m.within_noise else "")
-        lines.append(f"| {r.family} | {r.label} | {_seconds(r.seconds)} | {' | '.join(stages)} | {rrmse} | "
+        if m.mean_reference == 0.0:  # a sealed room: exact 0, the estimate is leaked light
+            rrmse = f"leak: mean {m.mean_estimate:.3g} W/m²"
+        lines.append(f"| {r.family} | {r.label} | {_seconds(r.seconds)} | {stages} | {rrmse} | "
                      f"{100.0 * m.bias:+.1f}% | {_pct(m.p95_relative_error)} | {_pct(m.image_rrmse)} | {same_error} |")
     return "\n".join(lines) + "\n"
 
@@ -81,26 +82,32 @@ def plot(rows: list[Row], path: Path) -> None:
     colours = {f: plt.cm.tab10(i % 10) for i, f in enumerate(families)}
     for axis, scene in zip(axes[0], scenes):
         scene_rows = [r for r in rows_of(rows, scene) if r.metrics is not None and r.seconds > 0]
+        sealed = bool(scene_rows) and scene_rows[0].metrics.mean_reference == 0.0  # exact 0: plot the leaked light
+
+        def error(r, sealed=sealed):
+            return max(r.metrics.mean_estimate, 1e-9) if sealed else r.metrics.rrmse
+
         for family in families:
             chosen = [r for r in scene_rows if r.family == family]
             if chosen:
                 marker = "s" if chosen[0].method != "lpv" else "o"
-                axis.scatter([r.seconds for r in chosen], [r.metrics.rrmse for r in chosen], s=22, marker=marker,
+                axis.scatter([r.seconds for r in chosen], [error(r) for r in chosen], s=22, marker=marker,
                              color=colours[family], label=family)
-        lpv = [r for r in scene_rows if r.method == "lpv"]
-        if lpv:
-            times = np.array([r.seconds for r in lpv])
-            errors = np.array([r.metrics.rrmse for r in lpv])
-            front = metrics.pareto_front(times, errors)
-            order = np.argsort(times[front])
-            axis.plot(times[front][order], errors[front][order], "k-", lw=1.0, label="LPV Pareto front")
-        if scene_rows:
+        for transport, style in (("rays", "k-"), ("lpv", "k--")):
+            baked = [r for r in scene_rows if r.method == "lpv" and r.settings.get("transport", "lpv") == transport]
+            if baked:
+                times = np.array([r.seconds for r in baked])
+                errors = np.array([error(r) for r in baked])
+                front = metrics.pareto_front(times, errors)
+                order = np.argsort(times[front])
+                axis.plot(times[front][order], errors[front][order], style, lw=1.0, label=f"{transport} transport: Pareto front")
+        if scene_rows and not sealed:
             noise = scene_rows[0].metrics.reference_noise_rrmse
             axis.axhline(noise, color="grey", ls=":", lw=1.0, label="reference noise")
         axis.set_xscale("log")
         axis.set_yscale("log")
         axis.set_xlabel("seconds (LPV: bake; Cycles: render)")
-        axis.set_ylabel("relative RMSE of indirect irradiance")
+        axis.set_ylabel("leaked light: mean indirect irradiance (W/m², exact 0)" if sealed else "relative RMSE of indirect irradiance")
         axis.set_title(scene)
         axis.grid(True, which="both", alpha=0.3)
     axes[0][0].legend(fontsize=7, loc="best")

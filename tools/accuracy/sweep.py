@@ -2,15 +2,18 @@
 error against the Cycles reference; the peers (Cycles at low sample counts, EEVEE's volume light
 probe) are measured in the same run on the same pixels.
 
-Points are a resolution x iterations grid at the default transport plus one-knob-at-a-time
-variations around it (shadow map size, occlusion, re-emission, backend): a full factorial of six
-knobs would be hundreds of bakes per scene, most of them answering no question. The grid bakes
-with the default directional re-emission; "beam re-emission" rows show what keeping the light's
-direction inside each face's cone buys; the "classic" rows bake with Kaplanyan's cosine
-re-emission, the textbook 6 x 5 scheme, with the flux-conservation fixes of the engine issue (it
-has no first-step gain to turn back on).
+Two transports (Settings.transport). 'rays' (the default the add-on bakes with): probes traced
+against the triangles and read with visibility; its points are a probe budget sweep at 256 rays,
+a rays-per-probe sweep at one budget, and a resolution sweep. 'lpv' (the light propagation volume,
+kept to compare against): a resolution x iterations grid with the directional re-emission plus
+one-knob-at-a-time variations (shadow map size, occlusion, re-emission, backend): a full factorial
+would be hundreds of bakes per scene, most of them answering no question. "beam re-emission" rows
+show what keeping the light's direction inside each face's cone buys; the "classic" rows bake
+with Kaplanyan's cosine re-emission, the textbook 6 x 5 scheme, with the flux-conservation fixes
+of the engine issue (it has no first-step gain to turn back on).
 
-Bake time is the engine's own per-stage timing (RSM, injection, geometry volume, propagation),
+Bake time is the engine's own per-stage timing (report.seconds: rays surfaces and gather; lpv RSM,
+injection, geometry volume, propagation),
 the median over `repeats` bakes; the lookup at the reference's pixels is not part of a bake
 (the viewport and renders do it through the node group) and is not counted.
 """
@@ -30,7 +33,7 @@ from addon.engine.settings import DEFAULT_REEMISSION
 from addon.engine.settings import PRESETS as ENGINE_PRESETS
 from tools.accuracy import metrics
 
-STAGES = ("rsm", "inject", "occlusion", "propagate")
+STAGES = ("surfaces", "gather", "bounces", "rsm", "inject", "occlusion", "propagate")
 
 
 @dataclass(frozen=True)
@@ -44,13 +47,22 @@ class Point:
     occlusion: bool = True
     reemission: str = DEFAULT_REEMISSION
     backend: str = "gpu"
+    transport: str = "lpv"
+    rays: int = 256
+    probe_budget: Optional[int] = None
 
     def settings(self, bounds) -> Settings:
+        if self.transport == "rays":
+            return Settings(resolution=self.resolution, bounds=bounds, backend=self.backend, transport="rays", rays=self.rays,
+                            probe_budget=self.probe_budget)
         return Settings(resolution=self.resolution, bounds=bounds, iterations=self.iterations, rsm_size=self.rsm_size,
-                        occlusion=self.occlusion, backend=self.backend, reemission=self.reemission)
+                        occlusion=self.occlusion, backend=self.backend, reemission=self.reemission, transport="lpv")
 
     @property
     def label(self) -> str:
+        if self.transport == "rays":
+            size = f"budget {self.probe_budget:,} probes" if self.probe_budget else f"{self.resolution}³"
+            return f"rays: {size}, {self.rays} rays, " + ("numpy/Embree" if self.backend == "cpu" else "GPU")
         parts = [f"{self.resolution}³", f"{self.iterations} it", f"RSM {self.rsm_size}²"]
         if not self.occlusion:
             parts.append("no occlusion")
@@ -63,25 +75,36 @@ class Point:
 # What a user picks (docs/manual.md). Iterations scale with resolution: light moves one cell per step, so
 # crossing the same room takes twice the steps at twice the resolution.
 # The engine's presets (settings.PRESETS) as sweep points: each is a point of the grid below.
-PRESETS = {name: Point("resolution x iterations", **values) for name, values in ENGINE_PRESETS.items()}
+PRESETS = {name: Point("rays: presets" if values.get("transport") == "rays" else "resolution x iterations",
+                       **{k: v for k, v in values.items() if k in {f.name for f in dataclasses.fields(Point)}},
+                       backend="cpu" if values.get("transport") == "rays" else "gpu")
+           for name, values in ENGINE_PRESETS.items()}
+
+
+def rays_point(family: str, resolution: int = 32, rays: int = 256, probe_budget: Optional[int] = None, backend: str = "cpu") -> Point:
+    return Point(family, resolution, 0, transport="rays", rays=rays, probe_budget=probe_budget, backend=backend)
 
 
 def full_points(backend: str = "gpu") -> list[Point]:
-    points = [Point("resolution x iterations", r, i, backend=backend) for r in (16, 32, 64, 128) for i in (4, 8, 16, 32, 64)]
-    points += [Point("shadow map size", 32, 32, s, backend=backend) for s in (256, 512, 2048)]
-    points += [Point("shadow map size", 64, 64, s, backend=backend) for s in (256, 512, 2048)]
-    points += [Point("no occlusion", r, i, occlusion=False, backend=backend) for r, i in ((16, 16), (32, 32), (64, 64))]
-    points += [Point("beam re-emission", r, i, reemission="beam", backend=backend) for r, i in ((16, 16), (16, 32), (32, 32), (64, 64))]
-    points += [Point("classic (cosine re-emission)", r, i, reemission="cosine", backend=backend)
-               for r in (16, 32, 64) for i in (8, 16, 32, 64)]
+    points = list(PRESETS.values())
+    points += [rays_point("rays: probe budget", probe_budget=b) for b in (2500, 5000, 10000, 20000, 40000, 80000)]
+    points += [rays_point("rays: rays per probe", probe_budget=20000, rays=r) for r in (64, 128, 512, 1024)]
+    points += [rays_point("rays: resolution", resolution=r) for r in (16, 32, 64)]
+    # The 'lpv' transport, kept to compare against: its grid, and one knob at a time around it.
+    points += [Point("resolution x iterations", r, i, backend=backend) for r in (16, 32, 64) for i in (8, 16, 32, 64)]
+    points += [Point("shadow map size", 32, 32, s, backend=backend) for s in (256, 2048)]
+    points += [Point("no occlusion", r, i, occlusion=False, backend=backend) for r, i in ((16, 16), (32, 32))]
+    points += [Point("beam re-emission", r, i, reemission="beam", backend=backend) for r, i in ((16, 32), (32, 32))]
+    points += [Point("classic (cosine re-emission)", r, i, reemission="cosine", backend=backend) for r in (16, 32) for i in (16, 32)]
     if backend != "cpu":
-        points += [Point("numpy backend", r, i, backend="cpu") for r, i in ((16, 16), (32, 32), (64, 64))]
+        points += [Point("numpy backend", r, i, backend="cpu") for r, i in ((16, 16), (32, 32))]
     return _unique(points)
 
 
 def quick_points(backend: str = "gpu") -> list[Point]:
     """The few points CI runs so the tool cannot rot."""
-    return [Point("resolution x iterations", 8, 8, 128, backend=backend),
+    return [rays_point("rays: probe budget", probe_budget=500, rays=32),
+            Point("resolution x iterations", 8, 8, 128, backend=backend),
             Point("classic (cosine re-emission)", 8, 8, 128, reemission="cosine", backend=backend),
             Point("numpy backend", 8, 8, 128, backend="cpu")]
 
@@ -146,6 +169,12 @@ class Row:
     def matches(self, point: "Point") -> bool:
         """This row is a bake of `point`'s settings (whatever family it was measured under)."""
         s = self.settings
+        if s.get("transport", "lpv") != point.transport:
+            return False
+        if point.transport == "rays":
+            return (self.method == "lpv" and s.get("rays") == point.rays and s.get("probe_budget") == point.probe_budget
+                    and (point.probe_budget is not None or s.get("resolution") == point.resolution)
+                    and (s.get("backend") == "cpu") == (point.backend == "cpu"))
         return (self.method == "lpv" and s.get("resolution") == point.resolution and s.get("iterations") == point.iterations
                 and s.get("rsm_size") == point.rsm_size and s.get("occlusion") == point.occlusion
                 and s.get("reemission") == point.reemission and (s.get("backend") == "cpu") == (point.backend == "cpu"))
@@ -163,6 +192,9 @@ class Row:
 def expected_seconds(point: Point) -> float:
     """A rough cost model (llvmpipe on this project's 2-core machine, docs/benchmarks.md): decides
     how many repeats a point can afford, nothing else."""
+    if point.transport == "rays":  # ~1.5 M rays per second on numpy/Embree here, ~2 A / h^2 probes
+        probes = point.probe_budget or 2.2 * 6.0 * point.resolution**2
+        return 0.2 + probes * point.rays * 1.5 / 1.5e6
     per_step = 2.1 if point.backend != "cpu" else 8.8  # seconds per step at 128^3
     return 0.05 + per_step * (point.resolution / 128.0) ** 3 * point.iterations
 
@@ -174,11 +206,15 @@ def measure_point(scene_name: str, scene: SceneData, bounds, point: Point, pixel
         volume = bake(scene, point.settings(bounds))
         runs.append(volume.stats["seconds"])
     estimate = volume.irradiance(pixels.position, pixels.normal).astype(np.float64)
-    stage_seconds = {stage: statistics.median(run.get(stage, 0.0) for run in runs) for stage in STAGES}
+    stage_seconds = {stage: statistics.median(run.get(stage, 0.0) for run in runs) for stage in STAGES if any(stage in run for run in runs)}
     total = statistics.median(run["total"] for run in runs)
-    settings = {"resolution": point.resolution, "iterations": point.iterations, "rsm_size": point.rsm_size,
-                "occlusion": point.occlusion, "reemission": point.reemission, "backend": volume.stats["backend"],
-                "cells": volume.stats["cells"], "repeats": len(runs)}
+    stats = volume.stats
+    settings = {"transport": point.transport, "resolution": point.resolution, "iterations": point.iterations, "rsm_size": point.rsm_size,
+                "occlusion": point.occlusion, "reemission": point.reemission, "backend": stats["backend"],
+                "cells": stats["cells"], "repeats": len(runs), "dims": stats["grid"].get("dims")}
+    if point.transport == "rays":
+        settings.update(rays=point.rays, probe_budget=point.probe_budget, probes=stats["probes"],
+                        cell_size=stats["grid"].get("cell_size"))
     return Row(scene_name, "lpv", point.family, point.label, total, stage_seconds, settings, pixels.compare(estimate))
 
 

@@ -11,11 +11,12 @@ It prints numbers and asserts nothing. Needs bpy (Blender as a module, or a Blen
    first call on a freshly evaluated depsgraph ("cold": Blender computes the loop triangles then)
    and the median of the next 3 calls ("warm": what a preview re-extraction costs when only
    the sun moved).
-2. Write-back (writeback.write_back) of a smooth synthetic LightVolume at 32^3, 64^3 and 128^3 into
-   an empty scene with a few objects and materials, split into its parts by wrapping writeback's
-   module functions while it runs (the module is not changed): radiance SH, atlas layout, EXR
-   writes, VDB write, image loads, node group, Volume datablock load, materials, and the rest
-   (file renames, datablock swaps). Bytes written = the frame's three EXR files and its VDB file.
+2. Write-back (writeback.write_back) of a smooth synthetic 'visible' LightVolume (the 'rays'
+   transport's kind: SH9 probes, a probe mask, planes) at 32^3, 64^3 and 128^3 into an empty scene
+   with a few objects and materials, split into its parts by wrapping writeback's module functions
+   while it runs (the module is not changed): the probes and planes images, EXR writes, VDB write,
+   image loads, node group, Volume datablock load, materials, and the rest (file renames,
+   datablock swaps). Bytes written = the frame's two EXR files (probes, planes) and its VDB file.
 3. Preview latency: in each sample scene (bounds = its "LPV Bounds" empty), what auto-update does
    after the sun turns (preview.py's _start_preview, the engine on the worker thread, _collect):
    the depsgraph re-evaluation, preview.scene_signature, pipeline.prepare (the extraction),
@@ -43,7 +44,7 @@ from typing import Callable, Optional
 import bpy
 import numpy as np
 
-from addon.engine import LightVolume, sh
+from addon.engine import LightVolume
 from addon.engine.gl import get_gpu
 from addon.engine.grid import make_grid
 from tools.bench.engine import cpu_model, finish_report, load_average
@@ -233,18 +234,18 @@ def bench_extraction(triangles: int, instances: int, repeats: int) -> list[dict]
 
 # writeback's module functions timed while write_back runs, and the part each belongs to.
 WRITEBACK_PARTS = (
-    ("radiance_sh", "radiance"),  # intensity SH -> radiance SH (float32)
-    ("atlas_from_volume", "atlas"),  # the three RGBA atlases with gutters
+    ("probes_image", "images"),  # the probes image: 9 pages of SH slices with gutters
+    ("planes_image", "images"),  # the planes image: 4 pages of plane slices
     ("write_exr", "exr"),  # three uncompressed EXR files
     ("write_vdb", "vdb"),  # the 13 OpenVDB grids' file (formats.vdb.VdbWriter, uncompressed)
-    ("load_image", "images"),  # three image datablocks
+    ("load_image", "datablocks"),  # the two image datablocks
     ("build_node_group", "node group"),  # the LPV Indirect group, node by node
     ("load_volume_data", "volume"),  # the Volume datablock (loads the VDB file)
     ("remove_from_material", "materials"),  # taking the last bake's nodes out of the materials ...
     ("insert_into_material", "materials"),  # ... and inserting the new group
 )
 # "other": the rest of write_back's wall time (file renames, datablock swaps, checks).
-PART_ORDER = ("radiance", "atlas", "exr", "vdb", "images", "node group", "volume", "materials", "other")
+PART_ORDER = ("images", "exr", "vdb", "datablocks", "node group", "volume", "materials", "other")
 
 
 @contextmanager
@@ -278,20 +279,26 @@ def timing_writeback_parts(seconds: dict):
 
 
 def synthetic_volume(n: int) -> LightVolume:
-    """A smooth light volume on an n^3 grid over a 4 m cube: band 0 falling off from one corner,
-    band 1 pointing away from it at 0.4 of band 0 (a fully lit volume compresses as a baked one
-    does; an almost empty one would flatter the EXR sizes)."""
+    """A smooth 'visible' light volume on an n^3 grid over a 4 m cube: band 0 falling off from one
+    corner, band 1 along the direction the light arrives from at 0.4 of band 0, band 2 at 0.1 of it,
+    every probe traced, no planes (all-zero slots: the planes image is written at its full size); a
+    fully lit volume compresses as a baked one does, an almost empty one would flatter the EXR
+    sizes."""
     grid = make_grid((0.0, 0.0, 0.0), (4.0, 4.0, 4.0), n)
     z, y, x = np.meshgrid(*(np.arange(k, dtype=np.float32) + 0.5 for k in grid.shape_zyx), indexing="ij")
     offset = np.stack([x, y, z]) * grid.cell_size - 0.2
     distance = np.sqrt((offset**2).sum(axis=0)) + 0.1
     band0 = np.exp(-distance / 2.0).astype(np.float32)
-    intensity = np.empty((3, 4) + grid.shape_zyx, dtype=np.float32)
+    radiance = np.empty((3, 9) + grid.shape_zyx, dtype=np.float32)
     for colour, tint in enumerate((1.0, 0.9, 0.8)):
-        intensity[colour, 0] = tint * band0
+        radiance[colour, 0] = tint * band0
         for k, axis in ((1, 1), (2, 2), (3, 0)):  # SH order [1, y, z, x]
-            intensity[colour, k] = 0.4 * tint * band0 * offset[axis] / distance
-    return LightVolume(grid, intensity * np.float32(grid.cell_size**2 / sh.MEAN_INVERSE_PROJECTED_AREA))
+            radiance[colour, k] = -0.4 * tint * band0 * offset[axis] / distance
+        for k in range(4, 9):
+            radiance[colour, k] = 0.1 * tint * band0 * np.cos(k * distance)
+    dual = tuple(max(k - 1, 1) for k in grid.shape_zyx)
+    return LightVolume(grid, radiance, probe_mask=np.ones(grid.shape_zyx, dtype=bool),
+                       planes=np.zeros((4, 4) + dual, dtype=np.float32), lookup="visible")
 
 
 def writeback_scene(output_dir: str) -> tuple[bpy.types.Scene, list[str]]:
@@ -338,7 +345,7 @@ def bench_writeback(grids, repeats: int) -> list[dict]:
                 "runs": runs, "median_wall_s": median(r["wall_s"] for r in runs), "median_cpu_s": median(r["cpu_s"] for r in runs),
                 "median_parts_s": {part: median(r["parts_s"].get(part, 0.0) for r in runs) for part in PART_ORDER},
                 "bytes_exr": runs[-1]["bytes"]["exr"], "bytes_vdb": runs[-1]["bytes"]["vdb"],
-                "volume_bytes_float32": int(volume.intensity_sh.nbytes),
+                "volume_bytes_float32": int(volume.radiance_sh.nbytes + volume.planes.nbytes),
                 # A re-bake on the same grid keeps the node group (writeback: signature unchanged).
                 "node_group_reused": bool(report["node_group_reused"]),
             }
@@ -347,7 +354,7 @@ def bench_writeback(grids, repeats: int) -> list[dict]:
             result["median_preview_step_wall_s"] = median(preview_walls)
             results.append(result)
             parts_text = ", ".join(f"{part} {result['median_parts_s'][part] * MS:.1f}" for part in PART_ORDER)
-            print(f"write-back {n}^3 (atlas {result['atlas']} x 3): {result['median_wall_s']:.3f} s wall, "
+            print(f"write-back {n}^3 (probes image {result['atlas']}): {result['median_wall_s']:.3f} s wall, "
                   f"{result['median_cpu_s']:.3f} s CPU; ms: {parts_text}; written: EXR {result['bytes_exr'] / MB:.2f} MB + "
                   f"VDB {result['bytes_vdb'] / MB:.2f} MB (the volume is {result['volume_bytes_float32'] / MB:.1f} MB as float32); "
                   f"node group {'kept' if result['node_group_reused'] else 'rebuilt'}; a preview step without the VDB: "

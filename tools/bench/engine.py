@@ -892,7 +892,7 @@ def town_scene(side: float = 200.0, towers: int = 60, seed: int = 1) -> SceneDat
 
 
 def run_cascades(args) -> int:
-    """--cascades: one cascaded bake per backend (planner.cascade_grids: as many levels as the town
+    """--cascades: one cascaded bake per backend (cascade_layout.cascade_grids: as many levels as the town
     needs at a 0.1 m finest cell), each in this process with its peak resident set reset before."""
     from addon.engine.bake import bake
     from addon.engine.settings import Settings

@@ -1,0 +1,525 @@
+"""The irradiance sub-tree of one level of the "LPV Indirect" node group: the node-tree form of
+lookup.volume_irradiance_cpu for the level's lookup ('offset' or 'visible', with the planes and
+pieces of visibility.py), read from the level's probes and planes images as addon.formats.atlas
+lays them out. nodegroup.py's docstring describes the maths and why the nodes are made in the
+order they are (Cycles' SVM stack)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+from ..engine import lookup, sh
+from ..engine.grid import Grid
+from ..formats.atlas import PagedLayout, anchor_page, visibility_page
+from .nodebuild import NodeBuilder, SequenceFrames, apply_to_image_user
+
+# --- what the group reads -------------------------------------------------------------------------
+
+LOOKUPS = ("visible", "offset")
+
+
+@dataclass(frozen=True)
+class GroupLevel:
+    """What the node group reads one level from: its grid and lookup, the SH bands it reads
+    (bands^2 probe pages), its planes per dual cell (0: none; 'visible' only), its images by kind
+    ("probes", "planes") and whether its planes image holds the pieces (anchors, visibility)."""
+
+    grid: Grid
+    lookup: str
+    bands: int
+    planes: int
+    images: dict
+    pieces: bool = False
+
+    @property
+    def probes_layout(self) -> PagedLayout:
+        return PagedLayout.probes(self.grid)
+
+    @property
+    def planes_layout(self) -> Optional[PagedLayout]:
+        return PagedLayout.planes(self.grid, self.planes, self.pieces) if self.planes else None
+
+    @property
+    def pages(self) -> int:
+        return self.bands**2
+
+    def spec(self) -> dict:
+        """What the level's sub-tree is a function of (and its sequence's identity: grid, lookup,
+        planes; the bands only grow within a sequence)."""
+        return {"grid": self.grid.to_json(), "lookup": self.lookup, "bands": int(self.bands), "planes": int(self.planes),
+                "pieces": bool(self.pieces)}
+
+
+def level_tag(level: int) -> str:
+    """The prefix of a level's node labels: none for level 0 (its nodes are named as in a group
+    without cascades), "L1 ", "L2 ", ... for the coarser levels."""
+    return "" if level == 0 else f"L{level} "
+
+
+class Shared:
+    """The group-wide inputs of every level's sub-tree, built once on first use: the shading
+    position and normal, the normal's components and negation, and the SH basis of the
+    irradiance, A_j Y_j(n) (a float for Y00, sockets for the others)."""
+
+    def __init__(self, build: NodeBuilder, position, normal) -> None:
+        self.build = build
+        self.position = position
+        self.normal = normal
+        self._xyz = None
+        self._negated = None
+        self._band1 = None
+        self._band2 = None
+
+    @property
+    def normal_xyz(self):
+        if self._xyz is None:
+            self._xyz = self.build.separate(self.normal, "Normal XYZ")[:3]
+        return self._xyz
+
+    @property
+    def negated_normal(self):
+        if self._negated is None:
+            self._negated = self.build.scale(self.normal, -1.0, "Negated Normal")
+        return self._negated
+
+    def basis(self, j: int):
+        """A_j Y_j(n) of sh.SH9_ORDER: E = sum_j basis(j) L_j (sh.irradiance_basis)."""
+        build, a = self.build, sh.IRRADIANCE_BAND
+        if j == 0:
+            return a[0] * sh.Y00
+        if j < 4:
+            if self._band1 is None:  # (x, y, z) * A1 Y1: Y11, Y1-1, Y10
+                x, y, z = build.separate(build.scale(self.normal, a[1] * sh.Y1, "Band 1 Basis"), "Band 1 XYZ")[:3]
+                self._band1 = (y, z, x)
+            return self._band1[j - 1]
+        if self._band2 is None:
+            x, y, z = self.normal_xyz
+            rotated = build.combine(y, z, x, "Normal YZX")
+            products = build.vector_math("MULTIPLY", build.scale(self.normal, a[2] * sh.Y2_XY, "Band 2 XY Scale"), rotated,
+                                         label="Band 2 XY YZ ZX")
+            xy, yz, zx = build.separate(products, "Band 2 Products")[:3]
+            squares = build.vector_math("MULTIPLY", self.normal, self.normal, label="Normal Squared")
+            # For a unit normal 3 z^2 - 1 = 2 z^2 - x^2 - y^2: one dot product with the squares.
+            zz = build.vector_math("DOT_PRODUCT", squares, tuple(a[2] * sh.Y2_ZZ * w for w in (-1.0, -1.0, 2.0)), label="Band 2 Y20")
+            xx_yy = build.vector_math("DOT_PRODUCT", squares, (a[2] * sh.Y2_XX_YY, -a[2] * sh.Y2_XX_YY, 0.0), label="Band 2 Y22")
+            self._band2 = (xy, yz, zz, zx, xx_yy)
+        return self._band2[j - 4]
+
+
+def _corners(grid: Grid) -> list[tuple[int, int, int]]:
+    """The corner probes a point reads, (px, py, pz) offsets from its cell: both along an axis with
+    more than one cell, the first only along an axis with one (the other has weight 0 there)."""
+    ranges = [range(2) if n > 1 else range(1) for n in grid.dims]
+    return [(px, py, pz) for pz in ranges[2] for py in ranges[1] for px in ranges[0]]
+
+
+def _slice_uv(build: NodeBuilder, name: str, slice_index, base_uv, layout: PagedLayout, upper: bool):
+    """UV of page 0's texel of slice `slice_index` (+ 1 when `upper`) for the texel whose UV within
+    tile (0, 0) is base_uv, and the constant UV offset still to add for `upper` (the tile column
+    is computed as one less: slice + 1's column is slice's + 1 within a row)."""
+    page = layout.page
+    columns = float(page.columns)
+    # (s + 0.5) / columns keeps floor() away from an exact integer, where a GPU's approximate
+    # division could round 2.0 down to 1.9999999 and pick the wrong tile row.
+    row = build.math("FLOOR", build.math("MULTIPLY_ADD", slice_index, 1.0 / columns, (0.5 + upper) / columns, label=f"{name} Row Slices"),
+                     label=f"{name} Row")
+    column = build.math("MULTIPLY_ADD", row, -columns, slice_index, label=f"{name} Column")
+    tile = build.combine(column, row, 0.0, f"{name} Tile")
+    step = (page.tile_width / layout.width, page.tile_height / layout.height, 0.0)
+    uv = build.vector_math("MULTIPLY_ADD", tile, step, base_uv, label=f"{name} UV")
+    return uv, (step[0] if upper else 0.0, 0.0)
+
+
+def _texel_uv(build: NodeBuilder, name: str, cell, layout: PagedLayout):
+    """UV of texel `cell` (integers (x, y, *)) of tile (0, 0) of page 0: (1.5 + x, 1.5 + y) / size."""
+    w, h = layout.width, layout.height
+    return build.vector_math("MULTIPLY_ADD", cell, (1.0 / w, 1.0 / h, 0.0), (1.5 / w, 1.5 / h, 0.0), label=f"{name} Texel UV")
+
+
+def _texture(build: NodeBuilder, label: str, uv, image, frames: SequenceFrames):
+    texture = build.add("ShaderNodeTexImage", label, {"Vector": uv}, interpolation="Closest", extension="EXTEND")
+    texture.image = image
+    apply_to_image_user(texture.image_user, frames)
+    return texture
+
+
+def _offset_uv(build: NodeBuilder, uv, offset, label: str):
+    """uv + offset, by a Mapping node: its output is a point, the type of an Image Texture's Vector
+    input. (A Vector Math output would need Cycles' automatic conversion to a point, a node
+    compiled one pass later than the rest: Cycles' SVM compiler generates nodes in passes over
+    the graph in creation order, each pass the nodes whose inputs are done, so every texel UV
+    would be computed, and kept on the SVM stack, before any texture reads it.)"""
+    if offset[0] == 0.0 and offset[1] == 0.0:
+        return uv
+    node = build.add("ShaderNodeMapping", label, {"Vector": uv, "Location": (offset[0], offset[1], 0.0)}, vector_type="POINT")
+    return node.outputs["Vector"]
+
+
+class _ProbeReader:
+    """Reads the probes image's pages at every corner (_corners) of cell `cell` (integers, z =
+    cell_z): page(j) adds page j's texture nodes, {corner: node}. The slices' texel UVs are built
+    at once, each page's nodes when it is asked for: a page's 8 texels are blended and added to the
+    irradiance before the next page is read, so few values are alive at a time (Cycles' SVM
+    compiles nodes in the order they were made, and 72 texels' colours at once overflow its
+    stack)."""
+
+    def __init__(self, build: NodeBuilder, tag: str, source: GroupLevel, cell, cell_z, frames: SequenceFrames) -> None:
+        self.build, self.tag, self.source, self.frames = build, tag, source, frames
+        self.layout = layout = source.probes_layout
+        base = _texel_uv(build, f"{tag}Probe", cell, layout)
+        self.slices = {0: _slice_uv(build, f"{tag}Probe Z0", cell_z, base, layout, upper=False)}
+        if source.grid.dims[2] > 1:
+            self.slices[1] = _slice_uv(build, f"{tag}Probe Z1", cell_z, base, layout, upper=True)
+
+    def after(self, value) -> None:
+        """Make the texel UVs of the pages read from now on depend on `value` (a float socket),
+        without changing them: + 1e-30 (value, value, value)."""
+        splat = self.build.combine(value, value, value, f"{self.tag}Probe Reads After")
+        self.slices = {k: (self.build.vector_math("MULTIPLY_ADD", splat, (1e-30,) * 3, uv, label=f"{self.tag}Probe Z{k} UV After"), offset)
+                       for k, (uv, offset) in self.slices.items()}
+
+    def page(self, j: int) -> dict:
+        build, layout = self.build, self.layout
+        pu, pv = layout.page_offset(j)
+        textures = {}
+        for corner in _corners(self.source.grid):
+            px, py, pz = corner
+            uv, (du, dv) = self.slices[pz]
+            name = f"{self.tag}Probe {px}{py}{pz} Page {j}"
+            page_uv = _offset_uv(build, uv, (px / layout.width + du + pu, py / layout.height + dv + pv), f"{name} UV")
+            textures[corner] = _texture(build, name, page_uv, self.source.images["probes"], self.frames)
+        return textures
+
+
+def _cell_coordinates(build: NodeBuilder, tag: str, grid: Grid, point):
+    """Cell coordinates of `point`: cell centres on integers (not clamped)."""
+    h = grid.cell_size
+    raw = build.vector_math("MULTIPLY_ADD", point, (1.0 / h,) * 3, tuple(-o / h - 0.5 for o in grid.origin), label=f"{tag}Cell")
+    return raw
+
+
+def _clamped_cell(build: NodeBuilder, tag: str, grid: Grid, raw):
+    """Cell coordinates clamped to the edge cells, their lower corner i0 (at most dims - 2, as
+    lookup.py and visibility.dual_cell) and the fraction u - i0 per axis: (i0, (fx, fy, fz))."""
+    u = build.vector_math("MAXIMUM", raw, (0.0, 0.0, 0.0), label=f"{tag}Clamp Low")
+    u = build.vector_math("MINIMUM", u, tuple(float(n - 1) for n in grid.dims), label=f"{tag}Clamp High")
+    floor = build.vector_math("FLOOR", u, label=f"{tag}Floor")
+    i0 = build.vector_math("MINIMUM", floor, tuple(float(max(n - 2, 0)) for n in grid.dims), label=f"{tag}Lower Corner")
+    fraction = build.vector_math("SUBTRACT", u, i0, label=f"{tag}Fraction")
+    return i0, build.separate(fraction, f"{tag}Fraction XYZ")[:3]
+
+
+def _merge(grid: Grid, values: dict, merge) -> object:
+    """Fold the corners' values along x, then y, then z (axes with more than one cell):
+    merge(axis, key, a, b) combines the value at key (pick 0 on `axis`) with its neighbour."""
+    for axis in range(3):
+        if grid.dims[axis] <= 1:
+            continue
+        merged = {}
+        for key, value in values.items():
+            if key[axis] == 0:
+                other = tuple(1 if a == axis else key[a] for a in range(3))
+                merged[key] = merge(axis, key, value, values[other])
+        values = merged
+    return values[(0, 0, 0)]
+
+
+def _blend(build: NodeBuilder, name: str, grid: Grid, textures: dict, factors: dict):
+    """A page's RGB blended over the corners by a Mix tree with factors[(axis, key)]. Colour Mix
+    nodes: the texels are colours, and a colour into a vector socket is a conversion node for
+    Cycles (see _offset_uv: it would hold the page's texels on the stack until a later pass)."""
+    values = {corner: node.outputs["Color"] for corner, node in textures.items()}
+    return _merge(grid, values, lambda axis, key, a, b: build.mix(
+        "RGBA", factors[(axis, key)], a, b, f"{name} Mix {'XYZ'[axis]} {''.join(map(str, key))}"))
+
+
+BLACK = (0.0, 0.0, 0.0, 1.0)
+
+
+def _accumulate(build: NodeBuilder, tag: str, shared: Shared, total, j: int, coefficient):
+    """E + A_j Y_j(n) L_j (E = the sum over the pages so far; None before page 0), as a colour Mix
+    node in Add mode with the basis value as its unclamped factor: A + factor * B."""
+    return build.mix("RGBA", shared.basis(j), BLACK if total is None else total, coefficient,
+                     f"{tag}Irradiance {sh.SH9_ORDER[j]}", blend_type="ADD", clamp_factor=False)
+
+
+def _irradiance(build: NodeBuilder, tag: str, shared: Shared, source: GroupLevel, reader: _ProbeReader, factors: dict,
+                first: Optional[dict] = None):
+    """E = sum_j A_j Y_j(n) L_j, each page blended (_blend) and added as soon as it is read;
+    `first`: page 0's texture nodes when they were read already."""
+    total = None
+    for j in range(source.pages):
+        textures = first if j == 0 and first is not None else reader.page(j)
+        total = _accumulate(build, tag, shared, total, j, _blend(build, f"{tag}Page {j}", source.grid, textures, factors))
+    return total
+
+
+def _offset_level(build: NodeBuilder, tag: str, source: GroupLevel, shared: Shared, frames: SequenceFrames):
+    """lookup.offset_irradiance_cpu on the level: trilinear at the point moved half a cell along
+    the normal, clamped to the edge cells; E (before the intensity) as a vector socket."""
+    grid = source.grid
+    raw = _cell_coordinates(build, tag, grid, shared.position)
+    raw = build.vector_math("MULTIPLY_ADD", shared.normal, (0.5, 0.5, 0.5), raw, label=f"{tag}Half Cell Along Normal")
+    i0, fraction = _clamped_cell(build, tag, grid, raw)
+    cell_z = build.separate(i0, f"{tag}Lower Corner XYZ")[2]
+    reader = _ProbeReader(build, tag, source, i0, cell_z, frames)
+    factors = {(axis, corner): fraction[axis] for corner in _corners(grid) for axis in range(3)}
+    irradiance = _irradiance(build, tag, shared, source, reader, factors)
+    return build.vector_math("MAXIMUM", irradiance, (0.0, 0.0, 0.0), label=f"{tag}Clamp")
+
+
+def _plane_textures(build: NodeBuilder, tag: str, source: GroupLevel, cell, cell_z, frames: SequenceFrames) -> dict:
+    """The planes image's texture nodes of the dual cell `cell` by page: "planes" (one per plane)
+    and, for a level with pieces, "anchors" (one per piece) and "visibility" (two per piece:
+    corners 0-3, 4-7), atlas.anchor_page and visibility_page."""
+    layout = source.planes_layout
+    base = _texel_uv(build, f"{tag}Plane", cell, layout)
+    uv, _ = _slice_uv(build, f"{tag}Plane Z", cell_z, base, layout, upper=False)
+
+    def read(page: int, label: str):
+        return _texture(build, label, _offset_uv(build, uv, layout.page_offset(page), f"{label} UV"), source.images["planes"], frames)
+
+    count = source.planes
+    nodes = {"planes": [read(k, f"{tag}Plane {k}") for k in range(count)]}
+    if source.pieces:
+        nodes["anchors"] = [read(anchor_page(count, m), f"{tag}Anchor {m}") for m in range(count)]
+        nodes["visibility"] = [[read(visibility_page(count, m, half), f"{tag}Piece {m} Visibility {4 * half}-{4 * half + 3}")
+                                for half in range(2)] for m in range(count)]
+    return nodes
+
+
+@dataclass
+class _PlaneGroup:
+    """Up to three of the dual cell's planes packed into vectors (a fourth and later plane in the
+    next group; unused rows: normal 0, d 0): `columns` the planes' normals per axis, `beta` their
+    d, `side` s_j(x), `distance` |s_j(x)|, and the ramps of lookup.py that depend on x only."""
+
+    name: str
+    rows: int
+    columns: list
+    beta: object
+    side: object
+    distance: object
+
+
+def _plane_groups(build: NodeBuilder, tag: str, planes: list, offset_xyz) -> list:
+    groups = []
+    for g in range(0, len(planes), 3):
+        name = f"{tag}Planes {g // 3}"
+        rows = planes[g : g + 3]
+        components = [build.add("ShaderNodeSeparateColor", f"{tag}Plane {g + r} Normal", {0: node.outputs["Color"]}, mode="RGB").outputs[:3]
+                      for r, node in enumerate(rows)] + [(0.0, 0.0, 0.0)] * (3 - len(rows))
+        betas = [node.outputs["Alpha"] for node in rows] + [0.0] * (3 - len(rows))
+        columns = [build.combine(*(c[axis] for c in components), f"{name} Column {'XYZ'[axis]}") for axis in range(3)]
+        beta = build.combine(*betas, f"{name} Offsets")
+        side = beta
+        for axis in range(3):  # s_j(x) = n_j . (x - centre) + d_j
+            side = build.vector_math("MULTIPLY_ADD", columns[axis], offset_xyz[axis], side, label=f"{name} Side {'XYZ'[axis]}")
+        distance = build.vector_math("ABSOLUTE", side, label=f"{name} Distance")
+        groups.append(_PlaneGroup(name, len(rows), columns, beta, side, distance))
+    return groups
+
+
+def _linear_at(build: NodeBuilder, group: _PlaneGroup, point_xyz, label: str, beta=None):
+    """s_j at a point given by its offset from the dual cell's centre, (x, x, x), (y, y, y),
+    (z, z, z): beta + sum_axis column_axis * point_axis (beta: the planes' d unless given; 0 gives
+    n_j . point)."""
+    value = group.beta if beta is None else beta
+    for axis in range(3):
+        value = build.vector_math("MULTIPLY_ADD", group.columns[axis], point_xyz[axis], value, label=f"{label} {'XYZ'[axis]}")
+    return value
+
+
+def _product(build: NodeBuilder, vectors: list, rows: int, label: str):
+    """The product of the first `rows` components of the component-wise product of `vectors`."""
+    product = vectors[0]
+    for other in vectors[1:]:
+        product = build.vector_math("MULTIPLY", product, other, label=f"{label} Product")
+    parts = build.separate(product, f"{label} Rows")[:rows]
+    value = parts[0]
+    for part in parts[1:]:
+        value = build.math("MULTIPLY", value, part, label=f"{label} Times")
+    return value
+
+
+def _piece_visibility(build: NodeBuilder, tag: str, shared: Shared, count: int, textures: dict, groups: list, tol: float) -> tuple:
+    """lookup.py's pieces: the weight o_m of each piece m that x lies on, o = min(1, sum_m o_m),
+    and per corner c the traced visibility sum_m o_m V_mc / sum_m o_m (0 where no piece counts).
+    Returns (o, {corner index c: value}); tol = TOLERANCE h."""
+    x, y, z = shared.normal_xyz
+    normal_xyz = [build.combine(c, c, c, f"{tag}Normal {'XYZ'[axis]} Splat") for axis, c in enumerate((x, y, z))]
+    on_x, sharp, signed = [], [], []
+    for group in groups:
+        # within half the tolerance of the plane (full), out to the tolerance (none)
+        near = build.map_range(group.distance, (0.5 * tol,) * 3, (tol,) * 3, (1.0,) * 3, (0.0,) * 3, f"{group.name} Near", True)
+        facing = build.vector_math("ABSOLUTE", _linear_at(build, group, normal_xyz, f"{group.name} Facing", beta=(0.0, 0.0, 0.0)),
+                                   label=f"{group.name} Alignment")
+        aligned = build.map_range(facing, (lookup.ON_PIECE_ALIGNMENT,) * 3, (lookup.ON_PIECE_ALIGNMENT + 0.2,) * 3, (0.0,) * 3, (1.0,) * 3,
+                                  f"{group.name} Aligned", True)
+        on_x.append(build.separate(build.vector_math("MULTIPLY", near, aligned, label=f"{group.name} On Plane"), f"{group.name} On")[:3])
+        # 1 - a'_k (unused rows: 1) and sgn(s_k(x)) TOL h (a ramp far inside a'_k's, so where it
+        # is not yet +-TOL h, a'_k is 0 and the test passes whatever it gives)
+        ramp = lookup.ANCHOR_RAMP * tol
+        sharp.append(build.map_range(group.distance, (0.0,) * 3, (ramp,) * 3, (1.0,) * 3, (0.0,) * 3, f"{group.name} Not Sharp", True))
+        signed.append(build.map_range(group.side, (-1e-3 * ramp,) * 3, (1e-3 * ramp,) * 3, (-tol,) * 3, (tol,) * 3,
+                                      f"{group.name} Signed Tolerance", True))
+    weights = []
+    for m in range(count):
+        name = f"{tag}Piece {m}"
+        anchor = build.add("ShaderNodeSeparateColor", f"{name} Anchor XYZ", {0: textures["anchors"][m].outputs["Color"]}, mode="RGB").outputs
+        anchor_xyz = [build.combine(anchor[a], anchor[a], anchor[a], f"{name} Anchor {'XYZ'[a]} Splat") for a in range(3)]
+        # x on the same side of every plane k as the piece's anchor: 1 - a'_k (1 - clamp(sgn(s_k(x))
+        # s_k(anchor) / TOL h, 0, 1)), a Map Range of s_k(anchor) from [0, sgn TOL h] to [1 - a'_k, 1]
+        tests = [build.map_range(_linear_at(build, group, anchor_xyz, f"{name} {group.name} Anchor Side"), (0.0,) * 3, signed[g],
+                                 sharp[g], (1.0,) * 3, f"{name} {group.name} Same Side", True) for g, group in enumerate(groups)]
+        same_side = _product(build, tests, min(3, count), f"{name} Same Side")
+        weights.append(build.math("MULTIPLY", on_x[m // 3][m % 3], same_side, label=f"{name} On"))
+    total = weights[0]
+    for m in range(1, count):
+        total = build.math("ADD", total, weights[m], label=f"{tag}Pieces On {m}")
+    share = build.math("MINIMUM", total, 1.0, label=f"{tag}Pieces Share")
+    values = {}
+    for half in range(2):
+        colour, alpha = BLACK, 0.0
+        for m in range(count):
+            texture = textures["visibility"][m][half]
+            label = f"{tag}Piece {m} Visibility {half}"
+            colour = build.mix("RGBA", weights[m], colour, texture.outputs["Color"], f"{label} Sum", blend_type="ADD", clamp_factor=False)
+            alpha = build.math("MULTIPLY_ADD", texture.outputs["Alpha"], weights[m], alpha, label=f"{label} Alpha Sum")
+        parts = list(build.add("ShaderNodeSeparateColor", f"{tag}Pieces Visibility {half}", {0: colour}, mode="RGB").outputs[:3]) + [alpha]
+        for k, part in enumerate(parts):  # a zero total gives 0 (Blender's safe division)
+            values[4 * half + k] = build.math("DIVIDE", part, total, label=f"{tag}Pieces Visibility {4 * half + k}")
+    return share, values
+
+
+def _visibility_factors(build: NodeBuilder, tag: str, source: GroupLevel, shared: Shared, textures: dict, offset, offset_xyz) -> dict:
+    """Per corner (_corners), the visibility of its probe over FALLBACK: v'_i / FALLBACK (lookup.py;
+    the scale makes the weights' sum comparable with the traced probes' weight directly,
+    _visible_level), from `textures` (_plane_textures) and `offset` = x - the dual cell's centre
+    (offset_xyz: its components, each as a vector).
+
+    Every test is a clamped ramp of a value that is linear in the corner: the probe offset q_i =
+    c_i - centre (-h/2 or +h/2 along an axis with more than one cell, 0 along one with one), so
+    V_i = nu . q_i + beta with
+        plane j:   V = s_j(c_i) = n_j . q_i + d_j, p_ij = clamp into [1 - a_j, 1] of
+                   V / (sgn(s_j(x)) TOL h), a_j = clamp(|s_j(x)| / (TOL h) - 1, 0, 1)
+        back face: V = n . (c_i - x) = n . q_i - n . (x - centre), b_i = clamp(V / (TOL h), 0, 1)
+    The planes are packed three to a vector (_plane_groups): their columns (the planes' normals
+    per axis) and beta give V at corner 000, and each further corner adds h times a column to a
+    neighbour's V; one Map Range per corner and group does the ramps of its planes (to_min 1 - a_j
+    and from_max sgn(s_j) TOL h from two Map Ranges of s_j(x)). The back-face row is done with
+    floats, its ramp's to range [0, 1 / FALLBACK]. With pieces, the planes' product is blended
+    with the pieces' traced visibility (_piece_visibility) before the back-face factor."""
+    grid = source.grid
+    h = grid.cell_size
+    tol = lookup.TOLERANCE * h
+    q000 = [-0.5 * h if n > 1 else 0.0 for n in grid.dims]
+    x, y, z = shared.normal_xyz
+    groups = _plane_groups(build, tag, textures["planes"], offset_xyz) if textures.get("planes") else []
+    ramps = []
+    for group in groups:
+        # 1 - a_j and sgn(s_j(x)) TOL h (exact wherever a_j > 0; where |s_j(x)| <= TOL h, a_j = 0
+        # and p_ij = 1 whatever it gives). An unused row (s = 0) gets 1 - a = 1 and a from range
+        # [0, 0], which a Map Range maps to its to_min: 1.
+        one_minus_a = build.map_range(group.distance, (2.0 * tol,) * 3, (tol,) * 3, (0.0,) * 3, (1.0,) * 3, f"{group.name} One Minus A", True)
+        from_max = build.map_range(group.side, (-0.5 * tol,) * 3, (0.5 * tol,) * 3, (-tol,) * 3, (tol,) * 3, f"{group.name} Signed Range", True)
+        ramps.append((one_minus_a, from_max))
+    pieces = _piece_visibility(build, tag, shared, source.planes, textures, groups, tol) if groups and source.pieces else None
+
+    back_beta = build.vector_math("DOT_PRODUCT", shared.negated_normal, offset, label=f"{tag}Back Face Offset")
+    back = back_beta
+    for axis in range(3):
+        if q000[axis] != 0.0:
+            back = build.math("MULTIPLY_ADD", (x, y, z)[axis], q000[axis], back, label=f"{tag}Back Face Corner 000 {'XYZ'[axis]}")
+    starts = {(0, 0, 0): (back, [_linear_at(build, group, [(q,) * 3 for q in q000], f"{group.name} Corner 000") for group in groups])}
+
+    # Corner by corner (the nodes of one corner together, so that few values are alive at a time):
+    # V from the corner with its first set axis cleared, each group's ramps, their product.
+    out = {}
+    for corner in _corners(grid):
+        label = "".join(map(str, corner))
+        if corner != (0, 0, 0):
+            axis = next(a for a in range(3) if corner[a] == 1)
+            back_before, sides_before = starts[tuple(0 if a == axis else corner[a] for a in range(3))]
+            starts[corner] = (build.math("MULTIPLY_ADD", (x, y, z)[axis], h, back_before, label=f"{tag}Back Face Corner {label}"),
+                              [build.vector_math("MULTIPLY_ADD", group.columns[axis], (h, h, h), before, label=f"{group.name} Corner {label}")
+                               for group, before in zip(groups, sides_before)])
+        back_value, sides = starts[corner]
+        name = f"{tag}Visibility {label}"
+        value = build.map_range(back_value, 0.0, tol, 0.0, 1.0 / lookup.FALLBACK, f"{name} Back Face", False)
+        if groups:
+            tests = [build.map_range(side, (0.0, 0.0, 0.0), from_max, one_minus_a, (1.0,) * 3, f"{group.name} Corner {label} Tests", True)
+                     for group, side, (one_minus_a, from_max) in zip(groups, sides, ramps)]
+            planes = _product(build, tests, min(3, source.planes), name)
+            if pieces is not None:
+                share, traced = pieces
+                c = corner[0] + 2 * corner[1] + 4 * corner[2]
+                planes = build.mix("FLOAT", share, planes, traced[c], f"{name} Pieces Or Planes")
+            value = build.math("MULTIPLY", value, planes, label=f"{name} Times")
+        out[corner] = value
+    return out
+
+
+def _weight_tree(build: NodeBuilder, tag: str, grid: Grid, weights: dict, fraction) -> tuple[dict, object]:
+    """The Mix factors that blend the corners with weights u_i = w_i * weights[i] (w_i trilinear):
+    along each axis a pair (a, b) with weights W_a, W_b merges with factor f W_b / ((1 - f) W_a +
+    f W_b) into one of weight (1 - f) W_a + f W_b, so the tree's result is sum_i u_i L_i /
+    sum_i u_i. Returns the factors by (axis, key) and the total weight."""
+    factors = {}
+
+    def merge(axis, key, a, b):
+        label = f"{tag}Weight {'XYZ'[axis]} {''.join(map(str, key))}"
+        scaled = build.math("MULTIPLY", fraction[axis], b, label=f"{label} B")
+        total = build.mix("FLOAT", fraction[axis], a, b, f"{label} Sum")
+        factors[(axis, key)] = build.math("DIVIDE", scaled, total, label=f"{label} Factor")
+        return total
+
+    return factors, _merge(grid, weights, merge)
+
+
+def _visible_level(build: NodeBuilder, tag: str, source: GroupLevel, shared: Shared, frames: SequenceFrames):
+    """lookup.probe_irradiance_cpu on the level (module docstring); E before the intensity."""
+    grid = source.grid
+    h = grid.cell_size
+    i0, fraction = _clamped_cell(build, tag, grid, _cell_coordinates(build, tag, grid, shared.position))
+    cell_z = build.separate(i0, f"{tag}Lower Corner XYZ")[2]
+    reader = _ProbeReader(build, tag, source, i0, cell_z, frames)
+    # x - the dual cell's centre (visibility.dual_centre: i0 + 1 cells from the origin, i0 + 0.5
+    # along an axis with one cell).
+    centre_offset = tuple(o + (1.0 if n > 1 else 0.5) * h for o, n in zip(grid.origin, grid.dims))
+    moved = build.vector_math("SUBTRACT", shared.position, centre_offset, label=f"{tag}From Origin")
+    offset = build.vector_math("MULTIPLY_ADD", i0, (-h, -h, -h), moved, label=f"{tag}From Dual Centre")
+    planes = _plane_textures(build, tag, source, i0, cell_z, frames) if source.planes else {}
+    offset_xyz = None
+    if planes:  # each component as a vector (x, x, x): a float into a vector socket is a conversion node for Cycles
+        offset_xyz = [build.combine(c, c, c, f"{tag}From Dual Centre {'XYZ'[axis]}")
+                      for axis, c in enumerate(build.separate(offset, f"{tag}From Dual Centre XYZ")[:3])]
+    visibility = _visibility_factors(build, tag, source, shared, planes, offset, offset_xyz)
+    first = reader.page(0)  # page 0's alpha is the probe mask; read after the visibility, which needs many values at once
+    masks = {corner: first[corner].outputs["Alpha"] for corner in first}
+    weights = {corner: build.math("MULTIPLY", masks[corner], visibility[corner], label=f"{tag}Masked {''.join(map(str, corner))}")
+               for corner in first}
+    factors, visible = _weight_tree(build, tag, grid, weights, fraction)
+    # The other pages are read after the weights: each reads its texels through UVs that depend on
+    # them (+ 1e-30 times the weights' sum, nothing in float32). Without that Cycles compiled every
+    # page's texels before the weights (they need no later value) and held them on its stack.
+    reader.after(visible)
+    irradiance = _irradiance(build, tag, shared, source, reader, factors, first)
+    # E = sum_i u_i E_i / max(sum_i u_i, FALLBACK sum_i w_i m_i): the blend (sum_i u_i E_i / sum_i u_i)
+    # times min(1, sum_i u_i / (FALLBACK sum_i w_i m_i)); the weights carry 1 / FALLBACK already,
+    # and a zero sum gives 0 (a safe division), as the engine's E is where nothing counts.
+    traced = _merge(grid, masks, lambda axis, key, a, b: build.mix(
+        "FLOAT", fraction[axis], a, b, f"{tag}Traced {'XYZ'[axis]} {''.join(map(str, key))}"))
+    share = build.math("DIVIDE", visible, traced, label=f"{tag}Visible Share", clamp=True)
+    irradiance = build.scale(irradiance, share, f"{tag}Times Visible Share")
+    return build.vector_math("MAXIMUM", irradiance, (0.0, 0.0, 0.0), label=f"{tag}Clamp")
+
+
+def level_irradiance(build: NodeBuilder, level: int, source: GroupLevel, shared: Shared, frames: SequenceFrames):
+    """The irradiance sub-tree of one level: lookup.volume_irradiance_cpu for its lookup."""
+    if source.lookup not in LOOKUPS:
+        raise ValueError(f"unknown lookup {source.lookup!r}")
+    make = _visible_level if source.lookup == "visible" else _offset_level
+    return make(build, level_tag(level), source, shared, frames)
+

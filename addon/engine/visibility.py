@@ -1,0 +1,384 @@
+"""Which probes a shading point may read (transport 'rays'), from the surfaces themselves.
+
+A shading point x reads the 8 probes at the corners of its dual cell: the cube between 8 cell
+centres that holds x (dual_cell). The light a probe holds is what it sees from its centre, so x
+may use a probe only if the segment from x to it is free; that segment lies inside the dual cell,
+so only the surfaces inside the dual cell can block it. What the lookup needs of them is baked per
+dual cell, from samples on the triangles (occlusion.sample_points, at most half a cell apart):
+
+- probe_mask (nz, ny, nx): the probes that some shading point can read, the corners of every dual
+  cell that holds a surface. Only these are traced (probes.py); the lookup weighs the others 0, so
+  a point outside the baked region never mixes in an unbaked, black probe.
+- pieces: up to PIECES_PER_DUAL_CELL pieces of surface per dual cell, the largest by area. Samples
+  are first grouped by plane (normal to about 10 degrees, offset to a quarter of a cell, so
+  coplanar triangles are one plane and the two faces of a wall thinner than a quarter cell are
+  one too), and the largest PIECES_PER_DUAL_CELL planes of the dual cell kept; then each plane's
+  samples are split by the side of the other kept planes they lie on, so that a floor inside a
+  room and the ground outside it, coplanar but on either side of a wall, are two pieces. Per piece:
+    planes (K, 4, dz, dy, dx): (nx, ny, nz, d) of its plane, s(y) = n . (y - centre) + d with
+      `centre` the dual cell's centre and |n| = 1 (an unused slot is 0);
+    anchors (K, 3, dz, dy, dx): the mean of its samples, from the dual cell's centre (metres);
+    plane_visibility (K, 8, dz, dy, dx): from samples spread over the piece, the fraction of free
+      segments to each of the 8 corner probes (Embree rays, each leaving the surface on the side
+      the probe is on), corners in the lookup's order (x fastest).
+
+The lookup (lookup.probe_irradiance_cpu) takes a point on a piece (on its plane, facing along its
+normal, and on the same side of the other planes as the piece's anchor) to see the probes that
+the piece sees; a point on no piece drops a probe that one of the planes separates from it. The
+back-face test (the probe in front of the point's own surface) applies to both."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from . import occlusion
+from .grid import Grid
+
+PIECES_PER_DUAL_CELL = 4
+PLANES_PER_DUAL_CELL = PIECES_PER_DUAL_CELL  # one plane per piece (several pieces may share one)
+# Normals are grouped on a grid of 1/NORMAL_STEP per component (steps of about 10 degrees), with the
+# largest component made positive: the two sides of a plane are one group.
+NORMAL_STEP = 6.0
+# Offsets (along the normal, from the dual cell's centre) are grouped by this fraction of a cell.
+OFFSET_STEP = 0.25
+# Surface samples half a cell apart at most: four or more per dual cell a surface crosses.
+SAMPLE_EDGE = 0.5
+SAMPLE_CHUNK = 1 << 18  # samples analysed at once (memory_bytes)
+# A sample counts as on the far side of another plane of its dual cell only beyond this distance
+# from it (cells): samples on a plane (where two pieces meet) stay with the piece they belong to.
+SIDE_MARGIN = 0.05
+# Samples per piece (on average, at random over it) whose rays to the 8 corner probes give
+# plane_visibility: a piece holds about 8 per square cell (sub-triangles of SAMPLE_EDGE cells).
+VISIBILITY_SAMPLES = 8
+
+
+@dataclass
+class SurfaceData:
+    probe_mask: np.ndarray  # bool (nz, ny, nx)
+    planes: np.ndarray  # float32 (K, 4, dz, dy, dx)
+    dropped_planes: int  # pieces beyond PIECES_PER_DUAL_CELL in some dual cell (the smallest)
+    samples: int
+    plane_visibility: Optional[np.ndarray] = None  # float32 (K, 8, dz, dy, dx); None: not traced (no Embree)
+    anchors: Optional[np.ndarray] = None  # float32 (K, 3, dz, dy, dx)
+
+
+def dual_dims(grid: Grid) -> np.ndarray:
+    """Dual cells per axis: one fewer than cells (at least one)."""
+    return np.maximum(np.asarray(grid.dims) - 1, 1)
+
+
+def dual_cell(grid: Grid, points: np.ndarray) -> np.ndarray:
+    """The dual cell (i, j, k) that the lookup reads for each point (N, 3): floor of the position
+    in cell-centre units, clamped, as lookup.interpolation does (points outside the grid read its
+    edge)."""
+    u = (np.asarray(points, dtype=np.float64) - np.asarray(grid.origin)) / grid.cell_size - 0.5
+    dims = np.asarray(grid.dims)
+    u = np.clip(u, 0.0, dims - 1)
+    return np.minimum(np.floor(u).astype(np.int64), np.maximum(dims - 2, 0))
+
+
+def dual_centre(grid: Grid, cells: np.ndarray) -> np.ndarray:
+    """Centre of dual cells (N, 3) in metres (the middle of its 8 probes; for a grid one cell
+    thick along an axis, that cell's centre)."""
+    dims = np.asarray(grid.dims)
+    offset = np.where(dims > 1, 1.0, 0.5)
+    return np.asarray(grid.origin) + (np.asarray(cells) + offset) * grid.cell_size
+
+
+def _flat(grid: Grid, cell: np.ndarray) -> np.ndarray:
+    ddims = dual_dims(grid)
+    return cell[:, 0] + ddims[0] * (cell[:, 1] + ddims[1] * cell[:, 2])
+
+
+def _placements(grid: Grid, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(sample index, dual cell (N, 3)) for every distinct dual cell of each sample and of the
+    points half a sample spacing from it along each axis: a surface counts in every dual cell it
+    crosses, also where it crosses only a sliver between its samples (a wall's top 0.1 cell below
+    the ceiling's dual cell boundary), so a point on that sliver finds its own piece there."""
+    shift = 0.5 * SAMPLE_EDGE * grid.cell_size
+    ddims = dual_dims(grid)
+    flats = []
+    for corner in range(8):
+        offset = (np.array([(corner >> a) & 1 for a in range(3)]) - 0.5) * 2.0 * shift
+        flats.append(_flat(grid, dual_cell(grid, points + offset)))
+    flats = np.stack(flats, axis=1)  # (S, 8)
+    flats.sort(axis=1)
+    distinct = np.ones_like(flats, dtype=bool)
+    distinct[:, 1:] = flats[:, 1:] != flats[:, :-1]
+    sample, _ = np.nonzero(distinct)
+    flat = flats[distinct]
+    cell = np.stack([flat % ddims[0], (flat // ddims[0]) % ddims[1], flat // (ddims[0] * ddims[1])], axis=1)
+    return sample, cell
+
+
+def _oriented(prepared, tri: np.ndarray) -> np.ndarray:
+    """The samples' triangle normals with their largest component made positive (one orientation per plane)."""
+    normal = prepared.normal[tri]
+    largest = np.take_along_axis(normal, np.argmax(np.abs(normal), axis=1)[:, None], axis=1)
+    return normal * np.where(largest < 0.0, -1.0, 1.0)
+
+
+def analyse(triangles: np.ndarray, grid: Grid) -> SurfaceData:
+    """The probe mask and the dual cells' pieces of `triangles` (T, 3, 3) on `grid` (module
+    docstring). Three passes over the samples: planes, pieces, the pieces' visibility (the last
+    only where Embree is available)."""
+    ddims = dual_dims(grid)
+    D = int(np.prod(ddims))
+    K = PIECES_PER_DUAL_CELL
+    prepared = occlusion.prepare_triangles(triangles, grid, SAMPLE_EDGE)
+    empty = (K,) + tuple(int(n) for n in ddims[::-1])
+    if len(prepared.area) == 0:
+        return SurfaceData(np.zeros(grid.shape_zyx, dtype=bool), np.zeros((K, 4) + empty[1:], np.float32), 0, 0,
+                           np.ones((K, 8) + empty[1:], np.float32), np.zeros((K, 3) + empty[1:], np.float32))
+    occupied, plane_keys, plane_of_cell, count = _planes(prepared, grid)
+    pieces = _pieces(prepared, grid, plane_keys, plane_of_cell)
+    planes = np.zeros((D, K, 4), dtype=np.float32)
+    anchors = np.zeros((D, K, 3), dtype=np.float32)
+    planes[pieces.cell, pieces.rank] = plane_of_cell[pieces.cell, pieces.plane]
+    anchors[pieces.cell, pieces.rank] = pieces.anchor
+    visibility = None
+    if tracer_available():
+        visibility = _piece_visibility(triangles, grid, prepared, plane_keys, plane_of_cell, pieces)
+        visibility = np.ascontiguousarray(visibility.reshape(ddims[2], ddims[1], ddims[0], K, 8).transpose(3, 4, 0, 1, 2))
+    return SurfaceData(probe_mask(grid, occupied.reshape(ddims[::-1])),
+                       np.ascontiguousarray(planes.reshape(ddims[2], ddims[1], ddims[0], K, 4).transpose(3, 4, 0, 1, 2)),
+                       pieces.dropped, count, visibility,
+                       np.ascontiguousarray(anchors.reshape(ddims[2], ddims[1], ddims[0], K, 3).transpose(3, 4, 0, 1, 2)))
+
+
+def _planes(prepared, grid: Grid):
+    """Pass 1: the occupied dual cells (bool D), the plane groups' sorted keys, each dual cell's
+    largest PIECES_PER_DUAL_CELL planes (float64 (D, K, 4), unused 0; the key of each kept group
+    maps to its (cell, index) through plane_index), and the sample count."""
+    ddims = dual_dims(grid)
+    D = int(np.prod(ddims))
+    K = PIECES_PER_DUAL_CELL
+    occupied = np.zeros(D, dtype=bool)
+    keys, areas, normals, offsets = [], [], [], []
+    count = 0
+    for tri, points in occlusion.sample_points(prepared, SAMPLE_CHUNK):
+        count += len(points)
+        sample, cell = _placements(grid, points)
+        occupied[_flat(grid, cell)] = True
+        points, tri = points[sample], tri[sample]
+        normal = _oriented(prepared, tri)
+        offset = -np.einsum("ij,ij->i", normal, points - dual_centre(grid, cell))
+        area = (prepared.area / prepared.subdivisions**2)[tri]
+        unique, inverse = np.unique(_group_key(grid, cell, normal, offset), return_inverse=True)
+        inverse = inverse.reshape(-1)
+        keys.append(unique)
+        areas.append(np.bincount(inverse, weights=area))
+        normals.append(np.stack([np.bincount(inverse, weights=area * normal[:, a]) for a in range(3)], axis=1))
+        offsets.append(np.bincount(inverse, weights=area * offset))
+    # Chunks hold whole triangles, so one group can be split across chunks: merge them.
+    unique, inverse = np.unique(np.concatenate(keys), return_inverse=True)
+    inverse = inverse.reshape(-1)
+    area = np.bincount(inverse, weights=np.concatenate(areas))
+    normal = np.stack([np.bincount(inverse, weights=np.concatenate(normals)[:, a]) for a in range(3)], axis=1)
+    offset = np.bincount(inverse, weights=np.concatenate(offsets)) / np.maximum(area, 1e-300)
+    length = np.linalg.norm(normal, axis=1)
+    normal = np.divide(normal, length[:, None], out=np.zeros_like(normal), where=length[:, None] > 0.0)
+    # The area-weighted mean normal of a group (length / area) is shorter than 1 where its normals
+    # spread; the mean offset then belongs to the renormalised plane: d / |mean normal|.
+    offset = np.divide(offset * area, length, out=np.zeros_like(offset), where=length > 0.0)
+    cell = unique // _KEY_CELL
+    order = np.lexsort((-area, cell))
+    first = np.r_[True, cell[order][1:] != cell[order][:-1]] if len(order) else np.zeros(0, dtype=bool)
+    rank = np.arange(len(order)) - np.maximum.accumulate(np.where(first, np.arange(len(order)), 0))
+    keep = (rank < K) & (length[order] > 0.0)
+    kept = order[keep]
+    plane_of_cell = np.zeros((D, K, 4))
+    plane_of_cell[cell[kept], rank[keep], :3] = normal[kept]
+    plane_of_cell[cell[kept], rank[keep], 3] = offset[kept]
+    # Each kept group's key with its index in its cell's planes; -1 for the rest.
+    plane_index = np.full(len(unique), -1, dtype=np.int64)
+    plane_index[kept] = rank[keep]
+    return occupied, (unique, plane_index), plane_of_cell, count
+
+
+@dataclass
+class _Pieces:
+    cell: np.ndarray  # (P,) flat dual cell of each kept piece
+    rank: np.ndarray  # (P,) its slot
+    plane: np.ndarray  # (P,) the index of its plane among the cell's planes
+    side: np.ndarray  # (P,) its side bits
+    anchor: np.ndarray  # (P, 3) mean of its samples from the dual cell's centre
+    count: np.ndarray  # (P,) its samples
+    dropped: int
+
+
+def _sample_pieces(prepared, grid: Grid, tri, points, plane_keys, plane_of_cell):
+    """Per placement of the samples (_placements): its sample, its flat dual cell, the index of
+    its plane in the cell (-1: not a kept plane), its side bits against the cell's other planes
+    (bit k: clearly on the positive side of plane k) and its position from the cell's centre."""
+    unique, plane_index = plane_keys
+    h = grid.cell_size
+    sample, cell = _placements(grid, points)
+    points, tri = points[sample], tri[sample]
+    flat = _flat(grid, cell)
+    normal = _oriented(prepared, tri)
+    centred = points - dual_centre(grid, cell)
+    key = _group_key(grid, cell, normal, -np.einsum("ij,ij->i", normal, centred))
+    where = np.minimum(np.searchsorted(unique, key), len(unique) - 1)
+    plane = np.where(unique[where] == key, plane_index[where], -1)
+    planes = plane_of_cell[flat]  # (S, K, 4)
+    side_of = np.einsum("skj,sj->sk", planes[:, :, :3], centred) + planes[:, :, 3]
+    used = np.any(planes[:, :, :3] != 0.0, axis=2)
+    positive = used & (side_of > SIDE_MARGIN * h)
+    positive[np.arange(len(plane)), np.maximum(plane, 0)] = False  # a piece's own plane sets no bit
+    bits = (positive * (1 << np.arange(PIECES_PER_DUAL_CELL))[None]).sum(axis=1)
+    return sample, flat, plane, bits, centred
+
+
+def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell) -> _Pieces:
+    """Pass 2: the kept planes' samples split into pieces by side bits; each cell's largest
+    PIECES_PER_DUAL_CELL pieces (by area), with their anchors."""
+    K = PIECES_PER_DUAL_CELL
+    keys, areas, sums, counts = [], [], [], []
+    for tri, points in occlusion.sample_points(prepared, SAMPLE_CHUNK):
+        sample, flat, plane, bits, centred = _sample_pieces(prepared, grid, tri, points, plane_keys, plane_of_cell)
+        ok = plane >= 0
+        key = (flat[ok] * K + plane[ok]) * (1 << K) + bits[ok]
+        area = (prepared.area / prepared.subdivisions**2)[tri[sample]][ok]
+        unique, inverse = np.unique(key, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        keys.append(unique)
+        areas.append(np.bincount(inverse, weights=area))
+        sums.append(np.stack([np.bincount(inverse, weights=area * centred[ok, a]) for a in range(3)], axis=1))
+        counts.append(np.bincount(inverse))
+    unique, inverse = np.unique(np.concatenate(keys), return_inverse=True)
+    inverse = inverse.reshape(-1)
+    area = np.bincount(inverse, weights=np.concatenate(areas))
+    anchor = np.stack([np.bincount(inverse, weights=np.concatenate(sums)[:, a]) for a in range(3)], axis=1) / area[:, None]
+    count = np.bincount(inverse, weights=np.concatenate(counts))
+    cell = unique // (K << K)
+    order = np.lexsort((-area, cell))
+    first = np.r_[True, cell[order][1:] != cell[order][:-1]] if len(order) else np.zeros(0, dtype=bool)
+    rank = np.arange(len(order)) - np.maximum.accumulate(np.where(first, np.arange(len(order)), 0))
+    keep = rank < K
+    kept = order[keep]
+    return _Pieces(cell[kept], rank[keep], (unique[kept] >> K) % K, unique[kept] % (1 << K), anchor[kept], count[kept],
+                   int(np.count_nonzero(~keep)))
+
+
+# Group keys packed into one int64: the dual cell, the normal's three steps (|n| NORMAL_STEP at most:
+# 13 values each) and the offset's steps (within +-64: the offset is at most a dual cell's half
+# diagonal, 3.5 OFFSET_STEPs from its centre, for samples inside it; clamped for the few outside).
+_KEY_NORMAL = 13
+_KEY_OFFSET = 129
+_KEY_CELL = _KEY_NORMAL**3 * _KEY_OFFSET
+
+
+def _group_key(grid: Grid, cell: np.ndarray, normal: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    steps = np.round(normal * NORMAL_STEP).astype(np.int64) + int(NORMAL_STEP)
+    d = np.clip(np.round(offset / (OFFSET_STEP * grid.cell_size)).astype(np.int64), -64, 64) + 64
+    return ((_flat(grid, cell) * _KEY_NORMAL + steps[:, 0]) * _KEY_NORMAL + steps[:, 1]) * _KEY_NORMAL * _KEY_OFFSET + steps[:, 2] * _KEY_OFFSET + d
+
+
+def tracer_available() -> bool:
+    from .rays import available
+
+    return available()[0]
+
+
+def _piece_visibility(triangles: np.ndarray, grid: Grid, prepared, plane_keys, plane_of_cell, pieces: _Pieces) -> np.ndarray:
+    """Pass 3, plane_visibility (module docstring) as (D * K, 8): from about VISIBILITY_SAMPLES
+    samples of each kept piece, chosen at random over it (each sample with probability
+    VISIBILITY_SAMPLES / the piece's samples, from a fixed hash of its index: the first ones met
+    would all lie on one triangle, at one end of the piece), a shadow ray to each of its dual
+    cell's 8 corner probes (clamped to the grid as the lookup clamps them), leaving the surface on
+    the side the probe lies on; the fraction of free rays. A piece none of whose samples was
+    chosen (unlikely) blocks nothing."""
+    from .rays import CpuRayTracer
+
+    K = PIECES_PER_DUAL_CELL
+    dims = np.asarray(grid.dims)
+    h = grid.cell_size
+    slots = int(np.prod(dual_dims(grid))) * K
+    piece_keys = (pieces.cell * K + pieces.plane) * (1 << K) + pieces.side
+    piece_order = np.argsort(piece_keys)
+    piece_keys = piece_keys[piece_order]
+    piece_slot = (pieces.cell * K + pieces.rank)[piece_order]
+    piece_count = pieces.count[piece_order]
+    free = np.zeros(slots * 8)
+    total = np.zeros(slots * 8)
+    scale = float(np.max(np.abs(np.concatenate([grid.origin, grid.upper])))) + h
+    offset_length = np.float32(scale * 2.0**-16)
+    picks = np.array([[(corner >> a) & 1 for a in range(3)] for corner in range(8)])
+    seen = 0  # samples met so far (their hash's index)
+    with CpuRayTracer(triangles) as tracer:
+        for tri, points in occlusion.sample_points(prepared, SAMPLE_CHUNK):
+            sample, flat, plane, bits, _ = _sample_pieces(prepared, grid, tri, points, plane_keys, plane_of_cell)
+            points, tri = points[sample], tri[sample]
+            key = (flat * K + np.maximum(plane, 0)) * (1 << K) + bits
+            where = np.minimum(np.searchsorted(piece_keys, key), max(len(piece_keys) - 1, 0))
+            found = (plane >= 0) & (piece_keys[where] == key) if len(piece_keys) else np.zeros(len(key), dtype=bool)
+            chance = np.minimum(1.0, VISIBILITY_SAMPLES / np.maximum(piece_count[where], 1.0)) if len(piece_keys) else 0.0
+            index_hash = ((np.arange(len(points), dtype=np.uint64) + np.uint64(seen)) * np.uint64(2654435761)) % np.uint64(1 << 24)
+            seen += len(points)
+            chosen = found & (index_hash.astype(np.float64) < chance * (1 << 24))
+            if not chosen.any():
+                continue
+            sample_slot = piece_slot[where[chosen]]
+            ddims = dual_dims(grid)
+            chosen_flat = flat[chosen]
+            cell = np.stack([chosen_flat % ddims[0], (chosen_flat // ddims[0]) % ddims[1], chosen_flat // (ddims[0] * ddims[1])], axis=1)
+            p = points[chosen].astype(np.float32)
+            normal = _oriented(prepared, tri[chosen]).astype(np.float32)
+            corners = (np.asarray(grid.origin) + (np.minimum(cell[:, None, :] + picks[None], dims - 1) + 0.5) * h).astype(np.float32)
+            side = np.where(np.einsum("sci,si->sc", corners - p[:, None, :], normal) >= 0.0, offset_length, -offset_length)
+            origin = p[:, None, :] + side[..., None] * normal[:, None, :]
+            ray = corners - origin
+            distance = np.sqrt(np.einsum("sci,sci->sc", ray, ray))
+            direction = ray / np.maximum(distance[..., None], np.float32(1e-30))
+            blocked = tracer.occluded(origin.reshape(-1, 3), direction.reshape(-1, 3), distance.reshape(-1) * np.float32(1.0 - 1e-4))
+            index = (sample_slot[:, None] * 8 + np.arange(8)[None]).reshape(-1)
+            free += np.bincount(index, weights=~blocked, minlength=slots * 8)
+            total += np.bincount(index, minlength=slots * 8)
+    return np.divide(free, total, out=np.ones_like(free), where=total > 0).reshape(slots, 8).astype(np.float32)
+
+
+def probe_mask(grid: Grid, occupied: np.ndarray) -> np.ndarray:
+    """The probes at the corners of the occupied dual cells (dz, dy, dx) -> bool (nz, ny, nx):
+    what the lookup reads there (corners clamped to the grid, as lookup.interpolation does)."""
+    nx, ny, nz = grid.dims
+    mask = np.zeros((nz, ny, nx), dtype=bool)
+    dz, dy, dx = occupied.shape
+    for corner in range(8):
+        ox, oy, oz = ((corner >> a) & 1 for a in range(3))
+        zs = np.minimum(np.arange(dz) + oz, nz - 1)
+        ys = np.minimum(np.arange(dy) + oy, ny - 1)
+        xs = np.minimum(np.arange(dx) + ox, nx - 1)
+        mask[np.ix_(zs, ys, xs)] |= occupied
+    return mask
+
+
+def memory_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> dict[str, int]:
+    """Bytes analyse() allocates (memory.py sums the stages), transport 'rays' only. T triangles,
+    C cells, D dual cells, S surface samples (occlusion.sample_count_bound at SAMPLE_EDGE)."""
+    if getattr(settings, "transport", "lpv") != "rays":
+        return {}
+    T = int(len(scene.triangles))
+    C = grid.cell_count
+    D = int(np.prod(dual_dims(grid)))
+    S = occlusion.sample_count_bound(scene.triangles, grid, SAMPLE_EDGE)
+    K = PIECES_PER_DUAL_CELL
+    return {
+        # occlusion.prepare_triangles: float64 vertices, edges, normals and areas.
+        "surface_triangle_setup": 300 * T,
+        # Per sample of a chunk: the point and its 8 shifted copies' cells (float64/int64 3 each,
+        # one at a time), normal, offset, area, flat index, the packed key and np.unique's sort,
+        # the (S, K, 4) planes of its cell and its sides (float64): ~500 B; the visibility pass's
+        # 8 rays per chosen sample (float32 origins, directions, corners: ~300 B per sample).
+        "surface_sample_temporaries": 800 * min(S, SAMPLE_CHUNK),
+        # The plane groups and pieces of every chunk until merged: at most one per sample, a key
+        # and 5 float64 sums; bounded by the samples and by a few groups per dual cell.
+        "plane_groups": 96 * min(S, 16 * D),
+        # The cells' planes (float64 K x 4) while building, and the outputs: occupied dual cells
+        # and the probe mask (bool), the planes, anchors and visibility (float32 K x (4 + 3 + 8))
+        # and the visibility sums (float64 2 x K x 8).
+        "surface_data": D + C + 32 * K * D + 60 * K * D + 128 * K * D,
+    }

@@ -1,0 +1,208 @@
+"""The 'rays' transport against exact answers: an infinite sunlit floor, a floor-wall corner
+against the polygon form factor, sealed boxes on sunlit ground (no light may enter, whatever the
+wall thickness), and bounces in a closed box.
+
+Exact values. A floor of albedo rho under a zenith sun of strength S has the radiance rho S / pi.
+A receiver with unit normal n at x sees a polygon of uniform radiance L with the irradiance
+E = L / 2 * sum_i beta_i (n . g_i) (Lambert's formula: beta_i the angle the polygon's edge i subtends
+at x, g_i the unit normal of the plane through x and that edge), the polygon clipped to the
+receiver's front half-space first. An infinite floor seen from a vertical receiver is a half-plane
+filling half its hemisphere: E = rho S / 2; from an upward receiver on the floor: 0."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from addon.engine import SceneData, Settings, Sun, bake
+from lpv_testing import box, quad
+
+pytest.importorskip("embreex")
+
+ALBEDO, SUN = 0.5, 2.0
+ZENITH = Sun((0.0, 0.0, -1.0), (SUN, SUN, SUN))
+
+
+def polygon_irradiance(points: np.ndarray, normals: np.ndarray, polygon: np.ndarray, radiance: float) -> np.ndarray:
+    """Lambert's polygon formula (module docstring) for each point, the polygon (V, 3) convex and
+    lying in front of every point's surface (the caller clips)."""
+    out = np.zeros(len(points))
+    for k, (x, n) in enumerate(zip(points, normals)):
+        r = polygon - x
+        r /= np.linalg.norm(r, axis=1, keepdims=True)
+        total = 0.0
+        for i in range(len(r)):
+            a, b = r[i], r[(i + 1) % len(r)]
+            cross = np.cross(a, b)
+            length = np.linalg.norm(cross)
+            if length < 1e-15:
+                continue
+            beta = math.atan2(length, float(a @ b))
+            total += beta * float(n @ (cross / length))
+        out[k] = 0.5 * radiance * abs(total)
+    return out
+
+
+def test_polygon_formula_matches_the_square_form_factor():
+    # A square of side a seen from height z above its centre: rho S 4 F(A, A), A = a / (2 z).
+    a, z = 2.0, 0.7
+    big = a / (2 * z)
+    corner = (big / math.sqrt(1 + big * big) * math.atan(big / math.sqrt(1 + big * big))) * 2 / (2 * math.pi)
+    square = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float)
+    e = polygon_irradiance(np.array([[0, 0, z]]), np.array([[0, 0, -1.0]]), square, 1.0)
+    assert e[0] == pytest.approx(math.pi * 4 * corner, rel=1e-9)
+
+
+def infinite_floor() -> SceneData:
+    """A 2 km floor at z = 0: from a 4 m volume at its centre it is a half-space to 0.1%."""
+    tris = quad((-1000, -1000, 0), (2000, 0, 0), (0, 2000, 0))
+    return SceneData(tris, np.full((len(tris), 3), ALBEDO, np.float32), ZENITH)
+
+
+@pytest.mark.parametrize("resolution", [16, 32, 64])
+def test_infinite_floor_does_not_light_itself_and_lights_a_wall_by_half(resolution):
+    bounds = ((-2.0, -2.0, 0.0), (2.0, 2.0, 2.0))
+    vol = bake(infinite_floor(), Settings(transport="rays", resolution=resolution, bounds=bounds, rays=512, backend="cpu"))
+    rng = np.random.default_rng(resolution)
+    on_floor = np.column_stack([rng.uniform(-1.8, 1.8, (50, 2)), np.zeros(50)])
+    up = vol.irradiance(on_floor, np.tile([0.0, 0.0, 1.0], (50, 1)))
+    assert np.max(up) <= 0.01 * ALBEDO * SUN, np.max(up) / (ALBEDO * SUN)
+    # Vertical receivers near the floor (where probes are traced: the floor's dual cells), facing
+    # any horizontal direction.
+    heights = rng.uniform(0.01, 1.4, 50) * vol.grid.cell_size
+    angle = rng.uniform(0, 2 * math.pi, 50)
+    points = np.column_stack([rng.uniform(-1.8, 1.8, (50, 2)), heights])
+    normals = np.column_stack([np.cos(angle), np.sin(angle), np.zeros(50)])
+    side = vol.irradiance(points, normals)
+    np.testing.assert_allclose(side, ALBEDO * SUN / 2, rtol=0.05)
+
+
+def floor_and_wall(resolution: int):
+    """A 4 x 4 m floor (y in [0, 4]) lit from the zenith and an unlit 2 m wall along its y = 0 edge,
+    facing +y: the wall receives the floor's light only."""
+    floor = quad((-2, 0, 0), (4, 0, 0), (0, 4, 0))
+    wall = quad((-2, 0, 0), (0, 0, 2), (4, 0, 0))
+    tris = np.concatenate([floor, wall])
+    scene = SceneData(tris, np.full((len(tris), 3), ALBEDO, np.float32), ZENITH)
+    bounds = ((-2.0, 0.0, 0.0), (2.0, 4.0, 2.0))
+    return scene, bake(scene, Settings(transport="rays", resolution=resolution, bounds=bounds, rays=1024, backend="cpu"))
+
+
+@pytest.mark.parametrize("resolution", [16, 32])
+def test_floor_wall_corner_matches_the_form_factor(resolution):
+    scene, vol = floor_and_wall(resolution)
+    h = vol.grid.cell_size
+    rng = np.random.default_rng(7)
+    # Wall receivers more than a cell above the floor and from the wall's side edges.
+    x = rng.uniform(-2 + h, 2 - h, 40)
+    z = rng.uniform(h, 2 - h, 40)
+    points = np.column_stack([x, np.zeros(40), z])
+    normals = np.tile([0.0, 1.0, 0.0], (40, 1))
+    floor = np.array([[-2, 0, 0], [2, 0, 0], [2, 4, 0], [-2, 4, 0]], float)
+    exact = polygon_irradiance(points, normals, floor, ALBEDO * SUN / math.pi)
+    got = vol.irradiance(points, normals)[:, 0]
+    np.testing.assert_allclose(got, exact, rtol=0.05)
+
+
+def sealed_box(thickness: float):
+    """A closed 2 m box standing on a sunlit 40 m ground, lit by a low sun from the side: single
+    planes (thickness 0) or slabs `thickness` thick. Returns the scene and receivers inside on
+    every inner face and outside on the lit walls."""
+    parts = [quad((-20, -20, 0), (40, 0, 0), (0, 40, 0))]
+    if thickness == 0.0:
+        parts.append(box((-1, -1, 0), (1, 1, 2)))
+    else:
+        t = thickness
+        for lo, hi in (((-1, -1, 0), (1, 1, t)), ((-1, -1, 2 - t), (1, 1, 2)),
+                       ((-1, -1, 0), (-1 + t, 1, 2)), ((1 - t, -1, 0), (1, 1, 2)),
+                       ((-1, -1, 0), (1, -1 + t, 2)), ((-1, 1 - t, 0), (1, 1, 2))):
+            parts.append(box(lo, hi))
+    tris = np.concatenate(parts)
+    scene = SceneData(tris, np.full((len(tris), 3), 0.6, np.float32), Sun((0.6, 0.3, -0.5), (3.0, 3.0, 3.0)))
+    inset = thickness + 1e-3
+    rng = np.random.default_rng(3)
+    inside, inside_n = [], []
+    for axis in range(3):
+        for side in (-1, 1):
+            p = rng.uniform(-0.9, 0.9, (10, 3))
+            p[:, 2] = rng.uniform(0.1, 1.9, 10)
+            p[:, axis] = side * (1 - inset) if axis < 2 else (inset if side < 0 else 2 - inset)
+            n = np.zeros((10, 3))
+            n[:, axis] = -side
+            inside.append(p)
+            inside_n.append(n)
+    outside = np.column_stack([np.full(20, -1.0 - 1e-3), rng.uniform(-0.9, 0.9, 20), rng.uniform(0.1, 1.9, 20)])
+    outside_n = np.tile([-1.0, 0.0, 0.0], (20, 1))
+    return scene, np.concatenate(inside), np.concatenate(inside_n), outside, outside_n
+
+
+@pytest.mark.parametrize("thickness_cells", [0.0, 0.1])
+@pytest.mark.parametrize("resolution", [16, 32])
+def test_sealed_box_stays_dark_inside(thickness_cells, resolution):
+    bounds = ((-1.5, -1.5, 0.0), (1.5, 1.5, 2.5))
+    cell = 3.0 / resolution
+    scene, inside, inside_n, outside, outside_n = sealed_box(thickness_cells * cell)
+    vol = bake(scene, Settings(transport="rays", resolution=resolution, bounds=bounds, rays=64, backend="cpu"))
+    outer = vol.irradiance(outside, outside_n)
+    inner = vol.irradiance(inside, inside_n)
+    assert outer.mean() > 0.3  # the ground lights the outer wall
+    assert inner.max() <= 0.01 * outer.mean(), inner.max() / outer.mean()
+
+
+def test_closed_box_bounces_sum_to_the_geometric_series():
+    """A closed box of albedo rho lit from inside by a sunlit patch: every bounce of the light in
+    the box reflects rho of what it receives, so bounce k carries rho^(k-1) of the first bounce's
+    flux (to the extent the box is closed and uniform): the bounces' light sums to the series."""
+    rho = 0.5
+    walls = box((-1, -1, 0), (1, 1, 2))
+    walls = walls[~np.isclose(walls[:, :, 2], 2.0).all(axis=1)]  # no lid
+    lid = [quad((-1, -1, 2), (2, 0, 0), (0, 0.9, 0)), quad((-1, 0.1, 2), (2, 0, 0), (0, 0.9, 0)),
+           quad((-1, -0.1, 2), (0.9, 0, 0), (0, 0.2, 0)), quad((0.1, -0.1, 2), (0.9, 0, 0), (0, 0.2, 0))]
+    tris = np.concatenate([walls] + lid)
+    scene = SceneData(tris, np.full((len(tris), 3), rho, np.float32), ZENITH)
+    settings = Settings(transport="rays", resolution=16, bounds=((-1, -1, 0), (1, 1, 2)), rays=128, backend="cpu", bounces=4)
+    vol = bake(scene, settings)
+    flux = [sum(b) for b in vol.stats["bounce_flux"]]
+    ratios = [flux[k + 1] / flux[k] for k in range(len(flux) - 1)]
+    # Later bounces lose what escapes through the 0.2 x 0.2 m hole (1% of the box's surface).
+    for r in ratios[1:]:
+        assert r == pytest.approx(rho, rel=0.1), ratios
+
+
+def surface_points(scene: SceneData, bounds, count: int, seed: int = 0):
+    """Random points on the triangles inside `bounds` (area-weighted), a small step off the
+    surface along the winding normal (the sample scenes' triangles face the space they bound)."""
+    rng = np.random.default_rng(seed)
+    v = scene.triangles.astype(np.float64)
+    cross = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    area = 0.5 * np.linalg.norm(cross, axis=1)
+    lo, hi = (np.asarray(b, float) for b in bounds)
+    inside = np.all(v.min(axis=1) >= lo - 1e-6, axis=1) & np.all(v.max(axis=1) <= hi + 1e-6, axis=1) & (area > 0)
+    pick = rng.choice(np.flatnonzero(inside), count, p=area[inside] / area[inside].sum())
+    r1, r2 = rng.random(count), rng.random(count)
+    s = np.sqrt(r1)
+    points = v[pick, 0] * (1 - s)[:, None] + v[pick, 1] * (s * (1 - r2))[:, None] + v[pick, 2] * (s * r2)[:, None]
+    normals = cross[pick] / (2 * area[pick, None])
+    return points, normals
+
+
+@pytest.mark.parametrize("name", ["cornell_open", "window_room", "courtyard"])
+def test_error_falls_with_resolution_on_the_sample_scenes(name):
+    """Against the exact one-bounce irradiance at points on the scene's surfaces (no grid:
+    probes.point_irradiance_cpu, checked above against the polygon formula), the relative RMSE
+    falls at each step 16^3 -> 32^3 -> 64^3 (the classic LPV's rose)."""
+    from addon.engine import probes
+    from sample_scenes import procedural
+
+    sample = procedural.load(name)
+    points, normals = surface_points(sample.scene, sample.bounds, 400)
+    exact = probes.point_irradiance_cpu(sample.scene, points, normals, 2048).astype(np.float64)
+    errors = []
+    for resolution in (16, 32, 64):
+        vol = bake(sample.scene, Settings(transport="rays", resolution=resolution, bounds=sample.bounds, rays=256, backend="cpu"))
+        e = vol.irradiance(points, normals).astype(np.float64)
+        errors.append(math.sqrt(np.mean((e - exact) ** 2)) / math.sqrt(np.mean(exact**2)))
+    print(f"\n{name}: relative RMSE at 16, 32, 64 cells: " + ", ".join(f"{100 * e:.1f}%" for e in errors))
+    assert errors[0] > errors[1] > errors[2], errors
