@@ -18,14 +18,18 @@ import tempfile
 import time
 from pathlib import Path
 
+import bpy
+import numpy as np
+import OpenEXR
+
+from addon.blender import frames, properties
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-import bpy  # noqa: E402
-import numpy as np  # noqa: E402
-import OpenEXR  # noqa: E402
 
-from addon.blender import frames, properties  # noqa: E402
+# A mean pixel below this is a dark view (the camera inside the sealed room): EEVEE's and Cycles'
+# own darkness differ there (EEVEE's shadows let through about 1e-4), and a ratio means nothing.
+DARK = 1e-3
 
 
 def render_mean(scene, engine: str, path: str, samples: int) -> float:
@@ -76,9 +80,13 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as directory:
         for name in names:
             row = measure(name, args.percentage, args.samples, directory)
+            line = (f"{name:14s} transport {row['transport']}, bake {row['bake_s']:.1f} s: mean direct only {row['direct']:.5f}, "
+                    f"EEVEE {row['eevee']:.5f}, Cycles {row['cycles']:.5f}")
+            if max(row["eevee"], row["cycles"]) < DARK:  # a view inside a sealed room: no ratio to take
+                print(line + " (both dark: no ratio)", flush=True)
+                continue
             worst = max(worst, abs(row["ratio"] - 1.0))
-            print(f"{name:14s} transport {row['transport']}, bake {row['bake_s']:.1f} s: mean direct only {row['direct']:.4f}, "
-                  f"EEVEE {row['eevee']:.4f}, Cycles {row['cycles']:.4f}, Cycles / EEVEE {row['ratio']:.4f}", flush=True)
+            print(line + f", Cycles / EEVEE {row['ratio']:.4f}", flush=True)
     print(f"largest |Cycles / EEVEE - 1|: {100 * worst:.2f}%")
     return 0
 

@@ -188,9 +188,13 @@ def empty_volume(levels: list[Grid], message: str, transport: str = "rays") -> L
     for grid in levels:
         if transport == "rays":
             dual = tuple(max(int(n) - 1, 1) for n in grid.shape_zyx)
+            count = visibility.PLANES_PER_DUAL_CELL
+            pieces = visibility.tracer_available()  # the pieces' pages, as visibility.analyse gives them
             volumes.append(LightVolume(grid, np.zeros((3, 9) + grid.shape_zyx, dtype=np.float32),
                                        probe_mask=np.zeros(grid.shape_zyx, dtype=bool), lookup="visible",
-                                       planes=np.zeros((visibility.PLANES_PER_DUAL_CELL, 4) + dual, dtype=np.float32)))
+                                       planes=np.zeros((count, 4) + dual, dtype=np.float32),
+                                       plane_visibility=np.zeros((count, 8) + dual, dtype=np.float32) if pieces else None,
+                                       anchors=np.zeros((count, 3) + dual, dtype=np.float32) if pieces else None))
         else:
             volumes.append(LightVolume.from_intensity(grid, np.zeros((3, 4) + grid.shape_zyx, dtype=np.float32)))
     finest = volumes[0]
@@ -463,11 +467,11 @@ class BakeRun:
         # write_back's sequence logic is by frame number; the job's frame is the scene's frame.
         report = pipeline.finish(self.scene, job, volume)
         self.last_report = report
-        sequence = set(report.get("write_back", {}).get("frames_in_sequence", [job.frame]))
-        if self.keys and not set(self.keys) <= sequence:
-            dropped = sorted(set(self.keys) - sequence)
+        in_sequence = set(report.get("write_back", {}).get("frames_in_sequence", [job.frame]))
+        if self.keys and not set(self.keys) <= in_sequence:
+            dropped = sorted(set(self.keys) - in_sequence)
             self.warnings.append(f"the grid changed: frames {sequence.frame_ranges(dropped)} are no longer in the sequence")
-        self.keys = {f: k for f, k in self.keys.items() if f in sequence}
+        self.keys = {f: k for f, k in self.keys.items() if f in in_sequence}
         self.keys[job.frame] = key
         _store_keys(self.scene, self.keys)
         if self.sequence is not None and not self.sequence.cascaded and self.sequence.sizing is not None:

@@ -75,10 +75,12 @@ def test_quick_sweep_writes_its_reports(tmp_path):
         rows = list(csv.DictReader(handle))
     assert {r["scene"] for r in rows} == {"cornell_open", "window_room", "courtyard"}
     for scene in ("cornell_open", "window_room", "courtyard"):
-        lpv = [r for r in rows if r["scene"] == scene and r["method"] == "lpv"]
+        bakes = [r for r in rows if r["scene"] == scene and r["method"] == "lpv"]
+        rays = [r for r in bakes if r["family"].startswith("rays")]
+        lpv = [r for r in bakes if not r["family"].startswith("rays")]
         cycles = [r for r in rows if r["scene"] == scene and r["method"] == "cycles"]
-        assert len(lpv) == 3 and len(cycles) == 2
-        for r in lpv + cycles:
+        assert len(rays) == 1 and len(lpv) == 3 and len(cycles) == 2
+        for r in bakes + cycles:
             assert math.isfinite(float(r["rrmse"])) and float(r["image_rrmse_no_indirect"]) > 0
         # Two backends, one result: the numpy row measures the same error as the GPU row.
         gpu = next(r for r in lpv if r["family"] == "resolution x iterations")

@@ -54,7 +54,7 @@ def test_bakes_exactly_the_sub_range(blends, tmp_path):
     assert "3 frames: 3 baked, 0 reused" in result.stdout
     names = sorted(os.listdir(out))
     exr = sorted(n for n in names if n.endswith(".exr"))
-    assert exr == sorted(f"lpv_{c}_{f:04d}.exr" for c in "rgb" for f in (3, 4, 5))
+    assert exr == sorted(f"lpv_{kind}_{f:04d}.exr" for kind in ("probes", "planes") for f in (3, 4, 5))  # the rays transport's
     vdb = sorted(n for n in names if n.endswith(".vdb"))
     assert [n[-8:-4] for n in vdb] == ["0003", "0004", "0005"]
     assert blends["animated"].read_bytes() == before  # nothing saved by default
@@ -66,7 +66,7 @@ def test_save_keeps_the_bake_in_the_file(blends, tmp_path):
     path.write_bytes(blends["animated"].read_bytes())
     result = cli("bake", path, "--frames", "2", "--save", *SMALL)  # default output: //lpv/
     assert result.returncode == 0, result.stderr
-    assert sorted(n for n in os.listdir(tmp_path / "lpv") if n.endswith(".exr")) == [f"lpv_{c}_0002.exr" for c in "bgr"]
+    assert sorted(n for n in os.listdir(tmp_path / "lpv") if n.endswith(".exr")) == ["lpv_planes_0002.exr", "lpv_probes_0002.exr"]
     bpy.ops.wm.open_mainfile(filepath=str(path))
     try:
         assert [int(f) for f in bpy.data.node_groups["LPV Indirect"]["lpv_frames"]] == [2]

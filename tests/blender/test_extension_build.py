@@ -203,8 +203,10 @@ if not hasattr(bpy.types, "LPV_OT_bake"):
 scene = bpy.context.scene
 scene.lpv.output_dir = sys.argv[2]
 scene.lpv.resolution, scene.lpv.iterations, scene.lpv.rsm_size = 12, 8, 128
+scene.lpv.probe_budget, scene.lpv.rays_auto, scene.lpv.rays = 3000, False, 32  # a small rays bake
 result = bpy.ops.lpv.bake()
 moderngl = sys.modules.get("moderngl")
+embreex = sys.modules.get("embreex")
 print("REPORT " + json.dumps({
     "result": sorted(result),
     "node_groups": [g.name for g in bpy.data.node_groups],
@@ -212,6 +214,8 @@ print("REPORT " + json.dumps({
     "objects": sorted(o.name for o in bpy.data.objects),
     "backend": json.loads(scene.lpv.last_report)["backend"],
     "moderngl": moderngl.__file__ if moderngl else None,
+    "embreex": embreex.__file__ if embreex else None,
+    "transport": json.loads(scene.lpv.last_report).get("transport"),
 }))
 """
 
@@ -222,7 +226,10 @@ def test_installed_extension_bakes_a_sample_scene(user_folder, tmp_path):
     report = run_blender(BAKE_SCRIPT, folder, str(blend), str(tmp_path / "lpv") + "/")
     assert report["result"] == ["FINISHED"]
     assert "LPV Indirect" in report["node_groups"] and "LPV Volume" in report["objects"]
-    assert {"LPV Radiance R", "LPV Radiance G", "LPV Radiance B"} <= set(report["images"])
+    assert {"LPV Probes", "LPV Planes"} <= set(report["images"])  # the rays transport's probes and surfaces
+    assert report["transport"] == "rays"
+    if report["backend"] == "cpu":  # the rays were traced by the Embree the zip brought
+        assert Path(report["embreex"]).is_relative_to(folder / WHEEL_SITE_PACKAGES)
     assert list((tmp_path / "lpv").glob("*.exr")) and list((tmp_path / "lpv").glob("*.vdb"))
     if report["backend"] == "gpu":  # the GPU backend ran on the moderngl the zip brought
         assert Path(report["moderngl"]).is_relative_to(folder / WHEEL_SITE_PACKAGES)

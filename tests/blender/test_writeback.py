@@ -226,7 +226,9 @@ def test_exr_files_load_as_rgba_float_images(scene, kind):
     if kind == "visible":
         np.testing.assert_array_equal(mask, volume.probe_mask)
         assert not mask.all()
-        np.testing.assert_allclose(atlas.planes_from_image(pixels["planes"], planes), volume.planes, rtol=1e-6, atol=1e-7)
+        read_planes, read_visibility, read_anchors = atlas.planes_from_image(pixels["planes"], planes, volume.planes.shape[0])
+        for got, wanted in ((read_planes, volume.planes), (read_visibility, volume.plane_visibility), (read_anchors, volume.anchors)):
+            np.testing.assert_allclose(got, wanted, rtol=1e-6, atol=1e-7)
     else:
         assert mask.all()
 

@@ -28,12 +28,13 @@ from typing import Optional, Sequence
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 SCENES = ("cornell_open", "window_room", "courtyard", "plane_room", "sealed_room", "atrium")
+QUICK_SCENES = SCENES[:3]  # --quick's: the tool's every path on small scenes (CI time)
 
 
 def parse(argv):
     parser = argparse.ArgumentParser(prog="python -m tools.accuracy", description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="a few points on tiny references (what CI runs)")
-    parser.add_argument("--scenes", default=",".join(SCENES), help="comma-separated sample scene names")
+    parser.add_argument("--scenes", help="comma-separated sample scene names (default: all six; with --quick the first three)")
     parser.add_argument("--output", type=Path, default=REPO_ROOT / "docs" / "accuracy")
     parser.add_argument("--cache", type=Path, default=REPO_ROOT / "out" / "accuracy_cache",
                         help="where references are cached (keyed by a hash of the .blend and the render settings)")
@@ -81,7 +82,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 def scene_names(args) -> list[str]:
     """The --scenes list, each checked to be a sample scene."""
-    scenes = [s for s in args.scenes.split(",") if s]
+    scenes = [s for s in (args.scenes or ",".join(QUICK_SCENES if args.quick else SCENES)).split(",") if s]
     unknown = [s for s in scenes if not (REPO_ROOT / "sample_scenes" / f"{s}.blend").exists()]
     if unknown:
         raise ValueError(f"no sample scene named {', '.join(unknown)}")

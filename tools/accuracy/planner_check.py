@@ -2,7 +2,7 @@
 
 The engine issue's test: "the planner's bake reaches the error of a fixed maximum-quality bake
 (within 1 percentage point of relative RMSE) in a fraction of its time". The fixed bake is the
-Final preset (settings.PRESETS['final']: 16 cells, 32 steps, a 1024^2 shadow map, occlusion on,
+'lpv' transport's Final (LPV_FINAL: 16 cells, 32 steps, a 1024^2 shadow map, occlusion on,
 one bounce) over the scene's own bounds (its "LPV Bounds" empty; finer grids measured worse,
 docs/accuracy/accuracy.md). The Cycles references hold ONE diffuse bounce, so the planner rows that
 are compared bake one bounce too. Rows per scene:
@@ -13,7 +13,7 @@ are compared bake one bounce too. Rows per scene:
   held to the 1-point target;
 - planner, own bounds: settings.PLANNED, bounces 1, the bounds decided by the planner (rule 'lit'):
   its grid is not the scene's, so its error differs for that reason too;
-- planner, bounces auto: settings.PLANNED as the add-on bakes it, for information only (the bounces
+- planner, bounces auto: settings.PLANNED with bounces 'auto', for information only (the bounces
   it adds and their flux); its error against a one-bounce reference is not a fair comparison;
 - diagnosis: the planner over the scene's bounds with one of its decisions replaced by Final's
   (shadow map 1024^2; occlusion on; every one of 32 steps), then two of them, and Final with the
@@ -39,8 +39,14 @@ import numpy as np
 
 from addon.engine import SceneData, Settings, bake
 from addon.engine.bake import STAGES
-from addon.engine.settings import PLANNED, PRESETS
+from addon.engine.settings import PLANNED
 from tools.accuracy.sweep import Row, ScenePixels
+
+# What this check measures is the 'lpv' transport's planner (shadow map, occlusion, iterations): its
+# Final (the classic scheme's best fixed bake measured) and the planner's settings on that transport.
+# The 'rays' transport's presets are measured by presets.py.
+LPV_FINAL = {"transport": "lpv", "resolution": 16, "iterations": 32, "rsm_size": 1024}
+LPV_PLANNED = {**PLANNED, "transport": "lpv", "probe_budget": None}
 
 TARGET_PP = 1.0  # the issue's "within 1 percentage point of relative RMSE"
 FAMILY_MAIN, FAMILY_DIAGNOSIS, FAMILY_NUMPY = "planner check", "diagnosis", "numpy backend"
@@ -56,11 +62,11 @@ class Variant:
 
 
 def final_settings(bounds, backend: str) -> Settings:
-    return Settings(**PRESETS["final"], occlusion=True, bounds=bounds, backend=backend)
+    return Settings(**LPV_FINAL, occlusion=True, bounds=bounds, backend=backend)
 
 
 def planner_settings(bounds, backend: str, **overrides) -> Settings:
-    values = {**PLANNED, "bounds": bounds, "bounces": 1, "backend": backend}
+    values = {**LPV_PLANNED, "bounds": bounds, "bounces": 1, "backend": backend}
     values.update(overrides)
     return Settings(**values)
 
@@ -69,16 +75,16 @@ def variants(bounds, backend: str = "gpu", numpy_rows: Optional[bool] = None, fo
     """The rows of one scene (module docstring); numpy rows where the main backend is not numpy
     (numpy_rows=None) or as asked; with `focus_planes` (the camera's frustum) a row of the
     planner's own bounds limited to the camera, as the add-on's Limit to Camera bakes."""
-    final_iterations = PRESETS["final"]["iterations"]
-    final_rsm = PRESETS["final"]["rsm_size"]
+    final_iterations = LPV_FINAL["iterations"]
+    final_rsm = LPV_FINAL["rsm_size"]
     out = [
         Variant("final", FAMILY_MAIN, "final (fixed): 16 cells, 32 it, RSM 1024², occlusion, scene bounds",
                 final_settings(bounds, backend)),
         Variant("planner", FAMILY_MAIN, "planner, scene bounds, 1 bounce", planner_settings(bounds, backend)),
         Variant("planner_own_bounds", FAMILY_MAIN, "planner, its own bounds ('lit'), 1 bounce",
                 planner_settings(None, backend)),
-        Variant("planner_bounces_auto", FAMILY_MAIN, "planner as the add-on bakes it (own bounds, bounces auto)",
-                Settings(**{**PLANNED, "backend": backend}), one_bounce=False),
+        Variant("planner_bounces_auto", FAMILY_MAIN, "planner, its own bounds, bounces auto",
+                Settings(**{**LPV_PLANNED, "bounces": "auto", "backend": backend}), one_bounce=False),
         Variant("planner_rsm_final", FAMILY_DIAGNOSIS, f"planner, scene bounds, RSM {final_rsm}² (Final's)",
                 planner_settings(bounds, backend, rsm_size=final_rsm)),
         Variant("planner_occlusion_on", FAMILY_DIAGNOSIS, "planner, scene bounds, occlusion on (Final's)",
@@ -93,7 +99,7 @@ def variants(bounds, backend: str = "gpu", numpy_rows: Optional[bool] = None, fo
         Variant("planner_rsm_steps", FAMILY_DIAGNOSIS, f"planner, scene bounds, RSM {final_rsm}² and all {final_iterations} steps",
                 planner_settings(bounds, backend, rsm_size=final_rsm, converge_fraction=0.0, iterations=final_iterations)),
         Variant("final_planner_bounds", FAMILY_DIAGNOSIS, "final, the planner's bounds ('lit')",
-                Settings(**PRESETS["final"], occlusion=True, bounds=None, bounds_rule="lit", backend=backend)),
+                Settings(**LPV_FINAL, occlusion=True, bounds=None, bounds_rule="lit", backend=backend)),
     ]
     if focus_planes is not None:
         out.append(Variant("planner_own_bounds_camera", FAMILY_DIAGNOSIS,

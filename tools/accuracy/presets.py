@@ -3,7 +3,8 @@ the classic 'lpv' transport's Final, against the Cycles references of tools.accu
 sample scene (its default: the six of tools.accuracy SCENES, three of which no setting was
 chosen on). One line per scene and setting: relative RMSE of the indirect light (and with the
 reference's own noise taken out), bias, shaded-image error next to the image without indirect
-light, bake seconds (engine stages, numpy/Embree backend). Writes the rows to --output as JSON.
+light, bake seconds (engine stages, numpy/Embree backend). Writes the rows to --output as JSON
+and a table beside it (presets.md).
 
     .venv/bin/python -m tools.accuracy.presets [--scenes a,b] [--output docs/accuracy/presets.json]
 """
@@ -21,12 +22,11 @@ from sample_scenes import procedural
 
 from . import metrics
 from .__main__ import SCENES
+from .planner_check import LPV_FINAL
 from .reference import cached_reference
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
-# The classic scheme's Final as it was before the rays transport (its measured best fixed bake).
-CLASSIC_FINAL = {"transport": "lpv", "resolution": 16, "iterations": 32, "rsm_size": 1024}
 
 
 def rows_for(name: str, width: int, height: int, samples: int, cache: Path, backend: str) -> list[dict]:
@@ -34,12 +34,12 @@ def rows_for(name: str, width: int, height: int, samples: int, cache: Path, back
     reference = cached_reference(REPO_ROOT / "sample_scenes" / f"{name}.blend", width, height, samples, cache)
     m = reference.surface
     rows = []
-    for label, preset in [*((p, PRESETS[p]) for p in ("preview", "balanced", "final")), ("classic final", CLASSIC_FINAL)]:
+    for label, preset in [*((p, PRESETS[p]) for p in ("preview", "balanced", "final")), ("classic final", LPV_FINAL)]:
         volume = bake(sample.scene, Settings(bounds=sample.bounds, backend=backend, bounces=1, **preset))
         estimate = volume.irradiance(reference.position[m], reference.normal[m])
         result = metrics.compare(estimate, reference.indirect_irradiance[m], reference.direct_irradiance[m],
                                  reference.diffuse_color[m], reference.indirect_noise_irradiance[m])
-        rows.append({"scene": name, "setting": label, "transport": preset["transport"], "seconds": volume.stats["seconds"],
+        rows.append({"scene": name, "setting": label, "transport": preset["transport"], "seconds": volume.stats["seconds"]["total"],
                      "rrmse": result.rrmse, "rrmse_noise_corrected": result.rrmse_noise_corrected, "bias": result.bias,
                      "image_rrmse": result.image_rrmse, "image_rrmse_no_indirect": result.image_rrmse_no_indirect,
                      "mean_estimate": result.mean_estimate, "mean_reference": result.mean_reference})
@@ -65,7 +65,23 @@ def main(argv=None) -> int:
         rows += rows_for(name, args.width, args.height, args.samples, args.cache, args.backend)
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps(rows, indent=1))
+    args.output.with_suffix(".md").write_text(table(rows))
     return 0
+
+
+def table(rows: list[dict]) -> str:
+    lines = ["# The presets against Cycles", "",
+             "`python -m tools.accuracy.presets` (rows: [presets.json](presets.json)); one bounce against one-bounce Cycles "
+             "(240x180, 2 x 1024 samples), surface pixels of the camera's view; bake seconds of the engine's stages on 2 CPU "
+             "cores (Embree for the rays, numpy for the classic LPV). The sealed room's exact answer is 0: its row gives the "
+             "mean irradiance inside (W/m^2) against the reference's (Cycles' own noise).", "",
+             "| scene | setting | bake s | rel. RMSE | noise out | bias | image error | no indirect | mean bake / ref (W/m^2) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['scene']} | {r['setting']} | {r['seconds']:.1f} | {100 * r['rrmse']:.1f}% | "
+                     f"{100 * r['rrmse_noise_corrected']:.1f}% | {100 * r['bias']:+.1f}% | {100 * r['image_rrmse']:.1f}% | "
+                     f"{100 * r['image_rrmse_no_indirect']:.1f}% | {r['mean_estimate']:.4g} / {r['mean_reference']:.4g} |")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

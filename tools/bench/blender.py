@@ -370,7 +370,8 @@ def bench_writeback(grids, repeats: int) -> list[dict]:
 # --- 3. preview latency -----------------------------------------------------------------------
 
 PREVIEW_STAGES = ("depsgraph", "signature", "extract", "bake", "write-back")
-ENGINE_STAGES = ("rsm", "inject", "occlusion", "propagate")
+# The engine stages the preview's step reports, by transport (bake.py's stage names).
+ENGINE_STAGES = {"lpv": ("rsm", "inject", "occlusion", "propagate"), "rays": ("surfaces", "gather")}
 
 
 def sun_object(scene) -> bpy.types.Object:
@@ -399,7 +400,7 @@ def preview_run(scene, sun, overrides: dict, geometry_cache) -> dict:
     preview._write_back(scene, job, volume, "1/1")  # _collect
     seconds["write-back"] = time.perf_counter() - start
     seconds["total"] = sum(seconds[s] for s in PREVIEW_STAGES)
-    engine = {stage: volume.stats["seconds"][stage] for stage in ENGINE_STAGES}
+    engine = {stage: volume.stats["seconds"].get(stage, 0.0) for stage in ENGINE_STAGES[volume.stats.get("transport", "lpv")]}
     return {"seconds": seconds, "engine_seconds": engine, "backend": volume.stats["backend"],
             "triangles": job.extraction.triangle_count, "dims": list(volume.grid.dims)}
 
@@ -431,26 +432,31 @@ def bench_preview(scenes, backends, preview_settings: dict, repeats: int) -> tup
                 sun = sun_object(scene)
                 sun.rotation_mode = "XYZ"  # the samples keep a quaternion
                 geometry_cache = preview._GeometryCache()
+                rays = scene.lpv.transport == "rays"
                 for backend in backends:
-                    for iterations in preview_settings["iterations"]:
-                        # The first refinement step, which bakes preview.PREVIEW_BOUNCES bounce.
-                        overrides = {"resolution": preview_settings["resolution"], "iterations": iterations,
-                                     "rsm_size": preview_settings["rsm_size"], "backend": backend,
-                                     "bounces": preview.PREVIEW_BOUNCES}
+                    for iterations in preview_settings["iterations"][:1] if rays else preview_settings["iterations"]:
+                        # The first refinement step, which bakes preview.PREVIEW_BOUNCES bounce: the live
+                        # preview's own for the rays transport, the given sizes for the lpv one.
+                        overrides = ({**preview.refinement_steps(scene.lpv)[0], "backend": backend} if rays else
+                                     {"resolution": preview_settings["resolution"], "iterations": iterations,
+                                      "rsm_size": preview_settings["rsm_size"], "backend": backend,
+                                      "bounces": preview.PREVIEW_BOUNCES})
+                        label = (f"probes {overrides['probe_budget']} rays {overrides['rays']}" if rays else
+                                 f"it {iterations:<3} rsm {overrides['rsm_size']}")
                         preview_run(scene, sun, overrides, geometry_cache)  # warm-up: shaders, first writes
                         runs = [preview_run(scene, sun, overrides, geometry_cache) for _ in range(repeats)]
                         result = {
                             "scene": name, "backend": backend, "device_backend": runs[-1]["backend"], **overrides,
                             "triangles": runs[-1]["triangles"], "dims": runs[-1]["dims"], "runs": runs,
                             "median_ms": {s: median(r["seconds"][s] for r in runs) * MS for s in (*PREVIEW_STAGES, "total")},
-                            "median_engine_ms": {s: median(r["engine_seconds"][s] for r in runs) * MS for s in ENGINE_STAGES},
+                            "median_engine_ms": {s: median(r["engine_seconds"][s] for r in runs) * MS for s in runs[0]["engine_seconds"]},
                         }
                         results.append(result)
                         m, e = result["median_ms"], result["median_engine_ms"]
                         dims = "x".join(map(str, result["dims"]))
-                        print(f"preview  {name:<13} {backend:<4} {dims:>9} it {iterations:<3} rsm {overrides['rsm_size']}: "
+                        print(f"preview  {name:<13} {backend:<4} {dims:>9} {label}: "
                               + ", ".join(f"{s} {m[s]:.1f}" for s in PREVIEW_STAGES)
-                              + " (" + ", ".join(f"{s} {e[s]:.1f}" for s in ENGINE_STAGES) + f") ms; total {m['total']:.1f} ms",
+                              + " (" + ", ".join(f"{s} {v:.1f}" for s, v in e.items()) + f") ms; total {m['total']:.1f} ms",
                               flush=True)
             finally:
                 addon.unregister()
@@ -482,7 +488,8 @@ def print_summary(report: dict) -> None:
         print("preview (ms)        backend  it   " + "  ".join(f"{s:>10}" for s in (*PREVIEW_STAGES, "total")))
         for r in report["preview"]:
             m = r["median_ms"]
-            print(f"  {r['scene']:<17} {r['backend']:<8} {r['iterations']:<4} " + "  ".join(f"{m[s]:>10.1f}" for s in (*PREVIEW_STAGES, "total")))
+            steps = r.get("iterations", r.get("rays", ""))  # lpv: iterations; rays: rays per probe
+            print(f"  {r['scene']:<17} {r['backend']:<8} {steps:<4} " + "  ".join(f"{m[s]:>10.1f}" for s in (*PREVIEW_STAGES, "total")))
 
 
 def writeback_growth(results: list[dict]) -> Optional[float]:
