@@ -234,8 +234,9 @@ def test_exr_files_load_as_rgba_float_images(scene, kind):
 
     group = bpy.data.node_groups[writeback.NODE_GROUP_NAME]
     textures = [n for n in group.nodes if n.bl_idname == "ShaderNodeTexImage"]
-    # 8 corner probes x the pages of the bands that hold light (4: band 0-1; 9: band 0-2), and the planes.
-    assert len(textures) == (8 * 4 if kind == "offset" else 8 * 9 + 4)
+    # 8 corner probes x the pages of the bands that hold light (4: band 0-1; 9: band 0-2), and the
+    # surfaces' pages (4 planes, 4 anchors, 2 x 4 visibility).
+    assert len(textures) == TEXTURES_PER_LEVEL[kind]
     for node in textures:
         assert node.interpolation == "Closest" and node.extension == "EXTEND"
         assert node.image_user.use_auto_refresh
@@ -737,7 +738,8 @@ def _our_images() -> list[str]:
 
 
 KINDS_OF_IMAGES = {"offset": ("probes",), "visible": ("probes", "planes")}
-TEXTURES_PER_LEVEL = {"offset": 8 * 4, "visible": 8 * 9 + 4}  # 8 corners x the pages of the bands with light, + the planes
+# 8 corners x the pages of the bands with light, + the planes, the pieces' anchors and visibility (4 K pages, K = 4)
+TEXTURES_PER_LEVEL = {"offset": 8 * 4, "visible": 8 * 9 + 4 * 4}
 
 
 def _level_image_names(count: int, kind: str = "offset") -> list[str]:
