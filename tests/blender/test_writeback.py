@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from mathutils import Vector  # ships with bpy
 
-from addon.blender import frames, marks, nodegroup, properties, writeback
+from addon.blender import frames, marks, nodegroup, nodelookup, properties, writeback
 from addon.engine import LightVolume, lookup, planner, sh, visibility
 from addon.engine.grid import Grid, make_grid
 from addon.formats import atlas, exr, frame_files, vdb
@@ -562,13 +562,13 @@ FAILURES = [
     (3, "visible", writeback, "write_exr", 6),  # level 2's planes image, the last one
     (2, "visible", writeback, "write_levels_file", 1),
     (2, "visible", writeback, "load_image", 3),  # level 1's probes image
-    (3, "offset", nodegroup, "_level_irradiance", 3),  # level 2's sub-tree of the node group
-    (3, "visible", nodegroup, "_visibility_factors", 2),  # level 1's visibility weights
+    (3, "offset", nodegroup, "level_irradiance", 3),  # level 2's sub-tree of the node group
+    (3, "visible", nodelookup, "_visibility_factors", 2),  # level 1's visibility weights
     (3, "offset", nodegroup, "_cascade_weight", 2),  # level 1's blend weight
     (2, "visible", writeback, "insert_into_material", 2),
     (3, "offset", writeback, "load_volume_data", 1),
 ]
-GROUP_BUILDING = {"_level_irradiance", "_cascade_weight", "_visibility_factors"}  # not called when the group is kept
+GROUP_BUILDING = {"level_irradiance", "_cascade_weight", "_visibility_factors"}  # not called when the group is kept
 
 
 @pytest.mark.parametrize("levels, kind, module, failing, call", FAILURES, ids=[f"{n}-{k}-levels-{f}-{c}" for n, k, _, f, c in FAILURES])
