@@ -33,7 +33,8 @@ def irradiance_scale(grid: Grid) -> float:
 
 
 def interpolate(volume: np.ndarray, grid: Grid, positions: np.ndarray) -> np.ndarray:
-    """Trilinear interpolation of (3, 4, nz, ny, nx) between cell centres -> (N, 3, 4)."""
+    """Trilinear interpolation of (..., nz, ny, nx) between cell centres (clamped to the edge
+    cells) -> (N, ...): (3, 4, ...) intensity gives (N, 3, 4), (3, 9, ...) radiance (N, 3, 9)."""
     h = grid.cell_size
     dims = np.asarray(grid.dims)
     u = (positions - np.asarray(grid.origin)) / h - 0.5
@@ -41,15 +42,16 @@ def interpolate(volume: np.ndarray, grid: Grid, positions: np.ndarray) -> np.nda
     i0 = np.minimum(np.floor(u).astype(np.int64), np.maximum(dims - 2, 0))
     f = u - i0
     i1 = np.minimum(i0 + 1, dims - 1)
-    flat = volume.reshape(12, -1)
-    out = np.zeros((len(positions), 12))
+    channels = volume.shape[:-3]
+    flat = volume.reshape(int(np.prod(channels)), -1)
+    out = np.zeros((len(positions), flat.shape[0]))
     nx, ny = int(dims[0]), int(dims[1])
     for corner in range(8):
         pick = [(corner >> a) & 1 for a in range(3)]
         idx = [np.where(pick[a], i1[:, a], i0[:, a]) for a in range(3)]
         w = np.prod([np.where(pick[a], f[:, a], 1.0 - f[:, a]) for a in range(3)], axis=0)
         out += w[:, None] * flat[:, idx[0] + nx * (idx[1] + ny * idx[2])].T
-    return out.reshape(-1, 3, 4)
+    return out.reshape((-1,) + channels)
 
 
 def cascade_faces(grid: Grid, outer: Grid) -> list[tuple[int, int]]:
@@ -243,21 +245,8 @@ def offset_irradiance_cpu(radiance_sh: np.ndarray, grid: Grid, points, normals) 
     """The classic lookup on incident radiance SH9: trilinear between cell centres at the point
     moved half a cell along its normal, E = sum_lm A_l L_lm Y_lm(n), clamped at 0."""
     p, n = _check_points(points, normals)
-    flat = radiance_sh.reshape(27, -1)
-    h = grid.cell_size
-    dims = np.asarray(grid.dims)
-    u = np.clip((p + 0.5 * h * n - np.asarray(grid.origin)) / h - 0.5, 0.0, dims - 1)
-    i0 = np.minimum(np.floor(u).astype(np.int64), np.maximum(dims - 2, 0))
-    f = u - i0
-    i1 = np.minimum(i0 + 1, dims - 1)
-    coefficients = np.zeros((len(p), 27))
-    nx, ny = int(dims[0]), int(dims[1])
-    for corner in range(8):
-        pick = [(corner >> a) & 1 for a in range(3)]
-        idx = [np.where(pick[a], i1[:, a], i0[:, a]) for a in range(3)]
-        w = np.prod([np.where(pick[a], f[:, a], 1.0 - f[:, a]) for a in range(3)], axis=0)
-        coefficients += w[:, None] * flat[:, idx[0] + nx * (idx[1] + ny * idx[2])].T
-    e = np.einsum("ncj,nj->nc", coefficients.reshape(-1, 3, 9), sh.irradiance_basis(n))
+    coefficients = interpolate(radiance_sh, grid, p + 0.5 * grid.cell_size * n)  # (N, 3, 9)
+    e = np.einsum("ncj,nj->nc", coefficients, sh.irradiance_basis(n))
     e[~np.any(n != 0.0, axis=1)] = 0.0
     return np.maximum(e, 0.0).astype(np.float32)
 

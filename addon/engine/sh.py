@@ -81,16 +81,7 @@ def eval_band01(directions: np.ndarray) -> np.ndarray:
 
 def eval_band02(directions: np.ndarray) -> np.ndarray:
     """Basis values [Y00, Y2-2, Y2-1, Y20, Y21, Y22] at unit directions (..., 3) -> (..., 6)."""
-    w = np.asarray(directions, dtype=np.float64)
-    x, y, z = w[..., 0], w[..., 1], w[..., 2]
-    out = np.empty(w.shape[:-1] + (6,), dtype=np.float64)
-    out[..., 0] = Y00
-    out[..., 1] = Y2_XY * x * y
-    out[..., 2] = Y2_XY * y * z
-    out[..., 3] = Y2_ZZ * (3.0 * z * z - 1.0)
-    out[..., 4] = Y2_XY * x * z
-    out[..., 5] = Y2_XX_YY * (x * x - y * y)
-    return out
+    return eval_band2(directions)[..., [0, 4, 5, 6, 7, 8]]
 
 
 # --- band 0-2 radiance and irradiance (the rays transport's probes) -------------------------------
