@@ -351,12 +351,33 @@ def _max_relative_error(rendered: np.ndarray, expected: np.ndarray) -> float:
     return float(np.max(np.abs(rendered - expected) / np.maximum(expected, 1e-6)))
 
 
+# The renders' pixel filter is 0.01 pixel wide (blender_testing.render_to_array). Cycles takes one
+# sample at the pixel centre; EEVEE averages 16 over the filter, up to half its width from the
+# centre: 0.375 mm here.
+FOOTPRINTS = {"CYCLES": 0.0, "BLENDER_EEVEE": 0.005 * CAMERA_WIDTH / RESOLUTION}
+
+
+def _footprint_errors(light, rendered: np.ndarray, points: np.ndarray, normals: np.ndarray, footprint: float) -> np.ndarray:
+    """Each pixel's relative distance from the range of the engine's light (`light(points,
+    normals)`) over the footprint the render averages: the centre and 24 points on the surface
+    within `footprint` of it. Where the field is smooth the range is the centre's value to 1e-3;
+    where a 'visible' lookup switches surface pieces (an anchors' boundary) it spans both sides,
+    and a render that averages its samples over the footprint (EEVEE) lies between them."""
+    unit = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    offsets = np.random.default_rng(7).uniform(-footprint, footprint, size=(24, len(points), 3))
+    offsets -= np.sum(offsets * unit, axis=2, keepdims=True) * unit  # along the surface, not off it
+    centre = light(points, normals).astype(np.float64)
+    around = np.stack([centre] + [light(points + o, normals) for o in offsets])
+    outside = np.maximum(around.min(axis=0) - rendered, rendered - around.max(axis=0)).clip(min=0.0)
+    return np.max(outside / np.maximum(centre, 1e-6), axis=1)
+
+
 @pytest.mark.parametrize("engine", ["CYCLES", "BLENDER_EEVEE"])
 @pytest.mark.parametrize("kind", ["offset", "visible"])
 def test_node_group_irradiance_matches_engine(scene, tmp_path, engine, kind):
     """The node group computes lookup.volume_irradiance_cpu: the 'offset' lookup of an 'lpv'
     volume and the 'visible' lookup (mask, back-face ramp, the dual cells' planes) of a 'rays'
-    one, within 2% at every pixel centre."""
+    one, within 2% at every pixel (of the engine's light over its footprint)."""
     volume = VOLUME_KINDS[kind](scale=0.8)
     scene.lpv.intensity = 1.25
     writeback.write_back(scene, volume, 1, [])
@@ -371,7 +392,8 @@ def test_node_group_irradiance_matches_engine(scene, tmp_path, engine, kind):
         assert _max_relative_error(1.25 * plain.irradiance(points, normals), expected) > 0.2
         planes_only = dataclasses.replace(volume, plane_visibility=None, anchors=None)  # and the pieces change it too
         print(f"\npieces change the light by up to {_max_relative_error(1.25 * planes_only.irradiance(points, normals), expected):.2f}")
-    error = _max_relative_error(rendered[pixels[:, 0], pixels[:, 1]], expected)
+    error = float(_footprint_errors(lambda p, n: 1.25 * volume.irradiance(p, n), rendered[pixels[:, 0], pixels[:, 1]],
+                                    points, normals, FOOTPRINTS[engine]).max())
     print(f"\n{engine} {kind}: {len(points)} points, max relative error {error:.2e}, render {seconds:.2f} s, {len(group.nodes)} nodes")
     assert error < RENDER_TOLERANCE
     # Outside the planes the camera sees the black background.
@@ -682,7 +704,9 @@ def _weights_from_every_face(grid: Grid, points: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.parametrize("engine", ["CYCLES", "BLENDER_EEVEE"])
-@pytest.mark.parametrize("kind, count", [("offset", 2), ("offset", 3), ("visible", 3)])
+# 'visible' levels come from the rays transport, which bakes at most 2 (cascade_layout.MAX_RAYS_CASCADES:
+# EEVEE cannot compile the node group of 3).
+@pytest.mark.parametrize("kind, count", [("offset", 2), ("offset", 3), ("visible", 2)])
 def test_cascaded_node_group_irradiance_matches_engine(scene, tmp_path, engine, kind, count):
     """The node group blends the levels as LightVolume.irradiance does, at points inside each finer
     level, in its blend band and outside it (three levels: level 1 shares level 0's floor, so that
@@ -700,6 +724,7 @@ def test_cascaded_node_group_irradiance_matches_engine(scene, tmp_path, engine, 
     points, normals, pixels, _ = shading_points()
     expected = 1.25 * volume.irradiance(points, normals).astype(np.float64)
     got = rendered[pixels[:, 0], pixels[:, 1]]
+    errors = _footprint_errors(lambda p, n: 1.25 * volume.irradiance(p, n), got, points, normals, FOOTPRINTS[engine])
     # The blend shows: the finest level alone is far from the blended light.
     assert _max_relative_error(1.25 * finest_only(volume).irradiance(points, normals).astype(np.float64), expected) > 0.2
     lines = []
@@ -710,8 +735,8 @@ def test_cascaded_node_group_irradiance_matches_engine(scene, tmp_path, engine, 
             regions["by the shared floor"] = _weights_from_every_face(level.grid, points) < weight - 0.05
         for region, where in regions.items():
             assert where.sum() >= 3, f"level {k}: only {where.sum()} points {region}"
-            lines.append(f"level {k} {region} ({where.sum()} points): {_max_relative_error(got[where], expected[where]):.2e}")
-    error = _max_relative_error(got, expected)
+            lines.append(f"level {k} {region} ({where.sum()} points): {errors[where].max():.2e}")
+    error = float(errors.max())
     print(f"\n{engine}, {count} {kind} levels: {len(points)} points, max relative error {error:.2e}, render {seconds:.2f} s, "
           f"{len(group.nodes)} nodes; " + "; ".join(lines))
     assert error < RENDER_TOLERANCE
@@ -807,12 +832,13 @@ def _frames_scene(scene):
     return floor, block
 
 
-@pytest.mark.parametrize("transport", ["rays", "lpv"])
-def test_frames_read_back_a_cascaded_frame_with_every_level(scene, monkeypatch, transport):
+# The rays transport bakes at most 2 levels (cascade_layout.MAX_RAYS_CASCADES), the LPV 3.
+@pytest.mark.parametrize("transport, count", [("rays", 2), ("lpv", 3)])
+def test_frames_read_back_a_cascaded_frame_with_every_level(scene, monkeypatch, transport, count):
     """frames.py reuses a frame with the same key from its files: every level (from the frame's
     sidecar) comes back as it was written (radiance SH, probe mask, planes, lookup), and a frame
     missing one level's file is not on disk. The engine is replaced by one that returns light on
-    the three levels the planner decides, of the lookup the transport gives."""
+    the levels the planner decides, of the lookup the transport gives."""
     _frames_scene(scene)
     scene.lpv.transport = transport
     kind = "visible" if transport == "rays" else "offset"
@@ -820,7 +846,7 @@ def test_frames_read_back_a_cascaded_frame_with_every_level(scene, monkeypatch, 
 
     def cascaded_engine(job, progress=None, should_cancel=None):
         grids = job.layout.levels if job.layout is not None else planner.volume_layout(job.extraction.scene, job.settings).levels
-        assert len(grids) == 3
+        assert len(grids) == count
         volume = volume_on(grids, seed=len(baked), kind=kind)
         baked.append(volume)
         future = concurrent.futures.Future()
@@ -828,15 +854,15 @@ def test_frames_read_back_a_cascaded_frame_with_every_level(scene, monkeypatch, 
         return future
 
     monkeypatch.setattr(frames.pipeline, "run_engine", cascaded_engine)
-    three = {"cascades": 3}
-    first = frames.bake_frames(scene, [1], three)
-    assert [e["action"] for e in first["frames"]] == ["baked"] and first["write_back"]["levels"] == 3
-    later = frames.bake_frames(scene, [2], three)  # a later call: frame 2 is read back from frame 1's files
+    levels = {"cascades": count}
+    first = frames.bake_frames(scene, [1], levels)
+    assert [e["action"] for e in first["frames"]] == ["baked"] and first["write_back"]["levels"] == count
+    later = frames.bake_frames(scene, [2], levels)  # a later call: frame 2 is read back from frame 1's files
     assert [(e["action"], e.get("from_frame")) for e in later["frames"]] == [("reused", 1)] and len(baked) == 1
-    assert later["write_back"]["levels"] == 3
+    assert later["write_back"]["levels"] == count
     directory = writeback.output_directory(scene)
     one, two = frame_files.frame_levels(directory, 1), frame_files.frame_levels(directory, 2)
-    assert len(one) == len(two) == 3
+    assert len(one) == len(two) == count
     for a, b in zip(one, two):
         assert nodegroup.same_grid(a.grid, b.grid) and a.lookup == b.lookup == kind
         for name in ("radiance_sh", "probe_mask", "planes"):
@@ -844,10 +870,10 @@ def test_frames_read_back_a_cascaded_frame_with_every_level(scene, monkeypatch, 
             assert (x is None) == (y is None) and (x is None or np.array_equal(x, y)), name
 
     # The read-back volume itself: every level bit for bit.
-    run = frames.BakeRun(scene, [2], three)
+    run = frames.BakeRun(scene, [2], levels)
     job = run._prepare_frame(2)
     back = run._read_back(1, job)
-    assert len(back.levels) == 3 and len(back.stats["levels"]) == 3 and back.report.transport == transport
+    assert len(back.levels) == count and len(back.stats["levels"]) == count and back.report.transport == transport
     for read, written in zip(back.levels, baked[0].levels):
         assert nodegroup.same_grid(read.grid, written.grid) and read.lookup == written.lookup == kind
         np.testing.assert_array_equal(read.radiance_sh, written.radiance_sh)
@@ -861,14 +887,14 @@ def test_frames_read_back_a_cascaded_frame_with_every_level(scene, monkeypatch, 
     # Files on other grids than the settings bake (another resolution, or one level), or of the
     # other transport's lookup, are not taken.
     other_transport = "lpv" if transport == "rays" else "rays"
-    for other in ({"resolution": 10}, {"cascades": 1}, {"cascades": 2}, {"transport": other_transport}):
+    for other in ({"resolution": 10}, *({"cascades": c} for c in range(1, count)), {"transport": other_transport}):
         assert run._read_back(1, dataclasses.replace(job, settings=dataclasses.replace(job.settings, **other))) is None
 
-    assert frames.bake_frames(scene, [1, 2], three)["summary"] == "2 frames: 0 baked, 0 reused, 2 already up to date"
+    assert frames.bake_frames(scene, [1, 2], levels)["summary"] == "2 frames: 0 baked, 0 reused, 2 already up to date"
     # Without one level's file the frame is not on disk: it is written again (from frame 2).
-    missing = one[2].paths["planes" if kind == "visible" else "probes"]
+    missing = one[-1].paths["planes" if kind == "visible" else "probes"]
     os.remove(missing)
     assert run._files_exist(2) and not run._files_exist(1)
-    again = frames.bake_frames(scene, [1], three)
+    again = frames.bake_frames(scene, [1], levels)
     assert [(e["action"], e.get("from_frame")) for e in again["frames"]] == [("reused", 2)] and len(baked) == 1
     assert os.path.isfile(missing) and run._files_exist(1)
