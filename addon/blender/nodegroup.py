@@ -60,10 +60,11 @@ import numpy as np
 from ..engine import lookup
 from ..engine.grid import Grid
 from .marks import MARKER, PENDING_SUFFIX
-from .nodebuild import NodeBuilder, SequenceFrames
+from .nodebuild import NodeBuilder, SequenceFrames, all_nodes, parts_of, remove_tree
 from .nodelookup import GroupLevel, Shared, level_irradiance, level_tag
 
-__all__ = ["GroupLevel", "SequenceFrames", "build_node_group", "group_frames", "group_grids", "group_levels", "group_signature",
+__all__ = ["GroupLevel", "SequenceFrames", "all_nodes", "build_node_group", "parts_of", "remove_tree",
+           "group_frames", "group_grids", "group_levels", "group_signature",
            "same_grid", "same_grids", "same_sequence", "sequence_bands"]
 
 # The distance, in cells, that a face which does not count for the weight reads as: far beyond the
@@ -102,7 +103,7 @@ def build_node_group(name: str, levels: list[GroupLevel], frames: SequenceFrames
     try:
         _fill_node_group(tree, levels, frames, intensity)
     except BaseException:
-        bpy.data.node_groups.remove(tree)
+        remove_tree(tree)
         raise
     return tree
 

@@ -179,8 +179,10 @@ class _ProbeReader:
         self.slices = {k: (self.build.vector_math("MULTIPLY_ADD", splat, (1e-30,) * 3, uv, label=f"{self.tag}Probe Z{k} UV After"), offset)
                        for k, (uv, offset) in self.slices.items()}
 
-    def page(self, j: int) -> dict:
-        build, layout = self.build, self.layout
+    def page(self, j: int, build: Optional[NodeBuilder] = None) -> dict:
+        """Page j's texture nodes, made by `build` (a part of the level's tree; its own builder
+        by default)."""
+        build, layout = build or self.build, self.layout
         pu, pv = layout.page_offset(j)
         textures = {}
         for corner in _corners(self.source.grid):
@@ -247,11 +249,17 @@ def _accumulate(build: NodeBuilder, tag: str, shared: Shared, total, j: int, coe
 def _irradiance(build: NodeBuilder, tag: str, shared: Shared, source: GroupLevel, reader: _ProbeReader, factors: dict,
                 first: Optional[dict] = None):
     """E = sum_j A_j Y_j(n) L_j, each page blended (_blend) and added as soon as it is read;
-    `first`: page 0's texture nodes when they were read already."""
+    `first`: page 0's texture nodes when they were read already (in `build`'s tree). Every other
+    page is a nested group of its own (nodebuild: a tree costs the square of its nodes to build)."""
     total = None
     for j in range(source.pages):
-        textures = first if j == 0 and first is not None else reader.page(j)
-        total = _accumulate(build, tag, shared, total, j, _blend(build, f"{tag}Page {j}", source.grid, textures, factors))
+        if j == 0 and first is not None:
+            total = _accumulate(build, tag, shared, total, j, _blend(build, f"{tag}Page {j}", source.grid, first, factors))
+            continue
+        part = build.subgroup(f"{tag}Page {j}")
+        textures = reader.page(j, part)
+        total = _accumulate(part, tag, shared, total, j, _blend(part, f"{tag}Page {j}", source.grid, textures, factors))
+        total = part.finish({"Irradiance": total})["Irradiance"]
     return total
 
 
@@ -490,12 +498,17 @@ def _visible_level(build: NodeBuilder, tag: str, source: GroupLevel, shared: Sha
     centre_offset = tuple(o + (1.0 if n > 1 else 0.5) * h for o, n in zip(grid.origin, grid.dims))
     moved = build.vector_math("SUBTRACT", shared.position, centre_offset, label=f"{tag}From Origin")
     offset = build.vector_math("MULTIPLY_ADD", i0, (-h, -h, -h), moved, label=f"{tag}From Dual Centre")
-    planes = _plane_textures(build, tag, source, i0, cell_z, frames) if source.planes else {}
+    # The planes' reads and tests are a nested group (nodebuild), with a visibility per corner out.
+    part = build.subgroup(f"{tag}Visibility")
+    planes = _plane_textures(part, tag, source, i0, cell_z, frames) if source.planes else {}
     offset_xyz = None
     if planes:  # each component as a vector (x, x, x): a float into a vector socket is a conversion node for Cycles
-        offset_xyz = [build.combine(c, c, c, f"{tag}From Dual Centre {'XYZ'[axis]}")
-                      for axis, c in enumerate(build.separate(offset, f"{tag}From Dual Centre XYZ")[:3])]
-    visibility = _visibility_factors(build, tag, source, shared, planes, offset, offset_xyz)
+        offset_xyz = [part.combine(c, c, c, f"{tag}From Dual Centre {'XYZ'[axis]}")
+                      for axis, c in enumerate(part.separate(offset, f"{tag}From Dual Centre XYZ")[:3])]
+    factors = _visibility_factors(part, tag, source, shared, planes, offset, offset_xyz)
+    names = {corner: "Corner " + "".join(map(str, corner)) for corner in factors}
+    outputs = part.finish({names[corner]: value for corner, value in factors.items()})
+    visibility = {corner: outputs[names[corner]] for corner in factors}
     first = reader.page(0)  # page 0's alpha is the probe mask; read after the visibility, which needs many values at once
     masks = {corner: first[corner].outputs["Alpha"] for corner in first}
     weights = {corner: build.math("MULTIPLY", masks[corner], visibility[corner], label=f"{tag}Masked {''.join(map(str, corner))}")
@@ -517,9 +530,12 @@ def _visible_level(build: NodeBuilder, tag: str, source: GroupLevel, shared: Sha
 
 
 def level_irradiance(build: NodeBuilder, level: int, source: GroupLevel, shared: Shared, frames: SequenceFrames):
-    """The irradiance sub-tree of one level: lookup.volume_irradiance_cpu for its lookup."""
+    """The irradiance sub-tree of one level: lookup.volume_irradiance_cpu for its lookup, as a
+    nested group ("Level k"; its pages and visibility nested in it) whose output is returned."""
     if source.lookup not in LOOKUPS:
         raise ValueError(f"unknown lookup {source.lookup!r}")
     make = _visible_level if source.lookup == "visible" else _offset_level
-    return make(build, level_tag(level), source, shared, frames)
+    tag = level_tag(level)
+    part = build.subgroup(f"Level {level}")
+    return part.finish({"Irradiance": make(part, tag, source, shared, frames)})["Irradiance"]
 

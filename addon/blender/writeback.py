@@ -52,7 +52,17 @@ from ..formats.staging import StagedFiles
 from ..formats.vdb import write_vdb
 from .marks import MARKER, PENDING_SUFFIX, is_ours
 from .materials import insert_into_material, materials_of, remove_from_material
-from .nodegroup import GroupLevel, SequenceFrames, build_node_group, group_frames, group_signature, same_sequence, sequence_bands
+from .nodegroup import (
+    GroupLevel,
+    SequenceFrames,
+    build_node_group,
+    group_frames,
+    group_signature,
+    parts_of,
+    remove_tree,
+    same_sequence,
+    sequence_bands,
+)
 
 NODE_GROUP_NAME = "LPV Indirect"
 VOLUME_OBJECT_NAME = "LPV Volume"
@@ -266,7 +276,7 @@ def write_back(scene, volume, frame: int, object_names: list[str], write_volume:
             group = old_group
         else:
             group = build_node_group(NODE_GROUP_NAME + PENDING_SUFFIX, group_levels, frames, intensity)
-            undo.push(lambda: bpy.data.node_groups.remove(group))
+            undo.push(lambda: remove_tree(group))
             group["lpv_frames"] = frames_baked
             group["lpv_signature"] = signature
 
@@ -309,7 +319,10 @@ def write_back(scene, volume, frame: int, object_names: list[str], write_volume:
             displaced_data = volume_object.data if volume_object.data is not volume_data else None
             _replace(displaced_data, volume_data, VOLUME_OBJECT_NAME, bpy.data.volumes)
         if not reuse_group:
+            old_parts = parts_of(old_group)  # the old group's nested groups go with it
             _replace(old_group, group, NODE_GROUP_NAME, bpy.data.node_groups)
+            for part in old_parts:
+                bpy.data.node_groups.remove(part)
         final_names = set()
         for k, by_kind in enumerate(images):  # a kept group's image nodes follow the remap
             for kind, image in by_kind.items():

@@ -101,3 +101,16 @@ def snapshot(directory=None, scene=None) -> dict:
         state["last_report"] = scene.lpv.last_report
         state["frame"] = (scene.frame_current, scene.frame_subframe)
     return state
+
+
+def top_level_node_groups() -> list[str]:
+    """The names of the node groups that are not parts nested in another (nodebuild.subgroup), in
+    bpy.data's order; asserts that every nested part belongs to one of them (none is left
+    behind by a group that was removed)."""
+    from addon.blender import nodebuild
+
+    tops = [g for g in bpy.data.node_groups if not g.get(nodebuild.PART_OF)]
+    owned = {p.as_pointer() for t in tops for p in nodebuild.parts_of(t)}
+    orphans = [g.name for g in bpy.data.node_groups if g.get(nodebuild.PART_OF) and g.as_pointer() not in owned]
+    assert not orphans, f"nested node groups without their group: {orphans}"
+    return [g.name for g in tops]

@@ -22,7 +22,7 @@ import addon
 from addon.blender import extract, frames, marks, panels, pipeline, writeback
 from addon.engine import BakeCancelled
 from addon.formats import frame_files
-from blender_testing import snapshot
+from blender_testing import snapshot, top_level_node_groups
 from lpv_testing import ROOT
 
 SMALL = {"resolution": 8, "iterations": 3, "rsm_size": 64}
@@ -459,7 +459,7 @@ def test_three_bakes_leave_one_of_everything(room):
     for iterations in (2, 3, 4):
         room.lpv.iterations = iterations  # a real re-bake each time
         assert bpy.ops.lpv.bake() == {"FINISHED"}
-    assert [g.name for g in bpy.data.node_groups] == [writeback.NODE_GROUP_NAME]
+    assert top_level_node_groups() == [writeback.NODE_GROUP_NAME]
     assert [i.name for i in bpy.data.images] == [writeback.IMAGE_NAMES["probes"]]  # the 'lpv' transport's levels have no planes
     assert [o.name for o in bpy.data.objects if o.type == "VOLUME"] == [writeback.VOLUME_OBJECT_NAME]
     assert [v.name for v in bpy.data.volumes] == [writeback.VOLUME_OBJECT_NAME]

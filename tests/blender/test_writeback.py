@@ -19,9 +19,10 @@ from mathutils import Vector  # ships with bpy
 
 from addon.blender import frames, marks, nodegroup, nodelookup, properties, writeback
 from addon.engine import LightVolume, lookup, planner, sh, visibility
+from addon.engine.cascade_layout import MAX_RAYS_CASCADES
 from addon.engine.grid import Grid, make_grid
 from addon.formats import atlas, exr, frame_files, vdb
-from blender_testing import render_to_array, snapshot
+from blender_testing import render_to_array, snapshot, top_level_node_groups
 from lpv_testing import ROOT
 
 # nx != ny != nz, several z slices, an origin off the integers.
@@ -233,7 +234,7 @@ def test_exr_files_load_as_rgba_float_images(scene, kind):
         assert mask.all()
 
     group = bpy.data.node_groups[writeback.NODE_GROUP_NAME]
-    textures = [n for n in group.nodes if n.bl_idname == "ShaderNodeTexImage"]
+    textures = [n for n in nodegroup.all_nodes(group) if n.bl_idname == "ShaderNodeTexImage"]
     # 8 corner probes x the pages of the bands that hold light (4: band 0-1; 9: band 0-2), and the
     # surfaces' pages (4 planes, 4 anchors, 2 x 4 visibility).
     assert len(textures) == TEXTURES_PER_LEVEL[kind]
@@ -246,8 +247,10 @@ def test_exr_files_load_as_rgba_float_images(scene, kind):
 
 def _evaluated_file_frame(scene, frame: int, node: str = "Probe 000 Page 0") -> int:
     scene.frame_set(frame)
-    group = bpy.data.node_groups[writeback.NODE_GROUP_NAME].evaluated_get(bpy.context.evaluated_depsgraph_get())
-    return group.nodes[marks.NODE_PREFIX + node].image_user.frame_current
+    group = bpy.data.node_groups[writeback.NODE_GROUP_NAME]
+    tree = next(t for t in [group, *nodegroup.parts_of(group)] if marks.NODE_PREFIX + node in t.nodes)  # the part that holds the node
+    evaluated = tree.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    return evaluated.nodes[marks.NODE_PREFIX + node].image_user.frame_current
 
 
 def test_image_sequence_follows_frames(scene):
@@ -394,7 +397,7 @@ def test_node_group_irradiance_matches_engine(scene, tmp_path, engine, kind):
         print(f"\npieces change the light by up to {_max_relative_error(1.25 * planes_only.irradiance(points, normals), expected):.2f}")
     error = float(_footprint_errors(lambda p, n: 1.25 * volume.irradiance(p, n), rendered[pixels[:, 0], pixels[:, 1]],
                                     points, normals, FOOTPRINTS[engine]).max())
-    print(f"\n{engine} {kind}: {len(points)} points, max relative error {error:.2e}, render {seconds:.2f} s, {len(group.nodes)} nodes")
+    print(f"\n{engine} {kind}: {len(points)} points, max relative error {error:.2e}, render {seconds:.2f} s, {len(nodegroup.all_nodes(group))} nodes")
     assert error < RENDER_TOLERANCE
     # Outside the planes the camera sees the black background.
     assert np.all(rendered[:, 0] == 0.0)
@@ -410,7 +413,7 @@ def test_a_rebake_on_the_same_grid_keeps_the_node_group_and_shows_the_new_light(
     second = writeback.write_back(scene, second_volume, 1, [])
     assert second["node_group_reused"] is True
     assert bpy.data.node_groups[writeback.NODE_GROUP_NAME].as_pointer() == group.as_pointer()
-    assert len([g for g in bpy.data.node_groups if marks.is_ours(g)]) == 1
+    assert top_level_node_groups() == [writeback.NODE_GROUP_NAME]
     material = _emission_material("Irradiance Only", group)
     build_render_scene(scene, lambda index: material)
     rendered, _ = render_to_array(scene, "CYCLES", str(tmp_path / "render.exr"))
@@ -544,7 +547,7 @@ def test_insertion_and_clear_restore_everything(scene):
     writeback.write_back(scene, smooth_volume(seed=1), 1, names)
     writeback.write_back(scene, smooth_volume(seed=2), 2, names)
     assert {m: _inserted_nodes(bpy.data.materials[m]) for m in report["materials"]} == once
-    assert [g.name for g in bpy.data.node_groups] == [writeback.NODE_GROUP_NAME]
+    assert top_level_node_groups() == [writeback.NODE_GROUP_NAME]
     assert [i.name for i in bpy.data.images] == [writeback.IMAGE_NAMES["probes"]]  # an 'offset' volume has no planes
     assert [v.name for v in bpy.data.volumes] == [writeback.VOLUME_OBJECT_NAME]
 
@@ -574,23 +577,24 @@ def _fail_on_call(monkeypatch, module, name: str, call: int):
 
 # (levels of the failing write-back and their lookup, the module and function that fails, on which
 # call). Cascaded volumes fail in a coarser level's images, its sidecar entry, its image datablock
-# and its part of the node group.
+# and its part of the node group. 'visible' levels come from the rays transport: at most
+# MAX_LEVELS['visible'] of them (cascade_layout.MAX_RAYS_CASCADES).
 FAILURES = [
     (1, "offset", writeback, "insert_into_material", 2),
     (1, "visible", writeback, "load_volume_data", 1),
     (1, "offset", writeback, "write_vdb", 1),
     (2, "offset", writeback, "write_exr", 2),  # level 1's probes image
-    (2, "visible", writeback, "write_exr", 4),  # level 1's planes image
-    (3, "visible", writeback, "write_exr", 6),  # level 2's planes image, the last one
+    (2, "visible", writeback, "write_exr", 4),  # level 1's planes image, the last one
     (2, "visible", writeback, "write_levels_file", 1),
     (2, "visible", writeback, "load_image", 3),  # level 1's probes image
     (3, "offset", nodegroup, "level_irradiance", 3),  # level 2's sub-tree of the node group
-    (3, "visible", nodelookup, "_visibility_factors", 2),  # level 1's visibility weights
+    (2, "visible", nodelookup, "_visibility_factors", 2),  # level 1's visibility weights
     (3, "offset", nodegroup, "_cascade_weight", 2),  # level 1's blend weight
     (2, "visible", writeback, "insert_into_material", 2),
     (3, "offset", writeback, "load_volume_data", 1),
 ]
 GROUP_BUILDING = {"level_irradiance", "_cascade_weight", "_visibility_factors"}  # not called when the group is kept
+MAX_LEVELS = {"offset": 3, "visible": MAX_RAYS_CASCADES}
 
 
 @pytest.mark.parametrize("levels, kind, module, failing, call", FAILURES, ids=[f"{n}-{k}-levels-{f}-{c}" for n, k, _, f, c in FAILURES])
@@ -600,7 +604,8 @@ def test_failure_leaves_everything_as_it_was(scene, monkeypatch, levels, kind, m
     datablock as it was."""
     names = insertion_scene()
     directory = writeback.output_directory(scene)
-    other = (3 if levels == 1 else 1, "visible" if kind == "offset" else "offset")
+    other_kind = "visible" if kind == "offset" else "offset"
+    other = (MAX_LEVELS[other_kind] if levels == 1 else 1, other_kind)
     for earlier in (None, (levels, kind), other):
         if earlier is not None:  # bake for real, then fail a re-bake of the same frame
             writeback.write_back(scene, volume_with_levels(earlier[0], kind=earlier[1]), 1, names)
@@ -738,7 +743,7 @@ def test_cascaded_node_group_irradiance_matches_engine(scene, tmp_path, engine, 
             lines.append(f"level {k} {region} ({where.sum()} points): {errors[where].max():.2e}")
     error = float(errors.max())
     print(f"\n{engine}, {count} {kind} levels: {len(points)} points, max relative error {error:.2e}, render {seconds:.2f} s, "
-          f"{len(group.nodes)} nodes; " + "; ".join(lines))
+          f"{len(nodegroup.all_nodes(group))} nodes; " + "; ".join(lines))
     assert error < RENDER_TOLERANCE
     assert np.all(rendered[:, 0] == 0.0)
 
@@ -782,17 +787,17 @@ def test_levels_replace_cleanly_and_clear_removes_every_level(scene):
     for frame in (1, 2):
         assert writeback.write_back(scene, volume_with_levels(1, seed=frame), frame, names)["frames_in_sequence"][-1] == frame
     inserted = {m: _inserted_nodes(bpy.data.materials[m]) for m in ("Plain", "Textured", "Mixed")}
-    steps = ((2, 2, "offset", [2]), (2, 3, "offset", [2, 3]), (3, 3, "visible", [3]), (3, 4, "visible", [3, 4]),
-             (3, 4, "offset", [4]), (1, 4, "visible", [4]), (3, 4, "visible", [4]))
+    steps = ((2, 2, "offset", [2]), (2, 3, "offset", [2, 3]), (2, 3, "visible", [3]), (2, 4, "visible", [3, 4]),
+             (3, 4, "offset", [4]), (1, 4, "visible", [4]), (2, 4, "visible", [4]))
     for count, frame, kind, sequence in steps:
         report = writeback.write_back(scene, volume_with_levels(count, seed=frame, kind=kind), frame, names)
         assert (report["levels"], report["frames_in_sequence"], report["node_group_reused"]) == (count, sequence, False)
         assert report["images"] == [writeback.image_name(i, k) for k in range(count) for i in KINDS_OF_IMAGES[kind]]
         assert report["lookups"] == [kind] * count
-        assert [g.name for g in bpy.data.node_groups] == [writeback.NODE_GROUP_NAME]
+        assert top_level_node_groups() == [writeback.NODE_GROUP_NAME]
         group = bpy.data.node_groups[writeback.NODE_GROUP_NAME]
         assert sorted(i.name for i in bpy.data.images) == _our_images() == _level_image_names(count, kind)
-        textures = [n for n in group.nodes if n.bl_idname == "ShaderNodeTexImage"]
+        textures = [n for n in nodegroup.all_nodes(group) if n.bl_idname == "ShaderNodeTexImage"]
         assert len(textures) == TEXTURES_PER_LEVEL[kind] * count
         assert sorted({n.image.name for n in textures}) == _level_image_names(count, kind)
         assert group["lpv_level_count"] == count and len(nodegroup.group_grids(group)) == count
@@ -810,10 +815,10 @@ def test_levels_replace_cleanly_and_clear_removes_every_level(scene):
         if sequence == [2, 3]:  # every level's images follow the sequence
             assert [_evaluated_file_frame(scene, f, "L1 Probe 110 Page 1") for f in (2, 3, 9)] == [2, 3, 3]
         if sequence == [3, 4]:
-            assert [_evaluated_file_frame(scene, f, "L2 Plane 3") for f in (3, 4, 9)] == [3, 4, 4]
+            assert [_evaluated_file_frame(scene, f, "L1 Plane 3") for f in (3, 4, 9)] == [3, 4, 4]
     assert {m: _inserted_nodes(bpy.data.materials[m]) for m in inserted} == inserted
     cleared = writeback.clear(scene)
-    assert sorted(cleared["images"]) == _level_image_names(3, "visible")
+    assert sorted(cleared["images"]) == _level_image_names(2, "visible")
     assert snapshot() == before
     assert not [i for i in bpy.data.images if marks.is_ours(i) or i.name.startswith("LPV")]
 
