@@ -141,7 +141,7 @@ def analyse(triangles: np.ndarray, grid: Grid) -> SurfaceData:
     anchors[pieces.cell, pieces.rank] = pieces.anchor
     visibility = None
     if tracer_available():
-        visibility = _piece_visibility(triangles, grid, prepared, plane_keys, plane_of_cell, pieces)
+        visibility = _piece_visibility(triangles, grid, pieces)
         visibility = np.ascontiguousarray(visibility.reshape(ddims[2], ddims[1], ddims[0], K, 8).transpose(3, 4, 0, 1, 2))
     return SurfaceData(probe_mask(grid, occupied.reshape(ddims[::-1])),
                        np.ascontiguousarray(planes.reshape(ddims[2], ddims[1], ddims[0], K, 4).transpose(3, 4, 0, 1, 2)),
@@ -208,12 +208,18 @@ class _Pieces:
     anchor: np.ndarray  # (P, 3) mean of its samples from the dual cell's centre
     count: np.ndarray  # (P,) its samples
     dropped: int
+    # The samples chosen for its traced visibility (_piece_visibility), per chosen sample: its
+    # piece's key, its point (metres) and its triangle's oriented normal.
+    chosen_key: np.ndarray  # (M,)
+    chosen_point: np.ndarray  # (M, 3)
+    chosen_normal: np.ndarray  # (M, 3)
 
 
 def _sample_pieces(prepared, grid: Grid, tri, points, plane_keys, plane_of_cell):
     """Per placement of the samples (_placements): its sample, its flat dual cell, the index of
     its plane in the cell (-1: not a kept plane), its side bits against the cell's other planes
-    (bit k: clearly on the positive side of plane k) and its position from the cell's centre."""
+    (bit k: clearly on the positive side of plane k), its position from the cell's centre and its
+    triangle's oriented normal."""
     unique, plane_index = plane_keys
     h = grid.cell_size
     sample, cell = _placements(grid, points)
@@ -230,16 +236,31 @@ def _sample_pieces(prepared, grid: Grid, tri, points, plane_keys, plane_of_cell)
     positive = used & (side_of > SIDE_MARGIN * h)
     positive[np.arange(len(plane)), np.maximum(plane, 0)] = False  # a piece's own plane sets no bit
     bits = (positive * (1 << np.arange(PIECES_PER_DUAL_CELL))[None]).sum(axis=1)
-    return sample, flat, plane, bits, centred
+    return sample, flat, plane, bits, centred, normal
+
+
+def _sample_hash(index: np.ndarray) -> np.ndarray:
+    """A fixed uniform 64-bit hash of sample indices (splitmix64's finaliser): which samples a
+    piece keeps for its visibility, a uniform choice that does not favour the first triangles met
+    (they would all lie at one end of the piece)."""
+    x = index.astype(np.uint64) + np.uint64(0x9E3779B97F4A7C15)
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return x ^ (x >> np.uint64(31))
 
 
 def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell) -> _Pieces:
     """Pass 2: the kept planes' samples split into pieces by side bits; each cell's largest
-    PIECES_PER_DUAL_CELL pieces (by area), with their anchors."""
+    PIECES_PER_DUAL_CELL pieces (by area), with their anchors and about VISIBILITY_SAMPLES samples
+    of each (chosen by _sample_hash) that its traced visibility is measured from."""
     K = PIECES_PER_DUAL_CELL
     keys, areas, sums, counts = [], [], [], []
+    picked = {"key": [], "point": [], "normal": []}
+    seen = 0  # placements met so far: each one's global index, for its hash
     for tri, points in occlusion.sample_points(prepared, SAMPLE_CHUNK):
-        sample, flat, plane, bits, centred = _sample_pieces(prepared, grid, tri, points, plane_keys, plane_of_cell)
+        sample, flat, plane, bits, centred, normal = _sample_pieces(prepared, grid, tri, points, plane_keys, plane_of_cell)
+        placement_hash = _sample_hash(np.arange(seen, seen + len(sample), dtype=np.uint64))
+        seen += len(sample)
         ok = plane >= 0
         key = (flat[ok] * K + plane[ok]) * (1 << K) + bits[ok]
         area = (prepared.area / prepared.subdivisions**2)[tri[sample]][ok]
@@ -249,6 +270,13 @@ def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell) -> _Pieces:
         areas.append(np.bincount(inverse, weights=area))
         sums.append(np.stack([np.bincount(inverse, weights=area * centred[ok, a]) for a in range(3)], axis=1))
         counts.append(np.bincount(inverse))
+        # Each sample with the chance VISIBILITY_SAMPLES / its piece's samples in the chunk, by
+        # its hash (a piece split over two chunks gets about that many from each part).
+        chance = np.minimum(1.0, VISIBILITY_SAMPLES / counts[-1][inverse])
+        chosen = np.flatnonzero((placement_hash[ok] >> np.uint64(11)).astype(np.float64) < chance * 2.0**53)
+        picked["key"].append(key[chosen])
+        picked["point"].append(points[sample][ok][chosen])
+        picked["normal"].append(normal[ok][chosen])
     unique, inverse = np.unique(np.concatenate(keys), return_inverse=True)
     inverse = inverse.reshape(-1)
     area = np.bincount(inverse, weights=np.concatenate(areas))
@@ -260,8 +288,11 @@ def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell) -> _Pieces:
     rank = np.arange(len(order)) - np.maximum.accumulate(np.where(first, np.arange(len(order)), 0))
     keep = rank < K
     kept = order[keep]
+    chosen_key = np.concatenate(picked["key"])
+    of_kept = np.flatnonzero(np.isin(chosen_key, unique[kept]))  # samples of the kept pieces only
     return _Pieces(cell[kept], rank[keep], (unique[kept] >> K) % K, unique[kept] % (1 << K), anchor[kept], count[kept],
-                   int(np.count_nonzero(~keep)))
+                   int(np.count_nonzero(~keep)), chosen_key[of_kept], np.concatenate(picked["point"])[of_kept],
+                   np.concatenate(picked["normal"])[of_kept])
 
 
 # Group keys packed into one int64: the dual cell, the normal's three steps (|n| NORMAL_STEP at most:
@@ -284,60 +315,46 @@ def tracer_available() -> bool:
     return available()[0]
 
 
-def _piece_visibility(triangles: np.ndarray, grid: Grid, prepared, plane_keys, plane_of_cell, pieces: _Pieces) -> np.ndarray:
-    """Pass 3, plane_visibility (module docstring) as (D * K, 8): from about VISIBILITY_SAMPLES
-    samples of each kept piece, chosen at random over it (each sample with probability
-    VISIBILITY_SAMPLES / the piece's samples, from a fixed hash of its index: the first ones met
-    would all lie on one triangle, at one end of the piece), a shadow ray to each of its dual
-    cell's 8 corner probes (clamped to the grid as the lookup clamps them), leaving the surface on
-    the side the probe lies on; the fraction of free rays. A piece none of whose samples was
-    chosen (unlikely) blocks nothing."""
+def _piece_visibility(triangles: np.ndarray, grid: Grid, pieces: _Pieces) -> np.ndarray:
+    """Pass 3, plane_visibility (module docstring) as (D * K, 8): from the samples each kept
+    piece chose in pass 2 (about VISIBILITY_SAMPLES), a shadow ray to each of
+    its dual cell's 8 corner probes (clamped to the grid as the lookup clamps them), leaving the
+    surface on the side the probe lies on; the fraction of free rays. A piece none of whose
+    samples was chosen (unlikely) blocks nothing."""
     from .rays import CpuRayTracer
 
     K = PIECES_PER_DUAL_CELL
     dims = np.asarray(grid.dims)
+    ddims = dual_dims(grid)
     h = grid.cell_size
-    slots = int(np.prod(dual_dims(grid))) * K
+    slots = int(np.prod(ddims)) * K
     piece_keys = (pieces.cell * K + pieces.plane) * (1 << K) + pieces.side
     piece_order = np.argsort(piece_keys)
     piece_keys = piece_keys[piece_order]
     piece_slot = (pieces.cell * K + pieces.rank)[piece_order]
-    piece_count = pieces.count[piece_order]
-    free = np.zeros(slots * 8)
-    total = np.zeros(slots * 8)
+    if len(pieces.chosen_key) == 0:
+        return np.ones((slots, 8), dtype=np.float32)
+    sample_slot = piece_slot[np.searchsorted(piece_keys, pieces.chosen_key)]
+    chosen_flat = pieces.chosen_key // (K << K)
+    cell = np.stack([chosen_flat % ddims[0], (chosen_flat // ddims[0]) % ddims[1], chosen_flat // (ddims[0] * ddims[1])], axis=1)
     scale = float(np.max(np.abs(np.concatenate([grid.origin, grid.upper])))) + h
     offset_length = np.float32(scale * 2.0**-16)
     picks = np.array([[(corner >> a) & 1 for a in range(3)] for corner in range(8)])
-    seen = 0  # samples met so far (their hash's index)
+    p = pieces.chosen_point.astype(np.float32)
+    normal = pieces.chosen_normal.astype(np.float32)
+    corners = (np.asarray(grid.origin) + (np.minimum(cell[:, None, :] + picks[None], dims - 1) + 0.5) * h).astype(np.float32)
+    side = np.where(np.einsum("sci,si->sc", corners - p[:, None, :], normal) >= 0.0, offset_length, -offset_length)
+    origin = p[:, None, :] + side[..., None] * normal[:, None, :]
+    ray = corners - origin
+    distance = np.sqrt(np.einsum("sci,sci->sc", ray, ray))
+    direction = ray / np.maximum(distance[..., None], np.float32(1e-30))
     with CpuRayTracer(triangles) as tracer:
-        for tri, points in occlusion.sample_points(prepared, SAMPLE_CHUNK):
-            sample, flat, plane, bits, _ = _sample_pieces(prepared, grid, tri, points, plane_keys, plane_of_cell)
-            points, tri = points[sample], tri[sample]
-            key = (flat * K + np.maximum(plane, 0)) * (1 << K) + bits
-            where = np.minimum(np.searchsorted(piece_keys, key), max(len(piece_keys) - 1, 0))
-            found = (plane >= 0) & (piece_keys[where] == key) if len(piece_keys) else np.zeros(len(key), dtype=bool)
-            chance = np.minimum(1.0, VISIBILITY_SAMPLES / np.maximum(piece_count[where], 1.0)) if len(piece_keys) else 0.0
-            index_hash = ((np.arange(len(points), dtype=np.uint64) + np.uint64(seen)) * np.uint64(2654435761)) % np.uint64(1 << 24)
-            seen += len(points)
-            chosen = found & (index_hash.astype(np.float64) < chance * (1 << 24))
-            if not chosen.any():
-                continue
-            sample_slot = piece_slot[where[chosen]]
-            ddims = dual_dims(grid)
-            chosen_flat = flat[chosen]
-            cell = np.stack([chosen_flat % ddims[0], (chosen_flat // ddims[0]) % ddims[1], chosen_flat // (ddims[0] * ddims[1])], axis=1)
-            p = points[chosen].astype(np.float32)
-            normal = _oriented(prepared, tri[chosen]).astype(np.float32)
-            corners = (np.asarray(grid.origin) + (np.minimum(cell[:, None, :] + picks[None], dims - 1) + 0.5) * h).astype(np.float32)
-            side = np.where(np.einsum("sci,si->sc", corners - p[:, None, :], normal) >= 0.0, offset_length, -offset_length)
-            origin = p[:, None, :] + side[..., None] * normal[:, None, :]
-            ray = corners - origin
-            distance = np.sqrt(np.einsum("sci,sci->sc", ray, ray))
-            direction = ray / np.maximum(distance[..., None], np.float32(1e-30))
-            blocked = tracer.occluded(origin.reshape(-1, 3), direction.reshape(-1, 3), distance.reshape(-1) * np.float32(1.0 - 1e-4))
-            index = (sample_slot[:, None] * 8 + np.arange(8)[None]).reshape(-1)
-            free += np.bincount(index, weights=~blocked, minlength=slots * 8)
-            total += np.bincount(index, minlength=slots * 8)
+        origins, directions, lengths = origin.reshape(-1, 3), direction.reshape(-1, 3), distance.reshape(-1) * np.float32(1.0 - 1e-4)
+        blocked = np.concatenate(tracer.map_chunks(lambda a, b: tracer.occluded(origins[a:b], directions[a:b], lengths[a:b]),
+                                                   len(origins), SAMPLE_CHUNK))
+    index = (sample_slot[:, None] * 8 + np.arange(8)[None]).reshape(-1)
+    free = np.bincount(index, weights=~blocked, minlength=slots * 8)
+    total = np.bincount(index, minlength=slots * 8)
     return np.divide(free, total, out=np.ones_like(free), where=total > 0).reshape(slots, 8).astype(np.float32)
 
 
