@@ -433,7 +433,12 @@ def _visibility_factors(build: NodeBuilder, tag: str, source: GroupLevel, shared
         one_minus_a = build.map_range(group.distance, (2.0 * tol,) * 3, (tol,) * 3, (0.0,) * 3, (1.0,) * 3, f"{group.name} One Minus A", True)
         from_max = build.map_range(group.side, (-0.5 * tol,) * 3, (0.5 * tol,) * 3, (-tol,) * 3, (tol,) * 3, f"{group.name} Signed Range", True)
         ramps.append((one_minus_a, from_max))
-    pieces = _piece_visibility(build, tag, shared, source.planes, textures, groups, tol) if groups and source.pieces else None
+    pieces = None
+    if groups and source.pieces:  # a nested group of its own (nodebuild): about half the visibility's nodes
+        part = build.subgroup(f"{tag}Pieces")
+        share, traced = _piece_visibility(part, tag, shared, source.planes, textures, groups, tol)
+        outputs = part.finish({"Share": share, **{f"Corner {c}": value for c, value in traced.items()}})
+        pieces = (outputs["Share"], {c: outputs[f"Corner {c}"] for c in traced})
 
     back_beta = build.vector_math("DOT_PRODUCT", shared.negated_normal, offset, label=f"{tag}Back Face Offset")
     back = back_beta
