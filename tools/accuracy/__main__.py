@@ -172,8 +172,12 @@ def error_sources(args, width: int, height: int, samples: int) -> None:
         scene_data, bounds, ref = _open_with_reference(name, args.cache, width, height, samples)
         pixels = sweep.ScenePixels.from_reference(ref)
         variants = dict(sweep.PRESETS)
-        variants["final, no occlusion"] = dataclasses.replace(sweep.PRESETS["final"], occlusion=False)
-        variants["final, cosine (classic)"] = dataclasses.replace(sweep.PRESETS["final"], reemission="cosine")
+        if sweep.PRESETS["final"].transport == "lpv":  # what these change is the 'lpv' transport's; on 'rays' they bake Final again
+            variants["final, no occlusion"] = dataclasses.replace(sweep.PRESETS["final"], occlusion=False)
+            variants["final, cosine (classic)"] = dataclasses.replace(sweep.PRESETS["final"], reemission="cosine")
+        if args.quick:  # every path of the tool at CI cost: tiny bakes (the full run measures the presets)
+            variants = {k: dataclasses.replace(p, probe_budget=500, rays=32) if p.transport == "rays" else
+                        dataclasses.replace(p, resolution=8, iterations=8, rsm_size=128) for k, p in variants.items()}
         for preset, point in variants.items():
             volume = bake(scene_data, dataclasses.replace(point, backend=backend).settings(bounds))
             estimate = volume.irradiance(pixels.position, pixels.normal).astype(np.float64)
