@@ -65,6 +65,10 @@ def _parser() -> argparse.ArgumentParser:
     settings.add_argument("--rsm-size", dest="rsm_size", type=int)
     settings.add_argument("--backend", choices=("auto", "gpu", "cpu"))
     settings.add_argument("--reemission", choices=("beam", "cosine"))
+    settings.add_argument("--transport", choices=("rays", "lpv"))
+    settings.add_argument("--rays", type=int, help="rays per probe (transport rays)")
+    settings.add_argument("--probe-budget", dest="probe_budget", type=int,
+                          help="about this many probes on the surfaces sets the cell size (transport rays)")
     occlusion = settings.add_mutually_exclusive_group()
     occlusion.add_argument("--occlusion", dest="occlusion", action="store_true", default=None)
     occlusion.add_argument("--no-occlusion", dest="occlusion", action="store_false")
@@ -129,7 +133,8 @@ def bake_command(args, out=sys.stdout) -> int:
         raise CommandLineError(f"the scene's frame range ends before it starts ({end} < {start})")
     if args.output:
         scene.lpv.output_dir = os.path.join(os.path.abspath(args.output), "")
-    overrides = {name: getattr(args, name) for name in ("resolution", "iterations", "rsm_size", "backend", "reemission", "occlusion", "bounds")
+    overrides = {name: getattr(args, name) for name in ("resolution", "iterations", "rsm_size", "backend", "reemission", "occlusion", "bounds",
+                                                         "transport", "rays", "probe_budget")
                  if getattr(args, name) is not None}
     Settings(**{k: v for k, v in overrides.items()})  # bad values fail here, before any work
 

@@ -14,7 +14,7 @@ import pytest
 from lpv_testing import ROOT
 
 SAMPLE = ROOT / "sample_scenes" / "cornell_open.blend"
-SMALL = ["--resolution", "8", "--iterations", "4", "--rsm-size", "64", "--backend", "cpu"]
+SMALL = ["--resolution", "8", "--iterations", "4", "--rsm-size", "64", "--backend", "cpu", "--probe-budget", "500", "--rays", "32"]
 
 
 def cli(*args, timeout=120):
