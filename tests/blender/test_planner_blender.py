@@ -26,10 +26,12 @@ RESOLUTION = 8
 
 
 def small_scene(build, tmp_path, sun_rotation=(30.0, 0.0, 0.0)):
-    """A 4 m floor, a 1 m block on it and a sun; the planner's settings at 8 cells, numpy."""
+    """A 4 m floor, a 1 m block on it and a sun; the planner's settings at 8 cells, numpy (the
+    rays transport on those cells, not a probe budget's 40,000, with 32 rays per probe)."""
     scene = bpy.context.scene
     scene.lpv.output_dir = str(tmp_path / "lpv") + "/"
     scene.lpv.resolution = RESOLUTION
+    scene.lpv.probe_budget, scene.lpv.rays_auto, scene.lpv.rays = 0, False, 32
     scene.lpv.backend = "cpu"
     floor = build.mesh_object("Floor", [(-2, -2, 0), (2, -2, 0), (2, 2, 0), (-2, 2, 0)], [(0, 1, 2, 3)])
     build.assign(floor, build.principled_material("White", (0.8, 0.8, 0.8)))
@@ -288,6 +290,7 @@ def test_the_report_holds_the_plan_and_the_panel_shows_it(registered, build, tmp
     # The rays transport: its own settings in the Simulation panel (not the LPV's), its rays per
     # probe in the plan, its probes and rays in the report lines.
     scene.lpv.transport, scene.lpv.use_cell_size, scene.lpv.probe_budget = "rays", False, 2000
+    scene.lpv.rays_auto = True  # small_scene fixes 32; the planner picks them here
     drawn = {name for kind, name in draw_every_panel(scene) if kind == "prop"}
     assert {"transport", "rays_auto", "rays", "probe_budget", "bounces_auto"} <= drawn
     assert not {"rsm_size_auto", "rsm_size", "occlusion", "converge", "iterations"} & drawn
@@ -469,6 +472,7 @@ def test_limit_to_camera_leaves_out_what_is_behind_the_camera(registered, build,
     scene.lpv.output_dir = str(tmp_path / "lpv") + "/"
     scene.lpv.backend = "cpu"
     scene.lpv.resolution = RESOLUTION
+    scene.lpv.probe_budget, scene.lpv.rays_auto, scene.lpv.rays = 3000, False, 32  # a small rays bake: the bounds are the test
     lot(build, "Front", 12.0)
     lot(build, "Behind", -30.0)
     build.sun(energy=3.0, rotation=(30.0, 10.0, 0.0))
