@@ -3,6 +3,7 @@ frame, saves nothing unless asked; errors exit non-zero with one line on stderr.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import subprocess
@@ -61,7 +62,7 @@ def test_bakes_exactly_the_sub_range(blends, tmp_path):
     assert not (blends["animated"].parent / "lpv").exists()
 
 
-def test_save_keeps_the_bake_in_the_file(blends, tmp_path):
+def test_save_keeps_the_bake_in_the_file(blends, tmp_path, blender):  # `blender`: scene.lpv registered here
     path = tmp_path / "saved.blend"
     path.write_bytes(blends["animated"].read_bytes())
     result = cli("bake", path, "--frames", "2", "--save", *SMALL)  # default output: //lpv/
@@ -70,6 +71,8 @@ def test_save_keeps_the_bake_in_the_file(blends, tmp_path):
     bpy.ops.wm.open_mainfile(filepath=str(path))
     try:
         assert [int(f) for f in bpy.data.node_groups["LPV Indirect"]["lpv_frames"]] == [2]
+        report = json.loads(bpy.context.scene.lpv.last_report)  # the rays settings from the command line
+        assert (report["transport"], report["rays_per_probe"]) == ("rays", 32) and 0 < report["probes"] < 2000
     finally:
         bpy.ops.wm.read_factory_settings(use_empty=True)
 
@@ -79,6 +82,7 @@ def test_save_keeps_the_bake_in_the_file(blends, tmp_path):
     ("no_sun", "sun"),
     ("backwards", "ends before it starts"),
     ("malformed", "expected a-b"),
+    ("bad_rays", "rays must be"),
 ])
 def test_errors_exit_non_zero_with_one_line(blends, tmp_path, case, message):
     args = {
@@ -86,6 +90,7 @@ def test_errors_exit_non_zero_with_one_line(blends, tmp_path, case, message):
         "no_sun": ("bake", blends["no_sun"], "--frames", "1", "--output", tmp_path, *SMALL),
         "backwards": ("bake", blends["animated"], "--frames", "5-3"),
         "malformed": ("bake", blends["animated"], "--frames", "a-b"),
+        "bad_rays": ("bake", blends["animated"], "--frames", "1", "--rays", "0"),
     }[case]
     result = cli(*args)
     assert result.returncode != 0
