@@ -93,13 +93,18 @@ def _flat(grid: Grid, cell: np.ndarray) -> np.ndarray:
     return cell[:, 0] + ddims[0] * (cell[:, 1] + ddims[1] * cell[:, 2])
 
 
+def _unflat(grid: Grid, flat: np.ndarray) -> np.ndarray:
+    """The dual cells (N, 3) of flat dual-cell indices (_flat's inverse)."""
+    ddims = dual_dims(grid)
+    return np.stack([flat % ddims[0], (flat // ddims[0]) % ddims[1], flat // (ddims[0] * ddims[1])], axis=1)
+
+
 def _placements(grid: Grid, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(sample index, dual cell (N, 3)) for every distinct dual cell of each sample and of the
     points half a sample spacing from it along each axis: a surface counts in every dual cell it
     crosses, also where it crosses only a sliver between its samples (a wall's top 0.1 cell below
     the ceiling's dual cell boundary), so a point on that sliver finds its own piece there."""
     shift = 0.5 * SAMPLE_EDGE * grid.cell_size
-    ddims = dual_dims(grid)
     flats = []
     for corner in range(8):
         offset = (np.array([(corner >> a) & 1 for a in range(3)]) - 0.5) * 2.0 * shift
@@ -109,9 +114,7 @@ def _placements(grid: Grid, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     distinct = np.ones_like(flats, dtype=bool)
     distinct[:, 1:] = flats[:, 1:] != flats[:, :-1]
     sample, _ = np.nonzero(distinct)
-    flat = flats[distinct]
-    cell = np.stack([flat % ddims[0], (flat // ddims[0]) % ddims[1], flat // (ddims[0] * ddims[1])], axis=1)
-    return sample, cell
+    return sample, _unflat(grid, flats[distinct])
 
 
 def _oriented(prepared, tri: np.ndarray) -> np.ndarray:
@@ -206,7 +209,6 @@ class _Pieces:
     plane: np.ndarray  # (P,) the index of its plane among the cell's planes
     side: np.ndarray  # (P,) its side bits
     anchor: np.ndarray  # (P, 3) mean of its samples from the dual cell's centre
-    count: np.ndarray  # (P,) its samples
     dropped: int
     # The samples chosen for its traced visibility (_piece_visibility), per chosen sample: its
     # piece's key, its point (metres) and its triangle's oriented normal.
@@ -274,14 +276,14 @@ def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell) -> _Pieces:
         # its hash (a piece split over two chunks gets about that many from each part).
         chance = np.minimum(1.0, VISIBILITY_SAMPLES / counts[-1][inverse])
         chosen = np.flatnonzero((placement_hash[ok] >> np.uint64(11)).astype(np.float64) < chance * 2.0**53)
+        placement = np.flatnonzero(ok)[chosen]
         picked["key"].append(key[chosen])
-        picked["point"].append(points[sample][ok][chosen])
-        picked["normal"].append(normal[ok][chosen])
+        picked["point"].append(points[sample[placement]])
+        picked["normal"].append(normal[placement])
     unique, inverse = np.unique(np.concatenate(keys), return_inverse=True)
     inverse = inverse.reshape(-1)
     area = np.bincount(inverse, weights=np.concatenate(areas))
     anchor = np.stack([np.bincount(inverse, weights=np.concatenate(sums)[:, a]) for a in range(3)], axis=1) / area[:, None]
-    count = np.bincount(inverse, weights=np.concatenate(counts))
     cell = unique // (K << K)
     order = np.lexsort((-area, cell))
     first = np.r_[True, cell[order][1:] != cell[order][:-1]] if len(order) else np.zeros(0, dtype=bool)
@@ -290,7 +292,7 @@ def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell) -> _Pieces:
     kept = order[keep]
     chosen_key = np.concatenate(picked["key"])
     of_kept = np.flatnonzero(np.isin(chosen_key, unique[kept]))  # samples of the kept pieces only
-    return _Pieces(cell[kept], rank[keep], (unique[kept] >> K) % K, unique[kept] % (1 << K), anchor[kept], count[kept],
+    return _Pieces(cell[kept], rank[keep], (unique[kept] >> K) % K, unique[kept] % (1 << K), anchor[kept],
                    int(np.count_nonzero(~keep)), chosen_key[of_kept], np.concatenate(picked["point"])[of_kept],
                    np.concatenate(picked["normal"])[of_kept])
 
@@ -325,9 +327,8 @@ def _piece_visibility(triangles: np.ndarray, grid: Grid, pieces: _Pieces) -> np.
 
     K = PIECES_PER_DUAL_CELL
     dims = np.asarray(grid.dims)
-    ddims = dual_dims(grid)
     h = grid.cell_size
-    slots = int(np.prod(ddims)) * K
+    slots = int(np.prod(dual_dims(grid))) * K
     piece_keys = (pieces.cell * K + pieces.plane) * (1 << K) + pieces.side
     piece_order = np.argsort(piece_keys)
     piece_keys = piece_keys[piece_order]
@@ -335,8 +336,7 @@ def _piece_visibility(triangles: np.ndarray, grid: Grid, pieces: _Pieces) -> np.
     if len(pieces.chosen_key) == 0:
         return np.ones((slots, 8), dtype=np.float32)
     sample_slot = piece_slot[np.searchsorted(piece_keys, pieces.chosen_key)]
-    chosen_flat = pieces.chosen_key // (K << K)
-    cell = np.stack([chosen_flat % ddims[0], (chosen_flat // ddims[0]) % ddims[1], chosen_flat // (ddims[0] * ddims[1])], axis=1)
+    cell = _unflat(grid, pieces.chosen_key // (K << K))
     scale = float(np.max(np.abs(np.concatenate([grid.origin, grid.upper])))) + h
     offset_length = np.float32(scale * 2.0**-16)
     picks = np.array([[(corner >> a) & 1 for a in range(3)] for corner in range(8)])
