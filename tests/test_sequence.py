@@ -97,3 +97,21 @@ def test_frames_with_nothing_to_bake_share_the_sequence_grid():
 def test_frame_ranges():
     assert sequence.frame_ranges([7, 1, 2, 3, 9, 10]) == "1-3, 7, 9-10"
     assert sequence.frame_ranges([4]) == "4"
+
+
+def test_a_plan_survives_json_exactly():
+    """A farm ships the plan as JSON (cli.write_plan): every machine must get the same grids and
+    decisions, so the same frame keys and the same light."""
+    import json
+
+    settings = Settings(resolution=8, iterations=2, rsm_size=64, bounds_rule="all", cell_size=0.1 / 3.0, cascades="auto")
+    scenes = {1: scene_with_box_at(-1.0), 2: scene_with_box_at(1.0)}
+    regions = {f: sequence.frame_region(s, settings) for f, s in scenes.items()}
+    plan = sequence.plan_sequence(regions, scenes, settings, scenes[1], "cpu", centre=(0.1, 0.2, 0.5))
+    shipped = sequence.SequencePlan.from_json(json.loads(json.dumps(plan.to_json())))
+    assert shipped.levels == plan.levels and shipped.bounds == tuple(tuple(c) for c in plan.bounds)
+    assert [d.to_json() for d in shipped.layout(2).decisions] == [d.to_json() for d in plan.layout(2).decisions]
+    np.testing.assert_array_equal(bake(scenes[2], settings, layout=shipped.layout(2)).intensity_sh,
+                                  bake(scenes[2], settings, layout=plan.layout(2)).intensity_sh)
+    with pytest.raises(ValueError, match="not a sequence plan"):
+        sequence.SequencePlan.from_json({"format": 0})

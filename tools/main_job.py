@@ -52,6 +52,8 @@ def stage_summary(stats: dict) -> str:
         what = f"probes={stats['probes']} rays={stats['rays']} shadow_rays={stats['shadow_rays']}"
     else:
         what = "flux_injected_rgb=(" + " ".join(f"{watts:.3f}" for watts in stats["flux"]["injected"]) + ") W"
+    if "volume" in stats.get("reused", []):  # the stage cache had this very bake: nothing was computed
+        return f"backend={stats['backend']} bake=reused from the stage cache ({stats['seconds']['total']:.2f}s) {what}"
     return f"backend={stats['backend']} {stage_seconds} bake={stats['seconds']['total']:.2f}s {what}"
 
 

@@ -21,17 +21,17 @@ def register() -> None:
     from . import preview
 
     preview.register()
-    from . import frames
+    from . import render_bake
 
-    frames.register()
+    render_bake.register()
 
 
 def unregister() -> None:
     import bpy
 
-    from . import frames, pipeline
+    from . import pipeline, render_bake
 
-    frames.unregister()
+    render_bake.unregister()
     from . import preview
 
     preview.unregister()

@@ -5,8 +5,7 @@ frames whose engine inputs did not change, and baking on render.
     frame_key(job)                     content hash of everything the engine reads for one frame
     bake_frames(scene, frames, ...)    bake (or reuse) every frame; one report for all
     BakeRun                            the same, one step at a time (the modal operator drives it)
-    is_up_to_date / ensure_frame       for bake on render
-    register() / unregister()          the render_pre handler of bake on render
+    plan_frames(scene, frames, ...)    the sequence's layout alone (a farm ships it to its machines)
 
 Reuse. A frame's key is a sha256 over the triangles, albedos, every sun, the resolved Settings,
 the grids it bakes (a sequence's layout, in place of the settings that chose them) and a
@@ -40,14 +39,7 @@ or hidden) does not stop a sequence: the frame gets an all-black volume on the s
 of one frame raises the error instead, so the button shows it; bake on render writes the black
 frame too (the render must not show the last frame's light).
 
-Bake on render. A render_pre handler: Blender calls render_pre for a still (F12, -f) and for every
-frame of an animation (Ctrl F12, -a), after it has set scene.frame_current to the frame and before
-it builds the render's depsgraph, so what the handler writes is what the frame renders (checked
-with the bpy module: bpy.ops.render.render(write_still=True) and animation=True). frame_change_pre
-is not used: the render calls it after render_pre while it evaluates that frame, too late to add
-datablocks safely and needless since render_pre already runs per frame. From the UI Blender runs
-render_pre on the render job's thread: there the handler bakes only with Render > Lock Interface
-on (the usual rule for handlers that change data during renders) and otherwise logs a warning."""
+Bake on render (render_pre): blender.render_bake."""
 
 from __future__ import annotations
 
@@ -56,13 +48,11 @@ import dataclasses
 import json
 import logging
 import os
-import threading
 import time
 from typing import Callable, Optional
 
 import bpy
 import numpy as np
-from bpy.app.handlers import persistent
 
 from ..engine import BakeCancelled, LightVolume, planner, sequence, visibility
 from ..engine.cache import content_key
@@ -237,7 +227,8 @@ class BakeRun:
 
     def __init__(self, scene, frames, overrides: Optional[dict] = None, progress: Optional[ProgressFn] = None,
                  should_cancel: Optional[Callable[[], bool]] = None, grid_frames=None,
-                 on_frame: Optional[Callable[[dict], None]] = None) -> None:
+                 on_frame: Optional[Callable[[dict], None]] = None, plan: Optional[sequence.SequencePlan] = None,
+                 files_only: bool = False) -> None:
         self.scene = scene
         self.frames = [int(f) for f in frames]
         if not self.frames:
@@ -269,6 +260,11 @@ class BakeRun:
         self.warnings: list[str] = []
         self._prepared = False
         self.force_frame_set = False  # bake on render: evaluate the frame as the render will
+        # A farm's chunk: the layout planned once for the whole shot (automatic bounds), and
+        # files-only runs (nothing saved), where a frame whose files on disk carry its key in their
+        # sidecar is current whatever the .blend holds (_files_current).
+        self.plan = plan
+        self.files_only = files_only
 
     # The sequence's layout (automatic bounds): from the union of the grid frames' regions, or the
     # stored grid.
@@ -276,11 +272,15 @@ class BakeRun:
         self._prepared = True
         if "bounds" in self.overrides or self.scene.lpv.bounds_mode not in AUTOMATIC_BOUNDS:
             return
+        if self.plan is not None:
+            self.sequence = self.plan
+            return
         regions: dict[int, sequence.FrameRegion] = {}
         boxes = []
         first = None  # the first grid frame's job: its camera centres cascades, its settings size the grid
-        for frame in self.grid_frames:
+        for number, frame in enumerate(self.grid_frames):
             self._check_cancel()
+            self._report_progress(f"planning the grid: frame {frame} ({number + 1}/{len(self.grid_frames)})", 0.0)
             try:
                 job = pipeline.prepare(self.scene, _go_to(self.scene, frame, self.force_frame_set), self.overrides or None)
             except SceneError as exc:
@@ -387,7 +387,7 @@ class BakeRun:
             return
         key = frame_key(job)
         started = time.perf_counter()
-        if self._is_current(frame, key):
+        if self._is_current(frame, key) or (self.files_only and self._files_current(frame, key)):
             self._done(frame, {"frame": frame, "action": "kept", "key": key, "seconds": 0.0})
             return
         if frame in self.nothing:
@@ -465,7 +465,8 @@ class BakeRun:
 
     def _write(self, job, key: str, volume: LightVolume, entry: dict, started: float) -> None:
         # write_back's sequence logic is by frame number; the job's frame is the scene's frame.
-        report = pipeline.finish(self.scene, job, volume)
+        report = pipeline.finish(self.scene, job, volume, frame_key=key,
+                                 same_as=entry["from_frame"] if entry["action"] == "reused" else None)
         self.last_report = report
         in_sequence = set(report.get("write_back", {}).get("frames_in_sequence", [job.frame]))
         if self.keys and not set(self.keys) <= in_sequence:
@@ -503,6 +504,15 @@ class BakeRun:
         paths = [path for level in levels for path in level.paths.values()]
         paths.append(os.path.join(directory, frame_files.vdb_file_name(frame, generation)))
         return all(os.path.isfile(path) for path in paths)
+
+    def _files_current(self, frame: int, key: str) -> bool:
+        """Whether the frame's files on disk were written for `key` (their sidecar says so) and are
+        all there, an OpenVDB file of any generation included."""
+        directory = writeback.output_directory(self.scene)
+        levels = frame_files.frame_levels(directory, frame)
+        return (levels is not None and frame_files.stored_frame_key(directory, frame) == key
+                and all(os.path.isfile(path) for level in levels for path in level.paths.values())
+                and bool(frame_files.frame_vdb_files(directory, frame)))
 
     def _read_back(self, frame: int, job: pipeline.BakeJob) -> Optional[LightVolume]:
         """The volume of an earlier bake of `frame` from its files, every cascade level as it was
@@ -582,88 +592,24 @@ def _no_light_key(message: str, grid: Grid) -> str:
 
 
 def bake_frames(scene, frames, overrides: Optional[dict] = None, progress: Optional[ProgressFn] = None,
-                should_cancel: Optional[Callable[[], bool]] = None, grid_frames=None, on_frame=None) -> dict:
+                should_cancel: Optional[Callable[[], bool]] = None, grid_frames=None, on_frame=None, plan=None,
+                files_only: bool = False) -> dict:
     """Bake every frame in `frames` into the sequence, synchronously; see the module docstring.
     progress(f"frame {frame}", fraction of all frames) is called (from the engine's thread while
     the engine runs). `grid_frames`: more frames whose boxes the sequence's grid must hold (Scene
     bounds), so that separately baked sub-ranges share a grid. Returns the report, also kept in
     scene.lpv.last_report. Raises BakeCancelled (frames already written stay) or the failure."""
-    return BakeRun(scene, frames, overrides, progress, should_cancel, grid_frames, on_frame).run()
+    return BakeRun(scene, frames, overrides, progress, should_cancel, grid_frames, on_frame, plan, files_only).run()
 
 
-# --- bake on render ------------------------------------------------------------------------------
-
-
-def is_up_to_date(scene, frame: int, force_frame_set: bool = False) -> bool:
-    """Whether `frame` is in the baked sequence with its files on disk and the key of the scene as
-    it is now at that frame. Moves the scene to `frame` to read it, then back."""
-    run = BakeRun(scene, [frame])
-    run.force_frame_set = force_frame_set
-    run.black_when_nothing = True  # as ensure_frame bakes it
+def plan_frames(scene, frames, overrides: Optional[dict] = None, grid_frames=None,
+                progress: Optional[ProgressFn] = None) -> Optional[sequence.SequencePlan]:
+    """The layout a bake of `frames` would fill, planned without baking: a farm plans once and
+    ships the plan to every machine (BakeRun's plan). None with explicit bounds, where every
+    machine plans the same grid by itself."""
+    run = BakeRun(scene, frames, overrides, progress, grid_frames=grid_frames)
     try:
         run._resolve_bounds()
-        try:
-            job = run._prepare_frame(frame)
-        except SceneError as exc:
-            grid = run._known_grid() if no_light(exc) else None
-            if grid is None:
-                raise
-            return run._is_current(frame, _no_light_key(str(exc), grid))
-        return run._is_current(frame, frame_key(job))
     finally:
         run._restore_frame()
-
-
-def ensure_frame(scene, frame: int, force_frame_set: bool = False) -> bool:
-    """Bake `frame` if its bake is missing or stale (reusing a frame with the same key where there
-    is one); returns whether it baked or wrote anything (False: it was up to date)."""
-    run = BakeRun(scene, [frame])
-    run.force_frame_set = force_frame_set
-    run.black_when_nothing = True  # the render must not show the last frame's light
-    return run.run()["frames"][0]["action"] != "kept"
-
-
-_in_handler = False
-
-
-def _safe_to_change_data(scene) -> bool:
-    """Writing datablocks from the render job's thread while the interface is live can crash
-    Blender; headless renders, main-thread renders and a locked interface are safe."""
-    return bpy.app.background or threading.current_thread() is threading.main_thread() or scene.render.use_lock_interface
-
-
-@persistent
-def _render_pre(scene, *args) -> None:
-    global _in_handler
-    settings = getattr(scene, "lpv", None)
-    if _in_handler or settings is None or not settings.bake_on_render:
-        return
-    if not _safe_to_change_data(scene):
-        log.warning("LPV bake on render skipped for frame %d: enable Render > Lock Interface "
-                    "(the render runs this handler on its own thread)", scene.frame_current)
-        return
-    _in_handler = True
-    try:
-        started = time.perf_counter()
-        # The render evaluates the frame from its animation: so does the bake (force_frame_set).
-        baked = ensure_frame(scene, scene.frame_current, force_frame_set=True)
-        log.info("LPV bake on render, frame %d: %s (%.2f s)", scene.frame_current,
-                 "baked" if baked else "up to date", time.perf_counter() - started)
-    except Exception as exc:  # a render must not die of the bake; it renders with what is there
-        log.error("LPV bake on render failed for frame %d: %s", scene.frame_current, exc, exc_info=exc)
-        print(f"LPV bake on render failed for frame {scene.frame_current}: {' '.join(str(exc).split())}")
-    finally:
-        _in_handler = False
-
-
-def register() -> None:
-    if _render_pre not in bpy.app.handlers.render_pre:
-        bpy.app.handlers.render_pre.append(_render_pre)
-
-
-def unregister() -> None:
-    # Handlers are compared by identity; a reloaded module leaves an old function behind, so
-    # remove by name too.
-    for handler in list(bpy.app.handlers.render_pre):
-        if handler is _render_pre or getattr(handler, "__module__", None) == __name__ and handler.__name__ == "_render_pre":
-            bpy.app.handlers.render_pre.remove(handler)
+    return run.sequence

@@ -106,11 +106,14 @@ def backend_name(settings: Settings) -> str:
     return worker().submit(lambda: select_backend(settings.backend, settings.transport)[0].name).result()
 
 
-def finish(scene, job: BakeJob, volume: LightVolume, write_volume: bool = True) -> dict:
+def finish(scene, job: BakeJob, volume: LightVolume, write_volume: bool = True, frame_key: Optional[str] = None,
+           same_as: Optional[int] = None) -> dict:
     """Write the volume back and record the report; returns the report. write_volume=False keeps
-    the OpenVDB file and Volume object as they are (writeback.write_back)."""
+    the OpenVDB file and Volume object as they are; frame_key, same_as: for the frame's sidecar
+    and a reused frame's linked files (writeback.write_back)."""
     start = time.perf_counter()
-    files = writeback.write_back(scene, volume, job.frame, job.extraction.object_names, write_volume=write_volume)
+    files = writeback.write_back(scene, volume, job.frame, job.extraction.object_names, write_volume=write_volume,
+                                 frame_key=frame_key, same_as=same_as)
     # The engine's stats first: its "suns" is a count, the report's is the suns' names.
     report = {
         **volume.stats,

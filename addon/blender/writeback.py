@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import os
 import time
-from typing import Callable
+from typing import Callable, Optional
 
 import bpy
 import numpy as np
@@ -40,15 +40,18 @@ from ..formats.atlas import planes_image, probes_image, sh_bands
 from ..formats.exr import write_exr
 from ..formats.frame_files import (
     frame_file_names,
+    frame_vdb_files,
     level_file_names,
     level_images,
     level_layouts,
     levels_record,
+    link_or_copy,
     stale_level_files,
     vdb_file_name,
     write_levels_file,
 )
 from ..formats.staging import StagedFiles
+from ..formats.vdb import GRID_NAMES as VDB_GRID_NAMES
 from ..formats.vdb import write_vdb
 from .marks import MARKER, PENDING_SUFFIX, is_ours
 from .materials import insert_into_material, materials_of, remove_from_material
@@ -188,12 +191,15 @@ def existing(collection, name: str):
     return item if item is not None and is_ours(item) else None
 
 
-def write_back(scene, volume, frame: int, object_names: list[str], write_volume: bool = True) -> dict:
+def write_back(scene, volume, frame: int, object_names: list[str], write_volume: bool = True,
+               frame_key: Optional[str] = None, same_as: Optional[int] = None) -> dict:
     """Write the frame's files and (re)create the datablocks that show the volume (every cascade
     level of it); see the module docstring. Returns a report: files, image names, node group,
     volume object, materials, levels. write_volume=False leaves the OpenVDB file and the Volume
     object as they are (the live preview's intermediate steps: the VDB is the display aid that
-    costs most to write, and the lighting is in the images)."""
+    costs most to write, and the lighting is in the images). frame_key goes into the frame's
+    sidecar; same_as: a frame of the same sequence whose files hold this very volume (a reused
+    frame): its files are hard-linked instead of written again (frame_files.link_or_copy)."""
     started = time.perf_counter()
     levels = list(getattr(volume, "levels", [volume]))
     grid = volume.grid
@@ -233,14 +239,23 @@ def write_back(scene, volume, frame: int, object_names: list[str], write_volume:
         grid_names: list[str] = []
         try:
             files.make_directory(directory)
+            source = _same_files(directory, same_as, frame, len(levels), kinds, old_generation)
             for k, (level, (probes, planes)) in enumerate(zip(levels, layouts)):
+                if source is not None:
+                    for kind in kinds[k]:
+                        files.stage(level_paths[k][kind], lambda tmp, path=source[(k, kind)]: link_or_copy(path, tmp))
+                    continue
                 image = probes_image(level.radiance_sh, level.probe_mask, probes)
                 files.stage(level_paths[k]["probes"], lambda tmp, image=image: write_exr(tmp, image))
                 if planes is not None:
                     image = planes_image(level.planes, planes, level.plane_visibility, level.anchors)
                     files.stage(level_paths[k]["planes"], lambda tmp, image=image: write_exr(tmp, image))
-            files.stage(paths["levels"], lambda tmp: write_levels_file(tmp, levels_record(frame, levels)))
-            if write_volume:  # level 0 only, band 0-1: a display aid
+            record = levels_record(frame, levels, frame_key, same_as if source is not None else None)
+            files.stage(paths["levels"], lambda tmp: write_levels_file(tmp, record))
+            if write_volume and source is not None and "volume" in source:
+                files.stage(paths["volume"], lambda tmp: link_or_copy(source["volume"], tmp))
+                grid_names.extend(VDB_GRID_NAMES)
+            elif write_volume:  # level 0 only, band 0-1: a display aid
                 files.stage(paths["volume"], lambda tmp: grid_names.extend(write_vdb(tmp, levels[0].radiance_sh, grid)))
             files.place()
             # The other frames of the sequence move to this generation's names; this frame's old
@@ -254,6 +269,11 @@ def write_back(scene, volume, frame: int, object_names: list[str], write_volume:
             written = {os.path.basename(path) for level_path in level_paths for path in level_path.values()}
             for path in stale_level_files(directory, frame, written):
                 files.delete_on_commit(path)
+            # The frame's OpenVDB files of other generations (another process baked the frame).
+            keep_vdb = vdb_file_name(frame, generation if write_volume else old_generation)
+            for path in frame_vdb_files(directory, frame):
+                if os.path.basename(path) != keep_vdb:
+                    files.delete_on_commit(path)
         except OSError as exc:  # missing, read-only or full: say which folder, in one line
             raise _output_error(directory, exc) from exc
         if write_volume:
@@ -362,6 +382,25 @@ def write_back(scene, volume, frame: int, object_names: list[str], write_volume:
         "materials_skipped": skipped,
         "seconds": time.perf_counter() - started,
     }
+
+
+def _same_files(directory: str, same_as: Optional[int], frame: int, level_count: int, kinds, generation: int) -> Optional[dict]:
+    """The files of frame `same_as` to link for `frame`, by (level, kind) and "volume" (its
+    OpenVDB file, when on disk), or None (no source frame, or one of its images is missing: the
+    frame is written in full)."""
+    if same_as is None or int(same_as) == int(frame):
+        return None
+    source = {}
+    for k in range(level_count):
+        for kind, name in level_file_names(same_as, k).items():
+            if kind in kinds[k]:
+                source[(k, kind)] = os.path.join(directory, name)
+    if not all(os.path.isfile(path) for path in source.values()):
+        return None
+    vdb = os.path.join(directory, vdb_file_name(same_as, generation))
+    if os.path.isfile(vdb):
+        source["volume"] = vdb
+    return source
 
 
 def clear(scene) -> dict:

@@ -19,6 +19,10 @@ class Decision:
     def to_json(self) -> dict:
         return {"decision": self.name, "value": _jsonable(self.value), "reason": self.reason, "automatic": self.automatic}
 
+    @classmethod
+    def from_json(cls, data: dict) -> "Decision":
+        return cls(data["decision"], data["value"], data["reason"], bool(data["automatic"]))
+
 
 def _jsonable(value):
     if isinstance(value, np.ndarray):

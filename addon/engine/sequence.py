@@ -70,6 +70,9 @@ class KeptGrid:
     frames: list[int]
 
 
+PLAN_FORMAT = 1
+
+
 @dataclass
 class SequencePlan:
     """levels: the grids every frame fills, finest first (one for a single grid). bounds: the box
@@ -101,6 +104,25 @@ class SequencePlan:
     def layout(self, frame: int) -> VolumeLayout:
         """The layout frame `frame` bakes with."""
         return VolumeLayout(list(self.levels), list(self.decisions.get(frame, self.default_decisions)))
+
+    # A farm plans once and ships the plan to every machine (the CLI's `plan` command and --plan):
+    # the JSON keeps every float exactly (Python writes the shortest repr that reads back the same),
+    # so each machine bakes on the same grids with the same decisions, hence the same frame keys.
+    def to_json(self) -> dict:
+        return {"format": PLAN_FORMAT, "levels": [level.to_json() for level in self.levels],
+                "bounds": [[float(v) for v in corner] for corner in self.bounds],
+                "decisions": {str(frame): [d.to_json() for d in ds] for frame, ds in self.decisions.items()},
+                "sizing": self.sizing, "kept": self.kept,
+                "default_decisions": [d.to_json() for d in self.default_decisions]}
+
+    @classmethod
+    def from_json(cls, data: dict) -> "SequencePlan":
+        if data.get("format") != PLAN_FORMAT:
+            raise ValueError(f"not a sequence plan of format {PLAN_FORMAT} (format {data.get('format')!r})")
+        return cls([Grid.from_json(level) for level in data["levels"]],
+                   tuple(tuple(float(v) for v in corner) for corner in data["bounds"]),
+                   {int(frame): [Decision.from_json(d) for d in ds] for frame, ds in data["decisions"].items()},
+                   data["sizing"], bool(data["kept"]), [Decision.from_json(d) for d in data["default_decisions"]])
 
 
 def holds(grid: Grid, lower, upper) -> bool:

@@ -69,8 +69,14 @@ def vdb_file_name(frame: int, generation: int) -> str:
 
 
 # Every image file name a frame may have had: this format's, and the per-colour atlases of the
-# format before it (lpv_r_0001.exr, lpv_g_l1_0001.exr, ...).
+# format before it (lpv_r_0001.exr, lpv_g_l1_0001.exr, ...); and its OpenVDB files of any generation.
 _IMAGE_FILE = re.compile(r"lpv_(?:probes|planes|[rgb])_(?:l\d+_)?(\d+)\.exr")
+_VDB_FILE = re.compile(r"lpv_volume_g\d+_(\d+)\.vdb")
+
+
+def _frame_files(directory: str, frame: int, pattern) -> list[str]:
+    return [os.path.join(directory, name) for name in sorted(os.listdir(directory))
+            if (match := pattern.fullmatch(name)) and int(match.group(1)) == int(frame)]
 
 
 def stale_level_files(directory: str, frame: int, keep) -> list[str]:
@@ -78,12 +84,27 @@ def stale_level_files(directory: str, frame: int, keep) -> list[str]:
     levels a deeper bake of the frame had, the planes of a level that now has none, the atlases of
     the earlier format."""
     keep = set(keep)
-    found = []
-    for name in sorted(os.listdir(directory)):
-        match = _IMAGE_FILE.fullmatch(name)
-        if match and int(match.group(1)) == int(frame) and name not in keep:
-            found.append(os.path.join(directory, name))
-    return found
+    return [path for path in _frame_files(directory, frame, _IMAGE_FILE) if os.path.basename(path) not in keep]
+
+
+def frame_vdb_files(directory: str, frame: int) -> list[str]:
+    """The frame's OpenVDB files of every generation (another process's bake of the frame, a farm
+    worker's, has its own generation)."""
+    return _frame_files(directory, frame, _VDB_FILE)
+
+
+def link_or_copy(source: str, destination: str) -> str:
+    """`destination` becomes the same file as `source`: a hard link (no bytes written; a file
+    that is replaced later gets a new inode, so the link keeps the old content), or a copy where
+    the file system has no hard links. Returns 'link' or 'copy'."""
+    try:
+        os.link(source, destination)
+        return "link"
+    except OSError:
+        import shutil
+
+        shutil.copyfile(source, destination)
+        return "copy"
 
 
 # --- the levels sidecar -------------------------------------------------------------------------
@@ -98,8 +119,11 @@ def level_layouts(volume) -> tuple[PagedLayout, Optional[PagedLayout]]:
     return PagedLayout.probes(volume.grid), planes
 
 
-def levels_record(frame: int, levels: list) -> dict:
-    """The sidecar of a frame written with `levels` (LightVolume levels, finest first)."""
+def levels_record(frame: int, levels: list, key: Optional[str] = None, same_as: Optional[int] = None) -> dict:
+    """The sidecar of a frame written with `levels` (LightVolume levels, finest first). key: the
+    content key of the frame's inputs (blender.frames.frame_key), so that another process can tell
+    the files are current without the .blend that baked them (a farm's re-run); same_as: the frame
+    whose files this frame's are (hard links, link_or_copy)."""
     entries = []
     for k, level in enumerate(levels):
         probes, planes = level_layouts(level)
@@ -109,7 +133,22 @@ def levels_record(frame: int, levels: list) -> dict:
                         "probes": probes.to_json(), "planes": planes.to_json() if planes is not None else None,
                         "plane_count": int(level.planes.shape[0]) if planes is not None else 0,
                         "files": {kind: names[kind] for kind in level_images(level)}})
-    return {"format": LEVELS_FORMAT, "frame": int(frame), "levels": entries}
+    record = {"format": LEVELS_FORMAT, "frame": int(frame), "levels": entries}
+    if key is not None:
+        record["key"] = key
+    if same_as is not None:
+        record["same_as"] = int(same_as)
+    return record
+
+
+def stored_frame_key(directory: str, frame: int) -> Optional[str]:
+    """The content key the frame's sidecar was written with, or None (no sidecar, or none kept)."""
+    try:
+        with open(os.path.join(directory, levels_file_name(frame)), encoding="utf-8") as f:
+            record = json.load(f)
+        return record.get("key") if record.get("format") == LEVELS_FORMAT else None
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 def write_levels_file(path: str, record: dict) -> None:

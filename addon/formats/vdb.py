@@ -17,6 +17,7 @@ from ..engine.grid import Grid
 COLOURS = ("r", "g", "b")
 SH_GRID_NAMES = ("Y00", "Y1-1", "Y10", "Y11")  # grid "<colour>_<name>" holds SH coefficient k (band 0-1)
 REC709_LUMINANCE = (0.2126, 0.7152, 0.0722)
+GRID_NAMES = ("density",) + tuple(f"{colour}_{name}" for colour in COLOURS for name in SH_GRID_NAMES)  # write_vdb's, in order
 
 
 def write_vdb(path: str, radiance: np.ndarray, grid: Grid) -> list[str]:
@@ -40,10 +41,11 @@ def write_vdb(path: str, radiance: np.ndarray, grid: Grid) -> list[str]:
     for c, colour in enumerate(COLOURS):
         for k, coefficient in enumerate(SH_GRID_NAMES):
             grids.append((f"{colour}_{coefficient}", radiance[c, k]))
+    assert tuple(name for name, _ in grids) == GRID_NAMES
     writer = VdbWriter(grid)
     with open(path, "wb") as f:
         writer.write(f, grids)
-    return [name for name, _ in grids]
+    return list(GRID_NAMES)
 
 
 class VdbWriter:

@@ -4,44 +4,22 @@ frame, saves nothing unless asked; errors exit non-zero with one line on stderr.
 from __future__ import annotations
 
 import json
-import math
 import os
-import subprocess
-import sys
 
 import bpy
 import pytest
-
-from lpv_testing import ROOT
-
-SAMPLE = ROOT / "sample_scenes" / "cornell_open.blend"
-SMALL = ["--resolution", "8", "--iterations", "4", "--rsm-size", "64", "--backend", "cpu", "--probe-budget", "500", "--rays", "32"]
-
-
-def cli(*args, timeout=120):
-    return subprocess.run([sys.executable, "-m", "addon", *map(str, args)], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+from cli_testing import SAMPLE, SMALL, animated_sample, cli
 
 
 @pytest.fixture(scope="module")
 def blends(tmp_path_factory):
-    """Temp copies of the sample: one with a keyframed sun over frames 1-6, one with no sun."""
     folder = tmp_path_factory.mktemp("cli")
-    bpy.ops.wm.open_mainfile(filepath=str(SAMPLE))
-    scene = bpy.context.scene
-    scene.frame_start, scene.frame_end = 1, 6
-    sun = next(o for o in bpy.data.objects if o.type == "LIGHT" and o.data.type == "SUN")
-    sun.rotation_mode = "XYZ"  # the sample keeps a quaternion
-    base = tuple(sun.rotation_euler)
-    for frame in range(1, 7):
-        sun.rotation_euler = (base[0], base[1] + math.radians(4.0 * frame), base[2] + math.radians(15.0 * frame))
-        sun.keyframe_insert("rotation_euler", frame=frame)
-    animated = folder / "animated.blend"
-    bpy.ops.wm.save_as_mainfile(filepath=str(animated), copy=True)
-    bpy.data.objects.remove(sun)
-    no_sun = folder / "no_sun.blend"
-    bpy.ops.wm.save_as_mainfile(filepath=str(no_sun), copy=True)
+    blends = animated_sample(folder)
+    bpy.ops.wm.open_mainfile(filepath=str(SAMPLE))  # the sample as it is: nothing moves
+    bpy.context.scene.frame_start, bpy.context.scene.frame_end = 1, 3
+    bpy.ops.wm.save_as_mainfile(filepath=str(folder / "no_anim.blend"), copy=True)
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    return {"animated": animated, "no_sun": no_sun, "folder": folder}
+    return {**blends, "no_anim": folder / "no_anim.blend"}
 
 
 def test_bakes_exactly_the_sub_range(blends, tmp_path):
@@ -83,6 +61,10 @@ def test_save_keeps_the_bake_in_the_file(blends, tmp_path, blender):  # `blender
     ("backwards", "ends before it starts"),
     ("malformed", "expected a-b"),
     ("bad_rays", "rays must be"),
+    ("read_only_output", "cannot write to the output folder"),
+    ("too_many_frames", "--max-frames"),
+    ("not_a_blend", "blender cannot open it"),
+    ("plan_and_settings", "the settings come from the plan"),
 ])
 def test_errors_exit_non_zero_with_one_line(blends, tmp_path, case, message):
     args = {
@@ -91,8 +73,80 @@ def test_errors_exit_non_zero_with_one_line(blends, tmp_path, case, message):
         "backwards": ("bake", blends["animated"], "--frames", "5-3"),
         "malformed": ("bake", blends["animated"], "--frames", "a-b"),
         "bad_rays": ("bake", blends["animated"], "--frames", "1", "--rays", "0"),
+        "read_only_output": ("bake", blends["animated"], "--output", "/proc/nope", *SMALL),
+        "too_many_frames": ("bake", blends["animated"], "--frames", "0-1000000"),
+        "not_a_blend": ("bake", garbage_blend(tmp_path)),
+        "plan_and_settings": ("bake", blends["animated"], "--plan", plan_file(tmp_path), "--rays", "8"),
     }[case]
     result = cli(*args)
     assert result.returncode != 0
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0].lower(), result.stderr
+    assert "Traceback" not in result.stdout + result.stderr
+    if case in ("read_only_output", "too_many_frames"):
+        assert "frame " not in result.stdout  # refused before any work
+
+
+def garbage_blend(folder):
+    path = folder / "garbage.blend"
+    path.write_bytes(bytes(range(256)) * 8)
+    return path
+
+
+def plan_file(folder):
+    path = folder / "plan.json"
+    path.write_text(json.dumps({"format": 1, "scene": "Scene", "frames": [1, 1], "overrides": {}, "sequence": None}))
+    return path
+
+
+def test_usage_without_a_command():
+    result = cli()
+    assert result.returncode == 2
+    assert "usage: python -m addon" in result.stderr and "--workers 2" in result.stderr  # with an example
+    help_text = cli("bake", "--help").stdout
+    assert "default: the current frame only" in help_text and "--max-frames" in help_text
+
+
+def test_current_frame_by_default_then_up_to_date_and_reused_frames_linked(blends, tmp_path):
+    out = tmp_path / "frames"
+    result = cli("bake", blends["animated"], "--output", out, *SMALL)  # no --frames: the current frame (1)
+    assert result.returncode == 0, result.stderr
+    assert [line for line in result.stdout.splitlines() if line.startswith("frame ")] == [
+        next(line for line in result.stdout.splitlines() if line.startswith("frame 1 (1/1): baked in"))]
+
+    # A static scene: frames 2-3 are frame 1's volume, stored once (hard links), and say so.
+    static = tmp_path / "static"
+    result = cli("bake", blends["no_anim"], "--frames", "1-3", "--output", static, *SMALL)
+    assert result.returncode == 0, result.stderr
+    assert "3 frames: 1 baked, 2 reused" in result.stdout
+    assert "frame 2 (2/3): reused frame 1" in result.stdout
+    for name in ("lpv_probes_{:04d}.exr", "lpv_planes_{:04d}.exr"):
+        assert os.path.samefile(static / name.format(1), static / name.format(3))
+    vdbs = sorted(static.glob("lpv_volume_g*_000[13].vdb"))
+    assert len(vdbs) == 2 and os.path.samefile(*vdbs)
+    assert json.loads((static / "lpv_levels_0003.json").read_text())["same_as"] == 1
+
+    # A re-run (nothing saved in the .blend) finds every frame's files current by their key...
+    again = cli("bake", blends["no_anim"], "--frames", "1-3", "--output", static, *SMALL)
+    assert again.returncode == 0, again.stderr
+    assert "3 frames: 0 baked, 0 reused, 3 already up to date" in again.stdout
+    # ... and other settings are other keys: baked again.
+    other = cli("bake", blends["no_anim"], "--frames", "1", "--output", static, *SMALL[:-1], "16")
+    assert "1 frame: 1 baked" in other.stdout, other.stdout + other.stderr
+
+
+def test_every_panel_setting_is_accepted(blends, tmp_path):
+    from addon import cli as command_line
+
+    args = command_line._parser().parse_args([
+        "bake", "x.blend", "--reemission", "directional", "--transport", "lpv", "--occlusion", "auto", "--bounces", "auto",
+        "--bounce-threshold", "0.05", "--cascades", "auto", "--cell-size", "0.25", "--rsm-size", "auto", "--rays", "auto",
+        "--converge-fraction", "0.01", "--bounds-rule", "all", "--memory-budget-gb", "2", "--backend", "cpu"])
+    overrides = command_line.settings_overrides(args)
+    assert overrides == {"reemission": "directional", "transport": "lpv", "occlusion": "auto", "bounces": "auto",
+                         "bounce_threshold": 0.05, "cascades": "auto", "cell_size": 0.25, "rsm_size": "auto", "rays": "auto",
+                         "converge_fraction": 0.01, "bounds_rule": "all", "memory_budget_bytes": 2_000_000_000, "backend": "cpu"}
+    result = cli("bake", blends["animated"], "--frames", "2", "--output", tmp_path, "--transport", "lpv",
+                 "--reemission", "directional", "--resolution", "8", "--iterations", "4", "--rsm-size", "64", "--backend", "cpu")
+    assert result.returncode == 0, result.stderr
+    assert "1 frame: 1 baked" in result.stdout

@@ -12,7 +12,7 @@ import bpy
 import numpy as np
 import pytest
 
-from addon.blender import frames, nodegroup, writeback
+from addon.blender import frames, nodegroup, render_bake, writeback
 from addon.engine import BakeCancelled
 from addon.engine.grid import grid_for, make_grid
 from addon.formats import exr
@@ -80,7 +80,10 @@ def test_animated_sun_gives_one_bake_per_frame(build, tmp_path):
     for a, b in ((0, 1), (1, 2), (0, 2)):
         assert not np.allclose(atlases[a][0], atlases[b][0])
     assert len({e["key"] for e in report["frames"]}) == 3
-    assert {label for label, _, _ in seen} == {"frame 1", "frame 2", "frame 3"}
+    # The sequence's grid is planned first (automatic bounds: every frame's region), then baked.
+    assert {label for label, _, _ in seen} == {"frame 1", "frame 2", "frame 3"} | {
+        f"planning the grid: frame {f} ({f}/3)" for f in (1, 2, 3)}
+    assert [label for label, _, _ in seen].index("frame 1") == 3
     assert all(active for _, _, active in seen) and not frames.baking()
     fractions = [f for _, f, _ in seen]
     assert fractions == sorted(fractions) and fractions[-1] == pytest.approx(1.0)
@@ -145,14 +148,14 @@ def test_cancel_between_frames_keeps_whole_frames(build, tmp_path):
 
 def test_up_to_date_and_ensure_frame(build, tmp_path):
     scene = small_scene(build, tmp_path)
-    assert not frames.is_up_to_date(scene, 2)
-    assert frames.ensure_frame(scene, 2) is True
+    assert not render_bake.is_up_to_date(scene, 2)
+    assert render_bake.ensure_frame(scene, 2) is True
     assert scene.frame_current == 1
-    assert frames.is_up_to_date(scene, 2)
-    assert frames.ensure_frame(scene, 2) is False
+    assert render_bake.is_up_to_date(scene, 2)
+    assert render_bake.ensure_frame(scene, 2) is False
     bpy.data.lights["Sun"].energy = 4.0  # a change the key sees
-    assert not frames.is_up_to_date(scene, 2)
-    assert frames.ensure_frame(scene, 2) is True
+    assert not render_bake.is_up_to_date(scene, 2)
+    assert render_bake.ensure_frame(scene, 2) is True
 
 
 def test_bake_on_render_renders_the_frames_light(build, tmp_path):
@@ -163,7 +166,7 @@ def test_bake_on_render_renders_the_frames_light(build, tmp_path):
     camera.rotation_euler = (math.radians(60.0), 0.0, 0.0)
     scene.camera = camera
     scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage = 24, 16, 100
-    frames.register()
+    render_bake.register()
     try:
         scene.frame_set(2)
         plain, _ = render_to_array(scene, "CYCLES", str(tmp_path / "plain.exr"))  # bake on render off
@@ -201,8 +204,8 @@ def test_bake_on_render_renders_the_frames_light(build, tmp_path):
         assert nodegroup.group_frames(group()) == [1, 2, 3]
         assert sorted(frames.stored_keys(scene)) == [1, 2, 3]
     finally:
-        frames.unregister()
-    assert frames._render_pre not in bpy.app.handlers.render_pre
+        render_bake.unregister()
+    assert render_bake._render_pre not in bpy.app.handlers.render_pre
 
 
 def test_rebake_reads_the_materials_through_the_inserted_nodes(build, tmp_path):
