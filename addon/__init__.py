@@ -16,3 +16,12 @@ def unregister() -> None:
     from .blender import unregister as unregister_blender
 
     unregister_blender()
+
+
+def ensure_registered() -> None:
+    """Register the add-on unless it is (the scripting API and the command line run it in a bare
+    bpy module, where nothing enabled it; an installed extension has registered scene.lpv)."""
+    import bpy
+
+    if not hasattr(bpy.types.Scene, "lpv"):
+        register()

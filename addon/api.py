@@ -8,6 +8,7 @@
 Overrides are named as the engine's Settings fields (resolution, bounds, iterations, rsm_size,
 occlusion, backend, reemission) and apply to this bake only: scene.lpv is left as it is. The
 volume is written back (images, node group, material inserts, Volume object) like the button's.
+The add-on is registered first where nothing has registered it (the bpy module in a script).
 """
 
 from __future__ import annotations
@@ -16,6 +17,9 @@ from __future__ import annotations
 def bake(scene=None, **overrides):
     import bpy
 
+    from . import ensure_registered
+
+    ensure_registered()  # a bare bpy module (a script, a farm) has not enabled the add-on
     from .blender import extract, pipeline
 
     scene = scene or bpy.context.scene

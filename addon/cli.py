@@ -284,10 +284,9 @@ def open_scene(path: Optional[str], scene_name: Optional[str]):
             raise CommandLineError(f"{path}: Blender cannot open it ({' '.join(str(exc).split())[:200]})") from None
     elif not bpy.data.filepath:
         raise CommandLineError("no .blend file given and none is open")
-    if not hasattr(bpy.types.Scene, "lpv"):  # the installed extension may have registered it already
-        from . import register
+    from . import ensure_registered
 
-        register()
+    ensure_registered()
     scene = bpy.data.scenes.get(scene_name) if scene_name else bpy.context.scene
     if scene is None:
         raise CommandLineError(f"no scene named {scene_name!r}")

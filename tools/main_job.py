@@ -126,6 +126,12 @@ def run_scene_blender(name: str, renderer: str, backend: str, output: Path) -> s
     )
 
 
+# Said once, before Blender says it: EEVEE without a display asks EGL for configurations until one
+# fits, and Blender prints each refusal on stderr; the render that follows is unaffected.
+EGL_NOTE = ("note: Blender may print 'EGL Error (0x3009): EGL_BAD_MATCH' a few times while EEVEE looks for an "
+            "OpenGL configuration without a display; it is harmless, the renders follow")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scene", choices=sorted(SCENES), help="bake only this scene (default: all)")
@@ -138,6 +144,8 @@ def main(argv=None) -> int:
     current = None
     try:
         args.output.mkdir(parents=True, exist_ok=True)
+        if args.renderer == "eevee":
+            print(EGL_NOTE, flush=True)
         for current in names:
             if args.renderer == "raycast":
                 line = run_scene_raycast(load(current), args.backend, args.output)

@@ -19,6 +19,12 @@ fi
 
 PYTHON="${PYTHON:-python3}"
 if [ ! -x .venv/bin/python ]; then
+  echo "setup: creating the virtual environment .venv ($("$PYTHON" --version))"
   "$PYTHON" -m venv .venv
 fi
-.venv/bin/python -m pip install -q --disable-pip-version-check -r requirements.txt
+# pip's own lines show what it fetches (a first run downloads about 450 MB: the bpy 5.0.1 wheel is 374 MB); the
+# packages already in place are counted, not listed.
+echo "setup: installing the pinned packages of requirements.txt into .venv"
+.venv/bin/python -m pip install --disable-pip-version-check --progress-bar off -r requirements.txt \
+  | { grep -v '^Requirement already satisfied' || true; }
+echo "setup: .venv is ready ($(.venv/bin/python -m pip list --disable-pip-version-check 2>/dev/null | tail -n +3 | wc -l) packages)"

@@ -5,8 +5,10 @@ UI it runs modally: frame after frame, the scene is read on the main thread, the
 its own thread, and a timer moves Blender's progress bar (over all frames) and status text. Esc
 cancels between frames, stages or propagation steps: the frame in progress is not written, and
 frames already written are kept (each frame's write-back is transactional, so the sequence holds
-whole frames only, and the node group lists exactly those); with one frame the file is left as it
-was. From scripts and headless runs (`bpy.ops.lpv.bake()`, EXEC_DEFAULT) the same run goes
+whole frames only, and the node group lists exactly those): an hour of a long bake is not thrown
+away by a late Esc, a second Bake goes on from there (kept frames are up to date), and the
+operator still ends with an undo step, so Ctrl+Z takes them out again. With one frame the file is
+left as it was. From scripts and headless runs (`bpy.ops.lpv.bake()`, EXEC_DEFAULT) the same run goes
 synchronously through frames.bake_frames."""
 
 from __future__ import annotations
@@ -120,7 +122,11 @@ class LPV_OT_bake(bpy.types.Operator):
             run = getattr(self, "_run", None)
             written = sum(1 for e in run.entries if e["action"] != "kept") if run is not None else 0
             if written:
-                self.report({"WARNING"}, f"LPV bake cancelled: the {written} frame(s) already written are kept, the rest is unchanged")
+                # FINISHED, not CANCELLED: Blender then records an undo step, so Ctrl+Z takes the
+                # kept frames out of the file again (their files stay on disk, as after Clear).
+                self.report({"WARNING"}, f"LPV bake cancelled: the {written} frame(s) already written are kept "
+                                         "(Ctrl+Z removes them), the rest is unchanged")
+                return {"FINISHED"}
             else:
                 self.report({"WARNING"}, "LPV bake cancelled: nothing was changed")
             return {"CANCELLED"}

@@ -150,3 +150,23 @@ def test_every_panel_setting_is_accepted(blends, tmp_path):
                  "--reemission", "directional", "--resolution", "8", "--iterations", "4", "--rsm-size", "64", "--backend", "cpu")
     assert result.returncode == 0, result.stderr
     assert "1 frame: 1 baked" in result.stdout
+
+
+def test_the_readme_python_snippet_runs_as_pasted(tmp_path):
+    """The README's scripting example, in a fresh bpy process that has only opened a .blend (no
+    add-on registered): the API registers what it needs."""
+    from lpv_testing import ROOT
+
+    readme = (ROOT / "README.md").read_text()
+    snippet = readme.split("```python\n", 1)[1].split("```", 1)[0]
+    blend = tmp_path / "scripted.blend"
+    blend.write_bytes(SAMPLE.read_bytes())
+    prelude = f"import bpy\nbpy.ops.wm.open_mainfile(filepath={str(blend)!r})\n"
+    check = "\nassert vol.irradiance([[0.0, 0.0, 0.5]], [[0.0, 0.0, 1.0]]).shape == (1, 3)\nprint('snippet ok', vol.grid.dims)\n"
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, "-c", prelude + snippet + check], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "snippet ok" in result.stdout
+    assert (tmp_path / "lpv").is_dir()  # the scene's Output Folder, next to the .blend
