@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import re
 
+import bpy
 import pytest
 from cli_testing import SMALL, animated_sample, cli
 
@@ -56,11 +57,22 @@ def test_two_local_workers_give_the_single_process_files(blends, single, tmp_pat
     assert sorted(got) == sorted(expected) and len(expected) == 6 * 4
     assert [name for name in expected if got[name] != expected[name]] == []
 
-    # Idempotent: a re-run finds every frame current and bakes nothing.
-    again = cli("bake", blends["animated"], "--frames", FRAMES, "--output", out, "--workers", "2", "--chunk", "3", *SMALL,
+    # Idempotent: a re-run finds every frame current and bakes nothing; with --save the client
+    # then puts the frames into the .blend (from the stage cache the workers filled).
+    saved = tmp_path / "saved.blend"
+    saved.write_bytes(blends["animated"].read_bytes())
+    again = cli("bake", saved, "--frames", FRAMES, "--output", out, "--workers", "2", "--chunk", "3", "--save", *SMALL,
                 timeout=600)
     assert again.returncode == 0, again.stderr
-    assert sum("up to date" in line for line in again.stdout.splitlines() if line.startswith("frame ")) == 6
+    farm_lines = again.stdout.split("putting the farm's frames into the .blend")[0].splitlines()
+    assert sum("up to date" in line for line in farm_lines if line.startswith("frame ")) == 6
+    assert "6 frames: 6 baked (6 from the stage cache)" in again.stdout
+    assert [name for name, data in light_files(out).items() if name.startswith("lpv_probes") and data != expected[name]] == []
+    bpy.ops.wm.open_mainfile(filepath=str(saved))
+    try:
+        assert [int(f) for f in bpy.data.node_groups["LPV Indirect"]["lpv_frames"]] == list(range(1, 7))
+    finally:
+        bpy.ops.wm.read_factory_settings(use_empty=True)
 
 
 def test_a_killed_worker_has_its_frames_retried(blends, single, tmp_path):
