@@ -36,6 +36,7 @@ from typing import Optional
 RETRIES = 2  # a crashed chunk runs up to three times
 MAX_CHUNK = 10  # frames per task at most: a lost worker costs at most this many frames' work
 TASKS_PER_WORKER = 4  # enough tasks that a slow or lost worker does not hold the end of the run
+WORKER_WAIT_SECONDS = 120  # a running scheduler with no worker: stop instead of waiting for ever
 CRASH_HOOK = "LPV_FARM_CRASH_ONCE"  # tests: "FRAME:MARKER" kills the worker process taking FRAME's chunk, once
 
 
@@ -139,6 +140,28 @@ def _client(workers: Optional[int], scheduler: Optional[str]):
     return Client(cluster), cluster
 
 
+def _add_on_found() -> Optional[str]:
+    """On a worker: where the add-on is, or None when the worker's Python cannot import it."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("addon")
+    return os.path.dirname(spec.origin) if spec is not None and spec.origin else None
+
+
+def _check_workers(client) -> None:
+    """Every worker must import this package (the tasks are its functions): a worker started
+    outside this environment fails the run at once, in one line, instead of every task later."""
+    try:
+        found = client.run(_add_on_found)
+    except Exception as exc:  # a worker that cannot even unpickle this module's function
+        raise FarmError(f"the Dask workers cannot run the add-on's tasks ({' '.join(str(exc).split())[:200]}); start them "
+                        f"from this environment: {sys.executable.rsplit('/python', 1)[0]}/dask worker SCHEDULER") from None
+    missing = sorted(address for address, where in found.items() if where is None)
+    if missing:
+        raise FarmError(f"workers {', '.join(missing)} cannot import the add-on; start them from this environment "
+                        f"(run tools/setup.sh there, or set PYTHONPATH={_package_root()})")
+
+
 def _has_bokeh() -> bool:
     import importlib.util
 
@@ -175,6 +198,13 @@ def bake_on_cluster(blend: str, scene: str, frames: list[int], output: str, plan
     started = time.perf_counter()
     client, cluster = _client(workers, scheduler)
     try:
+        if cluster is None:
+            try:
+                client.wait_for_workers(1, timeout=WORKER_WAIT_SECONDS)
+            except TimeoutError:
+                raise FarmError(f"no Dask worker joined {scheduler} within {WORKER_WAIT_SECONDS} s "
+                                f"(start them with: dask worker {scheduler})") from None
+        _check_workers(client)
         count = len(client.scheduler_info().get("workers", {})) or (workers or 1)
         ranges = chunks_of(frames, count, chunk)
         where = f"a local cluster of {count} worker processes" if cluster is not None else f"{scheduler} ({count} workers)"

@@ -27,4 +27,9 @@ fi
 echo "setup: installing the pinned packages of requirements.txt into .venv"
 .venv/bin/python -m pip install --disable-pip-version-check --progress-bar off -r requirements.txt \
   | { grep -v '^Requirement already satisfied' || true; }
+# The repository on the environment's path (a .pth file, as an editable install makes): a Dask
+# worker started from this environment (`.venv/bin/dask worker ...`) imports the add-on wherever
+# it was started.
+SITE="$(.venv/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
+echo "$PWD" > "$SITE/lpv_sun_bounce_repo.pth"
 echo "setup: .venv is ready ($(.venv/bin/python -m pip list --disable-pip-version-check 2>/dev/null | tail -n +3 | wc -l) packages)"

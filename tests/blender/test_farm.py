@@ -87,6 +87,39 @@ def test_a_killed_worker_has_its_frames_retried(blends, single, tmp_path):
     assert [name for name in expected if got.get(name) != expected[name]] == []
 
 
+def test_a_running_scheduler_and_its_workers(blends, single, tmp_path):
+    """--scheduler: a `dask scheduler` and a `dask worker` started as a farm starts them, from this
+    environment but in another folder (tools/setup.sh puts the repository on its path)."""
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    started = [subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                                 "--no-dashboard"], cwd=logs, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        time.sleep(2.0)
+        started.append(subprocess.Popen([sys.executable, "-m", "dask", "worker", address, "--nworkers", "2", "--nthreads", "1",
+                                         "--no-dashboard"], cwd=logs, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        out = tmp_path / "farm"
+        result = cli("bake", blends["animated"], "--frames", "2-5", "--output", out, "--scheduler", address, *SMALL, timeout=600)
+        assert result.returncode == 0, result.stdout + result.stderr
+        assert f"on {address} (" in result.stdout and "4 frames baked on" in result.stdout
+        expected, got = light_files(single), light_files(out)
+        assert sorted(got) == sorted(n for n in expected if re.search(r"000[2-5]", n))
+        assert [name for name in got if got[name] != expected[name]] == []
+    finally:
+        for process in reversed(started):
+            process.terminate()
+            process.wait(timeout=30)
+
+
 def test_a_blend_the_workers_cannot_open_is_one_clear_error(blends, tmp_path):
     from addon import cli as command_line
     from addon import farm
