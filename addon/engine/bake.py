@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from typing import Callable, Optional
 
@@ -238,6 +239,7 @@ def _bake_rays(backend, reason, scene, settings, the_plan, estimate, seconds, st
     probes with the previous bounce's light on the surfaces they hit."""
     grid = the_plan.grid
     reused: list[str] = []
+    surfaces = first_pass = None
     with stage("surfaces"):
         surfaces_key = content_key("surfaces", scene.triangles, grid.to_json())
         cached = cache.load("surfaces", surfaces_key) if cache is not None else None
@@ -246,23 +248,37 @@ def _bake_rays(backend, reason, scene, settings, the_plan, estimate, seconds, st
             surfaces = visibility.SurfaceData(cached["probe_mask"], cached["planes"], int(cached["dropped_planes"]), int(cached["samples"]),
                                               cached.get("plane_visibility"), cached.get("anchors"))
         else:
-            surfaces = visibility.analyse(scene.triangles, grid)
-            if cache is not None:
-                arrays = {"probe_mask": surfaces.probe_mask, "planes": surfaces.planes,
-                          "dropped_planes": np.array(surfaces.dropped_planes), "samples": np.array(surfaces.samples)}
-                if surfaces.plane_visibility is not None:
-                    arrays["plane_visibility"] = surfaces.plane_visibility
-                    arrays["anchors"] = surfaces.anchors
-                cache.store("surfaces", surfaces_key, arrays)
+            first_pass = visibility.first_pass(scene.triangles, grid)
 
-    def gathered(stage_name: str, previous=None):
-        result = backend.gather(scene, grid, surfaces.probe_mask, settings.rays, lambda f: report(stage_name, f), should_cancel, previous)
+    def gathered(stage_name: str, previous=None, probe_mask=None):
+        mask = surfaces.probe_mask if probe_mask is None else probe_mask
+        result = backend.gather(scene, grid, mask, settings.rays, lambda f: report(stage_name, f), should_cancel, previous)
         if result is None:
             raise BakeCancelled("the bake was cancelled")
         return result
 
-    with stage("gather"):
-        first = gathered("gather")
+    if first_pass is not None:
+        # The gather needs only pass 1's probe mask, and the surfaces' passes 2 and 3 nothing of the
+        # gather: they run side by side. Pass 2 is numpy on one thread, so the gather's ray threads
+        # keep both cores busy beside it. "gather" is the time until both are done, "surfaces" pass 1.
+        helper = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lpv-surfaces")
+        try:
+            with stage("gather"):
+                rest = helper.submit(first_pass.finish)
+                first = gathered("gather", probe_mask=first_pass.probe_mask)
+                surfaces = rest.result()
+        finally:
+            helper.shutdown(wait=False)  # a failed or cancelled gather does not wait for the surfaces
+        if cache is not None:
+            arrays = {"probe_mask": surfaces.probe_mask, "planes": surfaces.planes,
+                      "dropped_planes": np.array(surfaces.dropped_planes), "samples": np.array(surfaces.samples)}
+            if surfaces.plane_visibility is not None:
+                arrays["plane_visibility"] = surfaces.plane_visibility
+                arrays["anchors"] = surfaces.anchors
+            cache.store("surfaces", surfaces_key, arrays)
+    else:
+        with stage("gather"):
+            first = gathered("gather")
     if not np.any(first.radiance_sh[:, 0] > 0.0):
         raise planner.NothingToBake(planner.nothing_lit_message(scene))
 

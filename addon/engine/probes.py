@@ -129,7 +129,7 @@ def gather_cpu(scene: SceneData, grid: Grid, probe_mask: np.ndarray, rays: int =
     per_chunk = max(1, CHUNK_RAYS // rays)
     centres = np.asarray(grid.origin) + (np.stack([cells % nx, (cells // nx) % ny, cells // (nx * ny)], axis=1) + 0.5) * h
 
-    with CpuRayTracer(scene.triangles) as tracer:
+    with CpuRayTracer.shared(scene.triangles) as tracer:
 
         def chunk(start: int, stop: int):
             if should_cancel is not None and should_cancel():
@@ -229,7 +229,7 @@ def point_irradiance_cpu(scene: SceneData, points, normals, rays: int = 1024) ->
     t, bt = np.cos(turn)[:, None] * t + np.sin(turn)[:, None] * bt, -np.sin(turn)[:, None] * t + np.cos(turn)[:, None] * bt
     out = np.zeros((len(p), 3))
     per_chunk = max(1, CHUNK_RAYS // rays)
-    with CpuRayTracer(scene.triangles) as tracer:
+    with CpuRayTracer.shared(scene.triangles) as tracer:
         for start in range(0, len(p), per_chunk):
             sl = slice(start, start + per_chunk)
             d = (local[None, :, 0:1] * t[sl, None] + local[None, :, 1:2] * bt[sl, None] + local[None, :, 2:3] * n[sl, None]).reshape(-1, 3)

@@ -12,6 +12,8 @@ origin off the surface first (`offset_origin`)."""
 from __future__ import annotations
 
 import os
+import threading
+import weakref
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable, Optional
@@ -71,6 +73,36 @@ class CpuRayTracer:
             TriangleMesh(self._scene, self.triangles)
         self._normals = _unit_normals(self.triangles)
         self._pool: Optional[ThreadPoolExecutor] = None
+        self._keeps_pool = False
+        self._pool_lock = threading.Lock()
+
+    # The stages of one bake trace the same triangles (the surfaces' visibility, the gather, each
+    # further bounce): Embree's BVH of the atrium's 108k triangles took 0.65 s per build in a
+    # profile of its Final bake, built twice. One slot, tied to the triangle array itself: the
+    # tracer is dropped with it, and another array (another scene, another frame) takes the slot.
+    # Callers treat the triangles as read-only (SceneData does). A shared tracer keeps its pool
+    # across `with` blocks (two bakes of one array may overlap); its threads go with the tracer.
+    _shared: Optional[tuple] = None  # (weakref to the source array, its shape, the tracer)
+
+    @classmethod
+    def shared(cls, triangles: np.ndarray) -> "CpuRayTracer":
+        """The tracer of this very array (built on first use). `with` on it only stops its pool."""
+        slot = cls._shared
+        if slot is not None and slot[0]() is triangles and slot[1] == triangles.shape:
+            return slot[2]
+        tracer = cls(triangles)
+        tracer._keeps_pool = True
+        try:
+            reference = weakref.ref(triangles, lambda _: cls._forget(tracer))
+        except TypeError:  # not weak-referenceable (a view of a buffer): not shared
+            return tracer
+        cls._shared = (reference, triangles.shape, tracer)
+        return tracer
+
+    @classmethod
+    def _forget(cls, tracer: "CpuRayTracer") -> None:
+        if cls._shared is not None and cls._shared[2] is tracer:
+            cls._shared = None
 
     def close(self) -> None:
         if self._pool is not None:
@@ -81,7 +113,8 @@ class CpuRayTracer:
         return self
 
     def __exit__(self, *exc) -> None:
-        self.close()
+        if not self._keeps_pool:
+            self.close()
 
     def map_chunks(self, function: Callable[[int, int], object], count: int, chunk: int) -> list:
         """function(start, stop) over [0, count) in chunks, on the pool; results in order."""
@@ -89,9 +122,11 @@ class CpuRayTracer:
         workers = worker_count()
         if workers == 1 or len(ranges) <= 1:
             return [function(a, b) for a, b in ranges]
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="lpv-rays")
-        return list(self._pool.map(lambda r: function(*r), ranges))
+        with self._pool_lock:  # two stages may trace at once (the gather beside the surfaces' pass 3)
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="lpv-rays")
+            pool = self._pool
+        return list(pool.map(lambda r: function(*r), ranges))
 
     def intersect(self, origins: np.ndarray, directions: np.ndarray) -> Hits:
         """Closest hits of rays (N, 3) float32 with unit directions, traced on the calling thread."""

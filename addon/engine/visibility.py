@@ -88,33 +88,38 @@ def dual_centre(grid: Grid, cells: np.ndarray) -> np.ndarray:
     return np.asarray(grid.origin) + (np.asarray(cells) + offset) * grid.cell_size
 
 
-def _flat(grid: Grid, cell: np.ndarray) -> np.ndarray:
-    ddims = dual_dims(grid)
-    return cell[:, 0] + ddims[0] * (cell[:, 1] + ddims[1] * cell[:, 2])
-
-
 def _unflat(grid: Grid, flat: np.ndarray) -> np.ndarray:
-    """The dual cells (N, 3) of flat dual-cell indices (_flat's inverse)."""
+    """The dual cells (N, 3) of flat dual-cell indices (x fastest, as _placements numbers them)."""
     ddims = dual_dims(grid)
     return np.stack([flat % ddims[0], (flat // ddims[0]) % ddims[1], flat // (ddims[0] * ddims[1])], axis=1)
 
 
-def _placements(grid: Grid, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(sample index, dual cell (N, 3)) for every distinct dual cell of each sample and of the
-    points half a sample spacing from it along each axis: a surface counts in every dual cell it
-    crosses, also where it crosses only a sliver between its samples (a wall's top 0.1 cell below
-    the ceiling's dual cell boundary), so a point on that sliver finds its own piece there."""
+def _placements(grid: Grid, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(sample index, dual cell (N, 3), flat dual cell (N,)) for every distinct dual cell of each
+    sample and of the points half a sample spacing from it along each axis: a surface counts in
+    every dual cell it crosses, also where it crosses only a sliver between its samples (a wall's
+    top 0.1 cell below the ceiling's dual cell boundary), so a point on that sliver finds its own
+    piece there. A sample's placements come in increasing flat index.
+
+    The 8 shifted points' dual cells take, along each axis, the cell of the point shifted down or
+    up: half a sample spacing is a quarter cell, so the two differ by at most one. Two lookups
+    (dual_cell at -shift and +shift) give the lower cell and a step of 0 or 1 per axis; a corner
+    whose shift is up along an axis with no step is a copy of one below it."""
     shift = 0.5 * SAMPLE_EDGE * grid.cell_size
-    flats = []
-    for corner in range(8):
-        offset = (np.array([(corner >> a) & 1 for a in range(3)]) - 0.5) * 2.0 * shift
-        flats.append(_flat(grid, dual_cell(grid, points + offset)))
-    flats = np.stack(flats, axis=1)  # (S, 8)
-    flats.sort(axis=1)
-    distinct = np.ones_like(flats, dtype=bool)
-    distinct[:, 1:] = flats[:, 1:] != flats[:, :-1]
-    sample, _ = np.nonzero(distinct)
-    return sample, _unflat(grid, flats[distinct])
+    lower = dual_cell(grid, points - shift)
+    step = dual_cell(grid, points + shift) - lower  # (S, 3), 0 or 1
+    ddims = dual_dims(grid)
+    stride = np.array([1, ddims[0], ddims[0] * ddims[1]], dtype=np.int64)
+    up = _CORNER_BITS  # (8, 3), x fastest: increasing flat index within each sample
+    flats = (lower @ stride)[:, None] + (step * stride) @ up.T  # (S, 8); small matrices, int64
+    has_step = step.astype(bool)
+    distinct = ((up[None, :, 0] == 0) | has_step[:, None, 0]) & ((up[None, :, 1] == 0) | has_step[:, None, 1]) \
+        & ((up[None, :, 2] == 0) | has_step[:, None, 2])
+    sample, corner = np.nonzero(distinct)
+    return sample, lower[sample] + step[sample] * up[corner], flats[sample, corner]
+
+
+_CORNER_BITS = np.array([[(corner >> a) & 1 for a in range(3)] for corner in range(8)], dtype=np.int64)
 
 
 def _oriented(prepared, tri: np.ndarray) -> np.ndarray:
@@ -128,28 +133,60 @@ def analyse(triangles: np.ndarray, grid: Grid) -> SurfaceData:
     """The probe mask and the dual cells' pieces of `triangles` (T, 3, 3) on `grid` (module
     docstring). Three passes over the samples: planes, pieces, the pieces' visibility (the last
     only where Embree is available)."""
-    ddims = dual_dims(grid)
-    D = int(np.prod(ddims))
-    K = PIECES_PER_DUAL_CELL
+    return first_pass(triangles, grid).finish()
+
+
+@dataclass
+class FirstPass:
+    """Pass 1's result: what the probe gather needs (the probe mask) before passes 2 and 3, which
+    finish() runs (the bake runs them beside the gather: bake._bake_rays)."""
+
+    triangles: np.ndarray
+    grid: Grid
+    prepared: object  # occlusion.prepare_triangles
+    occupied: Optional[np.ndarray]  # bool (D,); None: no triangle
+    plane_keys: tuple
+    plane_of_cell: Optional[np.ndarray]
+    count: int
+
+    @property
+    def probe_mask(self) -> np.ndarray:
+        if self.occupied is None:
+            return np.zeros(self.grid.shape_zyx, dtype=bool)
+        return probe_mask(self.grid, self.occupied.reshape(dual_dims(self.grid)[::-1]))
+
+    def finish(self) -> SurfaceData:
+        """Passes 2 and 3: the pieces, their anchors and their traced visibility."""
+        grid = self.grid
+        ddims = dual_dims(grid)
+        D = int(np.prod(ddims))
+        K = PIECES_PER_DUAL_CELL
+        empty = (K,) + tuple(int(n) for n in ddims[::-1])
+        if self.occupied is None:
+            return SurfaceData(self.probe_mask, np.zeros((K, 4) + empty[1:], np.float32), 0, 0,
+                               np.ones((K, 8) + empty[1:], np.float32), np.zeros((K, 3) + empty[1:], np.float32))
+        pieces = _pieces(self.prepared, grid, self.plane_keys, self.plane_of_cell)
+        planes = np.zeros((D, K, 4), dtype=np.float32)
+        anchors = np.zeros((D, K, 3), dtype=np.float32)
+        planes[pieces.cell, pieces.rank] = self.plane_of_cell[pieces.cell, pieces.plane]
+        anchors[pieces.cell, pieces.rank] = pieces.anchor
+        visibility = None
+        if tracer_available():
+            visibility = _piece_visibility(self.triangles, grid, pieces)
+            visibility = np.ascontiguousarray(visibility.reshape(ddims[2], ddims[1], ddims[0], K, 8).transpose(3, 4, 0, 1, 2))
+        return SurfaceData(self.probe_mask,
+                           np.ascontiguousarray(planes.reshape(ddims[2], ddims[1], ddims[0], K, 4).transpose(3, 4, 0, 1, 2)),
+                           pieces.dropped, self.count, visibility,
+                           np.ascontiguousarray(anchors.reshape(ddims[2], ddims[1], ddims[0], K, 3).transpose(3, 4, 0, 1, 2)))
+
+
+def first_pass(triangles: np.ndarray, grid: Grid) -> FirstPass:
+    """Pass 1 (_planes): the occupied dual cells, hence the probe mask, and each cell's planes."""
     prepared = occlusion.prepare_triangles(triangles, grid, SAMPLE_EDGE)
-    empty = (K,) + tuple(int(n) for n in ddims[::-1])
     if len(prepared.area) == 0:
-        return SurfaceData(np.zeros(grid.shape_zyx, dtype=bool), np.zeros((K, 4) + empty[1:], np.float32), 0, 0,
-                           np.ones((K, 8) + empty[1:], np.float32), np.zeros((K, 3) + empty[1:], np.float32))
+        return FirstPass(triangles, grid, prepared, None, (), None, 0)
     occupied, plane_keys, plane_of_cell, count = _planes(prepared, grid)
-    pieces = _pieces(prepared, grid, plane_keys, plane_of_cell)
-    planes = np.zeros((D, K, 4), dtype=np.float32)
-    anchors = np.zeros((D, K, 3), dtype=np.float32)
-    planes[pieces.cell, pieces.rank] = plane_of_cell[pieces.cell, pieces.plane]
-    anchors[pieces.cell, pieces.rank] = pieces.anchor
-    visibility = None
-    if tracer_available():
-        visibility = _piece_visibility(triangles, grid, pieces)
-        visibility = np.ascontiguousarray(visibility.reshape(ddims[2], ddims[1], ddims[0], K, 8).transpose(3, 4, 0, 1, 2))
-    return SurfaceData(probe_mask(grid, occupied.reshape(ddims[::-1])),
-                       np.ascontiguousarray(planes.reshape(ddims[2], ddims[1], ddims[0], K, 4).transpose(3, 4, 0, 1, 2)),
-                       pieces.dropped, count, visibility,
-                       np.ascontiguousarray(anchors.reshape(ddims[2], ddims[1], ddims[0], K, 3).transpose(3, 4, 0, 1, 2)))
+    return FirstPass(triangles, grid, prepared, occupied, plane_keys, plane_of_cell, count)
 
 
 def _planes(prepared, grid: Grid):
@@ -164,13 +201,13 @@ def _planes(prepared, grid: Grid):
     count = 0
     for tri, points in occlusion.sample_points(prepared, SAMPLE_CHUNK):
         count += len(points)
-        sample, cell = _placements(grid, points)
-        occupied[_flat(grid, cell)] = True
+        sample, cell, flat = _placements(grid, points)
+        occupied[flat] = True
         points, tri = points[sample], tri[sample]
         normal = _oriented(prepared, tri)
         offset = -np.einsum("ij,ij->i", normal, points - dual_centre(grid, cell))
         area = (prepared.area / prepared.subdivisions**2)[tri]
-        unique, inverse = np.unique(_group_key(grid, cell, normal, offset), return_inverse=True)
+        unique, inverse = np.unique(_group_key(grid, flat, normal, offset), return_inverse=True)
         inverse = inverse.reshape(-1)
         keys.append(unique)
         areas.append(np.bincount(inverse, weights=area))
@@ -224,12 +261,11 @@ def _sample_pieces(prepared, grid: Grid, tri, points, plane_keys, plane_of_cell)
     triangle's oriented normal."""
     unique, plane_index = plane_keys
     h = grid.cell_size
-    sample, cell = _placements(grid, points)
+    sample, cell, flat = _placements(grid, points)
     points, tri = points[sample], tri[sample]
-    flat = _flat(grid, cell)
     normal = _oriented(prepared, tri)
     centred = points - dual_centre(grid, cell)
-    key = _group_key(grid, cell, normal, -np.einsum("ij,ij->i", normal, centred))
+    key = _group_key(grid, flat, normal, -np.einsum("ij,ij->i", normal, centred))
     where = np.minimum(np.searchsorted(unique, key), len(unique) - 1)
     plane = np.where(unique[where] == key, plane_index[where], -1)
     planes = plane_of_cell[flat]  # (S, K, 4)
@@ -305,10 +341,10 @@ _KEY_OFFSET = 129
 _KEY_CELL = _KEY_NORMAL**3 * _KEY_OFFSET
 
 
-def _group_key(grid: Grid, cell: np.ndarray, normal: np.ndarray, offset: np.ndarray) -> np.ndarray:
+def _group_key(grid: Grid, flat: np.ndarray, normal: np.ndarray, offset: np.ndarray) -> np.ndarray:
     steps = np.round(normal * NORMAL_STEP).astype(np.int64) + int(NORMAL_STEP)
     d = np.clip(np.round(offset / (OFFSET_STEP * grid.cell_size)).astype(np.int64), -64, 64) + 64
-    return ((_flat(grid, cell) * _KEY_NORMAL + steps[:, 0]) * _KEY_NORMAL + steps[:, 1]) * _KEY_NORMAL * _KEY_OFFSET + steps[:, 2] * _KEY_OFFSET + d
+    return ((flat * _KEY_NORMAL + steps[:, 0]) * _KEY_NORMAL + steps[:, 1]) * _KEY_NORMAL * _KEY_OFFSET + steps[:, 2] * _KEY_OFFSET + d
 
 
 def tracer_available() -> bool:
@@ -348,7 +384,7 @@ def _piece_visibility(triangles: np.ndarray, grid: Grid, pieces: _Pieces) -> np.
     ray = corners - origin
     distance = np.sqrt(np.einsum("sci,sci->sc", ray, ray))
     direction = ray / np.maximum(distance[..., None], np.float32(1e-30))
-    with CpuRayTracer(triangles) as tracer:
+    with CpuRayTracer.shared(triangles) as tracer:
         origins, directions, lengths = origin.reshape(-1, 3), direction.reshape(-1, 3), distance.reshape(-1) * np.float32(1.0 - 1e-4)
         blocked = np.concatenate(tracer.map_chunks(lambda a, b: tracer.occluded(origins[a:b], directions[a:b], lengths[a:b]),
                                                    len(origins), SAMPLE_CHUNK))
