@@ -30,6 +30,7 @@ import bpy
 import numpy as np
 from mathutils import Matrix, Vector
 
+from addon.blender import versions
 from sample_scenes import procedural
 from sample_scenes.procedural import Camera, SampleScene
 
@@ -58,7 +59,7 @@ def albedo_name(albedo: tuple[float, float, float]) -> str:
 
 
 def diffuse_material(name: str, albedo: tuple[float, float, float]) -> bpy.types.Material:
-    material = bpy.data.materials.new(name)
+    material = versions.new_material(name)
     colour = (*albedo, 1.0)
     material.diffuse_color = colour  # what the viewport's solid mode shows
     principled = next(node for node in material.node_tree.nodes if node.type == "BSDF_PRINCIPLED")
@@ -140,6 +141,8 @@ def add_camera(scene: bpy.types.Scene, camera: Camera) -> None:
 
 def add_black_world(scene: bpy.types.Scene) -> None:
     world = bpy.data.worlds.new("World")
+    if world.node_tree is None:  # Blender 4.x: a new world gets its nodes with use_nodes
+        world.use_nodes = True
     world.color = (0.0, 0.0, 0.0)
     background = next(node for node in world.node_tree.nodes if node.type == "BACKGROUND")
     background.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)

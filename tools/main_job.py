@@ -92,7 +92,7 @@ def run_scene_blender(name: str, renderer: str, backend: str, output: Path) -> s
     import bpy  # only this path needs Blender
 
     import addon
-    from addon.blender import pipeline
+    from addon.blender import pipeline, versions
 
     bpy.ops.wm.open_mainfile(filepath=str(REPO_ROOT / "sample_scenes" / f"{name}.blend"))
     addon.register()
@@ -104,7 +104,7 @@ def run_scene_blender(name: str, renderer: str, backend: str, output: Path) -> s
         lpv.backend = backend
         lpv.bounds_mode, lpv.bounds_object = "OBJECT", bpy.data.objects["LPV Bounds"]
         lpv.output_dir = str(output / f"{name}_lpv") + os.sep
-        scene.render.engine = "CYCLES" if renderer == "cycles" else "BLENDER_EEVEE"
+        scene.render.engine = "CYCLES" if renderer == "cycles" else versions.EEVEE
         if renderer == "cycles":
             scene.cycles.max_bounces = 0  # the LPV is the only indirect light
             scene.cycles.samples = 32

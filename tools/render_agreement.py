@@ -22,7 +22,7 @@ import bpy
 import numpy as np
 import OpenEXR
 
-from addon.blender import frames, properties
+from addon.blender import frames, properties, versions
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -63,7 +63,7 @@ def measure(name: str, percentage: int, samples: int, directory: str) -> dict:
     started = time.perf_counter()
     report = frames.bake_frames(scene, [scene.frame_current])
     bake_seconds = time.perf_counter() - started
-    eevee = render_mean(scene, "BLENDER_EEVEE", os.path.join(directory, f"{name}_eevee.exr"), samples)
+    eevee = render_mean(scene, versions.EEVEE, os.path.join(directory, f"{name}_eevee.exr"), samples)
     cycles = render_mean(scene, "CYCLES", os.path.join(directory, f"{name}_cycles.exr"), samples)
     return {"scene": name, "transport": report.get("transport"), "bake_s": bake_seconds, "direct": direct, "eevee": eevee,
             "cycles": cycles, "ratio": cycles / eevee if eevee > 0 else float("nan")}

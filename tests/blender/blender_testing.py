@@ -9,6 +9,30 @@ import time
 import bpy
 import numpy as np
 import OpenEXR
+import pytest
+
+from addon.blender.versions import EEVEE, new_material  # noqa: F401  (the tests take them from here)
+
+# bpy before 5.0 (the PyPI module) crashes (4.2: a segfault in bpy_class_free) or hangs (4.5) in
+# its C exit handlers once a Python class or timer has been registered. A child Blender process
+# that has printed its result ends with this snippet instead of the normal exit.
+EXIT_BEFORE_BLENDER_EXIT = """
+if bpy.app.version < (5, 0, 0):
+    import os as _os, sys as _sys
+    _sys.stdout.flush()
+    _sys.stderr.flush()
+    _os._exit(0)
+"""
+
+
+def sample_blend(path):
+    """A committed sample .blend (saved by Blender 5.0), or a skip where the running Blender
+    cannot read it: 4.5 opens 5.0 files (warning of a newer file), 4.2 rejects their header."""
+    if bpy.app.version < (4, 5, 0):
+        pytest.skip(f"Blender {bpy.app.version_string} cannot read .blend files saved by 5.0 ({path.name})")
+    return path
+
+
 
 
 def render_to_array(scene, engine: str, path: str, configure: bool = True) -> tuple[np.ndarray, float]:
@@ -60,6 +84,14 @@ def _plain(value):
     return value if isinstance(value, (int, str, bool)) or value is None else repr(value)
 
 
+def _custom_props(data) -> dict:
+    """The datablock's custom properties, as plain data. Before 5.0, items() also holds the
+    storage of properties that Python registers (a material's 'cycles' settings), which the first
+    read or write of such a setting creates; those are compared through their settings instead."""
+    registered = data.bl_rna.properties
+    return {k: _plain(v) for k, v in data.items() if k not in registered}
+
+
 def _tree_state(tree) -> dict:
     nodes = {}
     for node in tree.nodes:
@@ -80,7 +112,7 @@ def snapshot(directory=None, scene=None) -> dict:
     `scene`, also the scene's custom properties and scene.lpv.last_report, which a bake writes)."""
     state = {
         "materials": {
-            m.name: {"props": {k: _plain(v) for k, v in m.items()}, "tree": _tree_state(m.node_tree), "emission_sampling": m.cycles.emission_sampling}
+            m.name: {"props": _custom_props(m), "tree": _tree_state(m.node_tree), "emission_sampling": m.cycles.emission_sampling}
             for m in bpy.data.materials
         },
         "node_groups": {g.name: _tree_state(g) for g in bpy.data.node_groups},
@@ -97,7 +129,7 @@ def snapshot(directory=None, scene=None) -> dict:
             for name in names if os.path.isfile(os.path.join(directory, name))
         }
     if scene is not None:
-        state["scene_props"] = {k: _plain(v) for k, v in scene.items() if k != "lpv"}
+        state["scene_props"] = {k: v for k, v in _custom_props(scene).items() if k != "lpv"}
         state["last_report"] = scene.lpv.last_report
         state["frame"] = (scene.frame_current, scene.frame_subframe)
     return state

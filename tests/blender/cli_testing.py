@@ -12,6 +12,21 @@ import bpy
 from lpv_testing import ROOT
 
 SAMPLE = ROOT / "sample_scenes" / "cornell_open.blend"
+
+
+def sample_path(folder):
+    """The cornell_open sample: the committed .blend, saved by Blender 5.0, which 4.5 reads; 4.2
+    cannot read a 5.0 file, so there it is built again from its source (tools.build_sample_blends,
+    which made the committed one)."""
+    if bpy.app.version >= (4, 5, 0):
+        return SAMPLE
+    from sample_scenes import procedural
+    from tools.build_sample_blends import build_blend
+
+    path = folder / "cornell_open_built.blend"
+    if not path.exists():
+        build_blend(procedural.load("cornell_open"), path)
+    return path
 SMALL = ["--resolution", "8", "--iterations", "4", "--rsm-size", "64", "--backend", "cpu", "--probe-budget", "500", "--rays", "32"]
 
 
@@ -23,7 +38,7 @@ def cli(*args, timeout=120, env=None):
 def animated_sample(folder, frames: int = 6) -> dict:
     """Temp copies of the sample: "animated", its sun keyframed over frames 1..frames (a new
     direction every frame), and "no_sun", the same without the sun."""
-    bpy.ops.wm.open_mainfile(filepath=str(SAMPLE))
+    bpy.ops.wm.open_mainfile(filepath=str(sample_path(folder)))
     scene = bpy.context.scene
     scene.frame_start, scene.frame_end = 1, frames
     sun = next(o for o in bpy.data.objects if o.type == "LIGHT" and o.data.type == "SUN")

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from addon.blender import properties
+from blender_testing import new_material
 
 
 @pytest.fixture
@@ -57,7 +58,7 @@ def box_object(name, size=2.0, location=(0.0, 0.0, 0.0), collection=None) -> bpy
 
 def principled_material(name, base_color) -> bpy.types.Material:
     """A material whose Principled BSDF has the given base colour (RGB)."""
-    material = bpy.data.materials.new(name)
+    material = new_material(name)
     material.node_tree.nodes["Principled BSDF"].inputs["Base Color"].default_value = (*base_color, 1.0)
     return material
 
@@ -89,3 +90,25 @@ def build(blender):
         assign=assign,
         sun=sun,
     )
+
+
+# bpy before 5.0 crashes (4.2: a segfault in bpy_class_free) or can hang (4.5) in its C exit
+# handlers once a Python class or timer has been registered, which would turn a green run into
+# exit code 139. There pytest ends itself after its last unconfigure hook, with its own status.
+_exit_status = [0]
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_sessionfinish(session, exitstatus):
+    _exit_status[0] = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    if bpy.app.version < (5, 0, 0):
+        import os
+        import sys
+
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_exit_status[0])

@@ -12,6 +12,7 @@ import bpy
 import numpy as np
 import pytest
 
+from blender_testing import sample_blend
 from lpv_testing import ROOT
 from tools.accuracy import reference
 
@@ -19,7 +20,7 @@ SAMPLE = ROOT / "sample_scenes" / "cornell_open.blend"
 
 
 def open_sample():
-    bpy.ops.wm.open_mainfile(filepath=str(SAMPLE))
+    bpy.ops.wm.open_mainfile(filepath=str(sample_blend(SAMPLE)))
     return bpy.context.scene
 
 
@@ -64,6 +65,7 @@ def test_reference_cache_is_keyed_by_file_and_settings(tmp_path):
 
 
 def test_quick_sweep_writes_its_reports(tmp_path):
+    sample_blend(SAMPLE)  # the sweep opens every sample .blend
     done = subprocess.run([sys.executable, "-m", "tools.accuracy", "--quick", "--output", str(tmp_path / "out"),
                            "--cache", str(tmp_path / "cache")], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
@@ -106,6 +108,7 @@ def test_quick_planner_check_records_rows_times_and_decisions(tmp_path):
     """`--planner --quick` on one scene: the Final, planner and diagnosis rows are written with
     positive bake times and the planner's decisions (times and the 1-point target are not checked:
     they are what the full run measures, docs/accuracy/planner.md)."""
+    sample_blend(SAMPLE)
     import json
 
     done = subprocess.run([sys.executable, "-m", "tools.accuracy", "--planner", "--quick", "--scenes", "cornell_open",

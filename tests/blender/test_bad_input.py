@@ -22,7 +22,7 @@ import addon
 from addon.blender import extract, frames, marks, panels, pipeline, writeback
 from addon.engine import BakeCancelled
 from addon.formats import frame_files
-from blender_testing import snapshot, top_level_node_groups
+from blender_testing import EXIT_BEFORE_BLENDER_EXIT, new_material, snapshot, top_level_node_groups
 from lpv_testing import ROOT
 
 SMALL = {"resolution": 8, "iterations": 3, "rsm_size": 64}
@@ -43,7 +43,7 @@ def _mesh(name, vertices, faces, material=None):
 
 
 def _material(name, colour):
-    material = bpy.data.materials.new(name)
+    material = new_material(name)
     material.node_tree.nodes["Principled BSDF"].inputs["Base Color"].default_value = (*colour, 1.0)
     return material
 
@@ -308,7 +308,7 @@ NO_GPU_SCRIPT = textwrap.dedent(
         print("GPU", json.dumps(str(exc).strip()))
     print("UNCHANGED", t.snapshot(scene.lpv.output_dir, scene) == before)
     """
-)
+) + EXIT_BEFORE_BLENDER_EXIT
 
 
 def test_no_opengl_context(tmp_path):

@@ -8,14 +8,16 @@ import os
 
 import bpy
 import pytest
-from cli_testing import SAMPLE, SMALL, animated_sample, cli
+from cli_testing import SMALL, animated_sample, cli, sample_path
+
+from blender_testing import EXIT_BEFORE_BLENDER_EXIT
 
 
 @pytest.fixture(scope="module")
 def blends(tmp_path_factory):
     folder = tmp_path_factory.mktemp("cli")
     blends = animated_sample(folder)
-    bpy.ops.wm.open_mainfile(filepath=str(SAMPLE))  # the sample as it is: nothing moves
+    bpy.ops.wm.open_mainfile(filepath=str(sample_path(folder)))  # the sample as it is: nothing moves
     bpy.context.scene.frame_start, bpy.context.scene.frame_end = 1, 3
     bpy.ops.wm.save_as_mainfile(filepath=str(folder / "no_anim.blend"), copy=True)
     bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -160,9 +162,10 @@ def test_the_readme_python_snippet_runs_as_pasted(tmp_path):
     readme = (ROOT / "README.md").read_text()
     snippet = readme.split("```python\n", 1)[1].split("```", 1)[0]
     blend = tmp_path / "scripted.blend"
-    blend.write_bytes(SAMPLE.read_bytes())
+    blend.write_bytes(sample_path(tmp_path).read_bytes())
     prelude = f"import bpy\nbpy.ops.wm.open_mainfile(filepath={str(blend)!r})\n"
     check = "\nassert vol.irradiance([[0.0, 0.0, 0.5]], [[0.0, 0.0, 1.0]]).shape == (1, 3)\nprint('snippet ok', vol.grid.dims)\n"
+    check += EXIT_BEFORE_BLENDER_EXIT  # the bpy modules of 4.2/4.5 crash in their exit handlers (README, Limits)
     import subprocess
     import sys
 

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import pytest
 
+from blender_testing import EXIT_BEFORE_BLENDER_EXIT, sample_blend
+
 ROOT = Path(__file__).resolve().parents[2]
 EXTENSION_ID = "lpv_sun_bounce"
 PLATFORMS = ["linux-x64", "windows-x64", "macos-arm64", "macos-x64"]
@@ -62,7 +64,7 @@ print("REPORT " + json.dumps(report))
 def run_blender(script: str, user_folder: Path, *args: str) -> dict:
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(user_folder))
     result = subprocess.run(
-        [sys.executable, "-c", script, *args], capture_output=True, text=True, env=env, cwd=user_folder, timeout=600
+        [sys.executable, "-c", script + EXIT_BEFORE_BLENDER_EXIT, *args], capture_output=True, text=True, env=env, cwd=user_folder, timeout=600
     )
     reports = [line for line in result.stdout.splitlines() if line.startswith("REPORT ")]
     assert result.returncode == 0 and reports, f"Blender subprocess failed:\n{result.stdout}\n{result.stderr}"
@@ -222,7 +224,7 @@ print("REPORT " + json.dumps({
 
 def test_installed_extension_bakes_a_sample_scene(user_folder, tmp_path):
     folder, _ = user_folder
-    blend = ROOT / "sample_scenes" / "cornell_open.blend"
+    blend = sample_blend(ROOT / "sample_scenes" / "cornell_open.blend")
     report = run_blender(BAKE_SCRIPT, folder, str(blend), str(tmp_path / "lpv") + "/")
     assert report["result"] == ["FINISHED"]
     assert "LPV Indirect" in report["node_groups"] and "LPV Volume" in report["objects"]

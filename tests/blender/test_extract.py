@@ -12,6 +12,7 @@ from mathutils import Euler, Matrix, Vector
 
 from addon.blender.extract import extract, volume_bounds
 from addon.engine import SceneError
+from blender_testing import new_material
 
 
 def extract_scene():
@@ -58,7 +59,7 @@ def instance_on_points(host: bpy.types.Object, source: bpy.types.Object) -> None
 
 def material_with_shader(name, shader_type, colour_input=None, colour=None) -> bpy.types.Material:
     """A material whose Surface is a fresh node of `shader_type` (the default Principled removed)."""
-    material = bpy.data.materials.new(name)
+    material = new_material(name)
     nodes = material.node_tree.nodes
     nodes.remove(nodes["Principled BSDF"])
     shader = nodes.new(shader_type)

@@ -13,7 +13,7 @@ import pytest
 import addon
 from addon import api
 from addon.blender import writeback
-from blender_testing import render_to_array
+from blender_testing import EEVEE, render_to_array, sample_blend
 from lpv_testing import ROOT
 
 SAMPLE = ROOT / "sample_scenes" / "cornell_open.blend"
@@ -21,7 +21,7 @@ SAMPLE = ROOT / "sample_scenes" / "cornell_open.blend"
 
 @pytest.fixture
 def sample(tmp_path):
-    bpy.ops.wm.open_mainfile(filepath=str(SAMPLE))
+    bpy.ops.wm.open_mainfile(filepath=str(sample_blend(SAMPLE)))
     addon.register()
     scene = bpy.context.scene
     scene.lpv.output_dir = str(tmp_path / "lpv") + "/"
@@ -85,7 +85,7 @@ def test_errors_are_one_line_and_change_nothing(sample):
     assert {m.name: len(m.node_tree.nodes) for m in bpy.data.materials if m.node_tree} == materials_before
 
 
-@pytest.mark.parametrize("engine", ["CYCLES", "BLENDER_EEVEE"])
+@pytest.mark.parametrize("engine", ["CYCLES", EEVEE])
 def test_renders_gain_bounce_light_and_clear_gives_them_back(sample, tmp_path, engine):
     scene = sample
     small_render_settings(scene)

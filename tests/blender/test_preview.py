@@ -19,6 +19,7 @@ from mathutils import Euler
 
 import addon
 from addon.blender import pipeline, preview, writeback
+from blender_testing import sample_blend
 from lpv_testing import ROOT
 
 SAMPLE = ROOT / "sample_scenes" / "cornell_open.blend"
@@ -33,7 +34,7 @@ STEPS = [  # the sample has Auto Bounces: the steps before the last bake one (pr
 def sample(tmp_path, monkeypatch):
     monkeypatch.setattr(preview, "DEBOUNCE", 0.05)
     monkeypatch.setattr(preview, "REFINE_DELAY", 0.01)
-    bpy.ops.wm.open_mainfile(filepath=str(SAMPLE))
+    bpy.ops.wm.open_mainfile(filepath=str(sample_blend(SAMPLE)))
     addon.register()
     scene = bpy.context.scene
     lpv = scene.lpv

@@ -22,7 +22,7 @@ from addon.engine import LightVolume, lookup, planner, sh, visibility
 from addon.engine.cascade_layout import MAX_RAYS_CASCADES
 from addon.engine.grid import Grid, make_grid
 from addon.formats import atlas, exr, frame_files, vdb
-from blender_testing import render_to_array, snapshot, top_level_node_groups
+from blender_testing import EEVEE, new_material, render_to_array, sample_blend, snapshot, top_level_node_groups
 from lpv_testing import ROOT
 
 # nx != ny != nz, several z slices, an origin off the integers.
@@ -154,7 +154,7 @@ def quad_object(name: str, corners, material=None):
 
 
 def principled_material(name: str, base_color=(0.2, 0.5, 0.7, 1.0)):
-    material = bpy.data.materials.new(name)
+    material = new_material(name)
     material.node_tree.nodes["Principled BSDF"].inputs["Base Color"].default_value = base_color
     return material
 
@@ -171,7 +171,7 @@ def insertion_scene():
     tree.links.new(checker.outputs["Color"], bsdf.inputs["Base Color"])
     tree.links.new(checker.outputs["Fac"], bump.inputs["Height"])
     tree.links.new(bump.outputs["Normal"], bsdf.inputs["Normal"])
-    mixed = bpy.data.materials.new("Mixed")
+    mixed = new_material("Mixed")
     tree = mixed.node_tree
     tree.nodes.remove(tree.nodes["Principled BSDF"])
     diffuse = tree.nodes.new("ShaderNodeBsdfDiffuse")
@@ -180,7 +180,7 @@ def insertion_scene():
     tree.links.new(diffuse.outputs[0], mix.inputs[1])
     tree.links.new(tree.nodes.new("ShaderNodeBsdfGlossy").outputs[0], mix.inputs[2])
     tree.links.new(mix.outputs[0], tree.nodes["Material Output"].inputs["Surface"])
-    glow = bpy.data.materials.new("Glow")
+    glow = new_material("Glow")
     tree = glow.node_tree
     tree.nodes.remove(tree.nodes["Principled BSDF"])
     tree.links.new(tree.nodes.new("ShaderNodeEmission").outputs[0], tree.nodes["Material Output"].inputs["Surface"])
@@ -338,7 +338,7 @@ def shading_points():
 
 def _emission_material(name: str, group):
     """A surface that is only Emission(Irradiance): its radiance in the render is E."""
-    material = bpy.data.materials.new(name)
+    material = new_material(name)
     tree = material.node_tree
     tree.nodes.remove(tree.nodes["Principled BSDF"])
     group_node = tree.nodes.new("ShaderNodeGroup")
@@ -357,7 +357,7 @@ def _max_relative_error(rendered: np.ndarray, expected: np.ndarray) -> float:
 # The renders' pixel filter is 0.01 pixel wide (blender_testing.render_to_array). Cycles takes one
 # sample at the pixel centre; EEVEE averages 16 over the filter, up to half its width from the
 # centre: 0.375 mm here.
-FOOTPRINTS = {"CYCLES": 0.0, "BLENDER_EEVEE": 0.005 * CAMERA_WIDTH / RESOLUTION}
+FOOTPRINTS = {"CYCLES": 0.0, EEVEE: 0.005 * CAMERA_WIDTH / RESOLUTION}
 
 
 def _footprint_errors(light, rendered: np.ndarray, points: np.ndarray, normals: np.ndarray, footprint: float) -> np.ndarray:
@@ -375,7 +375,7 @@ def _footprint_errors(light, rendered: np.ndarray, points: np.ndarray, normals: 
     return np.max(outside / np.maximum(centre, 1e-6), axis=1)
 
 
-@pytest.mark.parametrize("engine", ["CYCLES", "BLENDER_EEVEE"])
+@pytest.mark.parametrize("engine", ["CYCLES", EEVEE])
 @pytest.mark.parametrize("kind", ["offset", "visible"])
 def test_node_group_irradiance_matches_engine(scene, tmp_path, engine, kind):
     """The node group computes lookup.volume_irradiance_cpu: the 'offset' lookup of an 'lpv'
@@ -484,7 +484,7 @@ def test_eevee_and_cycles_agree_in_a_closed_room(scene, tmp_path):
     BSDF-sampled ray from every camera hit even with Max Bounces 0 (for the emission it meets), and
     when those rays saw the baked light each surface got the bounce light of the surfaces around it
     on top of its own (measured: 1.32 x EEVEE's mean)."""
-    bpy.ops.wm.open_mainfile(filepath=str(ROOT / "sample_scenes" / "window_room.blend"))
+    bpy.ops.wm.open_mainfile(filepath=str(sample_blend(ROOT / "sample_scenes" / "window_room.blend")))
     room = bpy.context.scene
     room.lpv.output_dir = str(tmp_path / "lpv") + os.sep
     room.lpv.backend = "cpu"
@@ -492,7 +492,7 @@ def test_eevee_and_cycles_agree_in_a_closed_room(scene, tmp_path):
     direct = _render_mean(room, "CYCLES", str(tmp_path / "direct.exr"))
     report = frames.bake_frames(room, [room.frame_current])
     assert report["transport"] == "rays" and report["write_back"]["lookups"] == ["visible"]
-    eevee = _render_mean(room, "BLENDER_EEVEE", str(tmp_path / "eevee.exr"))
+    eevee = _render_mean(room, EEVEE, str(tmp_path / "eevee.exr"))
     cycles = _render_mean(room, "CYCLES", str(tmp_path / "cycles.exr"))
     # What it was: the emission at full strength for every ray.
     for material in bpy.data.materials:
@@ -632,10 +632,14 @@ def test_volume_object_matches_bake_bounds(scene):
         names = {g.name for g in evaluated.data.grids}
         assert {"density", "r_Y00", "g_Y1-1", "b_Y11"} <= names and len(names) == 13
         lower, upper = np.array(grid.origin), np.array(grid.upper)
-        corners = np.array([obj.matrix_world @ Vector(corner) for corner in evaluated.bound_box])
+        # Before 5.0 Blender bounds a volume by its voxel centres, half a cell inside each face,
+        # and 4.2's evaluated object has no bound_box (all zeros): the original object has it.
+        inset = 0.0 if bpy.app.version >= (5, 0, 0) else 0.5 * grid.cell_size
+        boxed = evaluated if bpy.app.version >= (5, 0, 0) else obj
+        corners = np.array([obj.matrix_world @ Vector(corner) for corner in boxed.bound_box])
         leaf_upper = lower + np.ceil(np.array(grid.dims) / 8) * 8 * grid.cell_size
-        np.testing.assert_allclose(corners.min(axis=0), lower, atol=1e-5)
-        np.testing.assert_allclose(corners.max(axis=0), leaf_upper, atol=1e-5)
+        np.testing.assert_allclose(corners.min(axis=0), lower + inset, atol=1e-5)
+        np.testing.assert_allclose(corners.max(axis=0), leaf_upper - inset, atol=1e-5)
         # The voxel transform itself maps voxel (i, j, k)'s box exactly onto cell (i, j, k).
         index_to_world = np.array(obj.matrix_world @ evaluated.data.grids["density"].matrix_object)
         voxel_box = np.array([[-0.5, -0.5, -0.5, 1.0], [*(n - 0.5 for n in grid.dims), 1.0]])
@@ -660,6 +664,8 @@ def test_vdb_file_holds_the_radiance_sh(scene, tmp_path, dims):
     report = writeback.write_back(scene, volume, 1, [])
     path = report["files"]["vdb"]
     radiance = volume.radiance_sh  # band 0-1 of the incident radiance
+    if not hasattr(bpy.utils, "expose_bundled_modules"):
+        pytest.skip(f"bpy {bpy.app.version_string} bundles no openvdb Python module (no bpy.utils.expose_bundled_modules; 4.5 has both)")
     openvdb = writeback.import_openvdb()
     grids = {g.name: g for g in openvdb.readAll(path)[0]}
     assert sorted(grids) == sorted(report["vdb_grids"]) and len(grids) == 13
@@ -708,7 +714,7 @@ def _weights_from_every_face(grid: Grid, points: np.ndarray) -> np.ndarray:
     return np.clip(distance - 1.0, 0.0, 1.0)
 
 
-@pytest.mark.parametrize("engine", ["CYCLES", "BLENDER_EEVEE"])
+@pytest.mark.parametrize("engine", ["CYCLES", EEVEE])
 # 'visible' levels come from the rays transport, which bakes at most 2 (cascade_layout.MAX_RAYS_CASCADES:
 # EEVEE cannot compile the node group of 3).
 @pytest.mark.parametrize("kind, count", [("offset", 2), ("offset", 3), ("visible", 2)])

@@ -44,7 +44,6 @@ import numpy as np
 DIFFUSE_LIGHT_SOCKET = "Diffuse Direct"
 COLOR_SOCKET = "Diffuse Color"
 
-EEVEE_ENGINE = "BLENDER_EEVEE"  # 5.0's id ("BLENDER_EEVEE_NEXT" in 4.2-4.5)
 RENDER_SAMPLES = 16
 
 
@@ -119,7 +118,9 @@ def _configure_eevee(scene, width: int, height: int) -> None:
     from tools.accuracy.reference import _black_world
 
     render = scene.render
-    render.engine = EEVEE_ENGINE
+    from addon.blender import versions  # the engine id differs before Blender 5.0
+
+    render.engine = versions.EEVEE
     render.resolution_x, render.resolution_y = width, height
     render.resolution_percentage = 100
     render.use_border = False

@@ -44,6 +44,7 @@ from typing import Callable, Optional
 import bpy
 import numpy as np
 
+from addon.blender import versions
 from addon.engine import LightVolume
 from addon.engine.gl import get_gpu
 from addon.engine.grid import make_grid
@@ -88,7 +89,7 @@ def add_sun() -> bpy.types.Object:
 
 
 def grey_material(name: str = "Grey", colour=(0.6, 0.6, 0.6)) -> bpy.types.Material:
-    material = bpy.data.materials.new(name)
+    material = versions.new_material(name)
     material.node_tree.nodes["Principled BSDF"].inputs["Base Color"].default_value = (*colour, 1.0)
     return material
 
