@@ -3,7 +3,6 @@ small bake settings, and temp copies of a sample with a keyframed sun."""
 
 from __future__ import annotations
 
-import math
 import subprocess
 import sys
 
@@ -38,15 +37,10 @@ def cli(*args, timeout=120, env=None):
 def animated_sample(folder, frames: int = 6) -> dict:
     """Temp copies of the sample: "animated", its sun keyframed over frames 1..frames (a new
     direction every frame), and "no_sun", the same without the sun."""
+    from tools.bench.farm import turn_the_sun
+
     bpy.ops.wm.open_mainfile(filepath=str(sample_path(folder)))
-    scene = bpy.context.scene
-    scene.frame_start, scene.frame_end = 1, frames
-    sun = next(o for o in bpy.data.objects if o.type == "LIGHT" and o.data.type == "SUN")
-    sun.rotation_mode = "XYZ"  # the sample keeps a quaternion
-    base = tuple(sun.rotation_euler)
-    for frame in range(1, frames + 1):
-        sun.rotation_euler = (base[0], base[1] + math.radians(4.0 * frame), base[2] + math.radians(15.0 * frame))
-        sun.keyframe_insert("rotation_euler", frame=frame)
+    sun = turn_the_sun(frames, 4.0, 15.0)
     animated = folder / "animated.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(animated), copy=True)
     bpy.data.objects.remove(sun)

@@ -23,18 +23,27 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
+def turn_the_sun(frames: int, tilt_degrees: float, turn_degrees: float):
+    """Keyframe the open file's sun over frames 1..frames: every frame it tilts and turns by these
+    angles more (a new bake every frame). Returns the sun object."""
+    import bpy
+
+    scene = bpy.context.scene
+    scene.frame_start, scene.frame_end = 1, frames
+    sun = next(o for o in bpy.data.objects if o.type == "LIGHT" and o.data.type == "SUN")
+    sun.rotation_mode = "XYZ"  # the samples keep a quaternion
+    base = tuple(sun.rotation_euler)
+    for frame in range(1, frames + 1):
+        sun.rotation_euler = (base[0], base[1] + math.radians(tilt_degrees * frame), base[2] + math.radians(turn_degrees * frame))
+        sun.keyframe_insert("rotation_euler", frame=frame)
+    return sun
+
+
 def make_shot(scene: str, frames: int, folder: Path) -> Path:
     import bpy
 
     bpy.ops.wm.open_mainfile(filepath=str(REPO_ROOT / "sample_scenes" / f"{scene}.blend"))
-    blender_scene = bpy.context.scene
-    blender_scene.frame_start, blender_scene.frame_end = 1, frames
-    sun = next(o for o in bpy.data.objects if o.type == "LIGHT" and o.data.type == "SUN")
-    sun.rotation_mode = "XYZ"
-    base = tuple(sun.rotation_euler)
-    for frame in range(1, frames + 1):
-        sun.rotation_euler = (base[0], base[1] + math.radians(1.5 * frame), base[2] + math.radians(5.0 * frame))
-        sun.keyframe_insert("rotation_euler", frame=frame)
+    turn_the_sun(frames, 1.5, 5.0)
     path = folder / "shot.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True)
     return path
