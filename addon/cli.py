@@ -351,6 +351,18 @@ def write_plan(path: str, scene, frames: list[int], overrides: dict, sequence_pl
     os.replace(temporary, path)
 
 
+def plan_and_write(args, scene, wanted: list[int], overrides: dict, plan_path: str, out):
+    """Plan the sequence's grid for `wanted` (with progress) and write the plan file; returns the
+    SequencePlan, or None with explicit bounds."""
+    from .blender import frames
+
+    shown = FrameProgress(out, len(wanted))
+    plan = frames.plan_frames(scene, wanted, overrides or None, _grid_frames(args, scene), shown.progress)
+    shown.finish()
+    write_plan(plan_path, scene, wanted, overrides, plan)
+    return plan
+
+
 def plan_command(args, out=sys.stdout) -> int:
     path = _check_file(args.file)
     overrides = settings_overrides(args)
@@ -358,14 +370,9 @@ def plan_command(args, out=sys.stdout) -> int:
     scene = open_scene(path, args.scene)
     wanted = _frames_of(args, scene)
     directory = _output_folder(args, scene)
-    from .blender import frames
-
     started = time.perf_counter()
-    shown = FrameProgress(out, len(wanted))
-    plan = frames.plan_frames(scene, wanted, overrides or None, _grid_frames(args, scene), shown.progress)
-    shown.finish()
     plan_path = os.path.abspath(args.plan_file) if args.plan_file else os.path.join(directory, PLAN_FILE)
-    write_plan(plan_path, scene, wanted, overrides, plan)
+    plan = plan_and_write(args, scene, wanted, overrides, plan_path, out)
     what = (f"one grid of {'x'.join(map(str, plan.grid.dims))} cells" + (f" in {len(plan.levels)} levels" if plan.cascaded else "")
             if plan is not None else "explicit bounds: every machine plans the same grid itself")
     print(f"planned frames {wanted[0]}-{wanted[-1]} in {time.perf_counter() - started:.2f} s: {what}; plan in {plan_path}",
@@ -397,11 +404,8 @@ def bake_command(args, out=sys.stdout) -> int:
     if args.workers is not None or args.scheduler:
         from . import farm
 
-        shown = FrameProgress(out, len(wanted))
-        sequence_plan = frames.plan_frames(scene, wanted, overrides or None, _grid_frames(args, scene), shown.progress)
-        shown.finish()
         plan_path = os.path.join(directory, PLAN_FILE)
-        write_plan(plan_path, scene, wanted, overrides, sequence_plan)
+        sequence_plan = plan_and_write(args, scene, wanted, overrides, plan_path, out)
         result = farm.bake_on_cluster(path or bpy_filepath(), scene.name, wanted, directory, plan_path,
                                       workers=args.workers, scheduler=args.scheduler, chunk=args.chunk, out=out)
         if not result.ok:

@@ -491,28 +491,28 @@ class BakeRun:
     def _is_current(self, frame: int, key: str) -> bool:
         return self.keys.get(frame) == key and frame in _sequence_frames() and self._files_exist(frame)
 
-    def _files_exist(self, frame: int) -> bool:
+    def _files_exist(self, frame: int, any_generation: bool = False) -> bool:
         """Whether every file of the frame is on disk: every level's images (the levels its
-        sidecar, frame_files.levels_file_name, lists), the sidecar itself and the OpenVDB file. A
+        sidecar, frame_files.levels_file_name, lists), the sidecar itself and the OpenVDB file (of
+        the Volume object's generation, or with any_generation of any: another process's). A
         frame without a readable sidecar counts as missing: its levels are unknown."""
         directory = writeback.output_directory(self.scene)
         levels = frame_files.frame_levels(directory, frame)
         if levels is None:
             return False
-        data = writeback.existing(bpy.data.volumes, writeback.VOLUME_OBJECT_NAME)
-        generation = int(data.get("lpv_generation", 0)) if data is not None else 0
-        paths = [path for level in levels for path in level.paths.values()]
-        paths.append(os.path.join(directory, frame_files.vdb_file_name(frame, generation)))
-        return all(os.path.isfile(path) for path in paths)
+        if any_generation:
+            vdb_there = bool(frame_files.frame_vdb_files(directory, frame))
+        else:
+            data = writeback.existing(bpy.data.volumes, writeback.VOLUME_OBJECT_NAME)
+            generation = int(data.get("lpv_generation", 0)) if data is not None else 0
+            vdb_there = os.path.isfile(os.path.join(directory, frame_files.vdb_file_name(frame, generation)))
+        return vdb_there and all(os.path.isfile(path) for level in levels for path in level.paths.values())
 
     def _files_current(self, frame: int, key: str) -> bool:
         """Whether the frame's files on disk were written for `key` (their sidecar says so) and are
         all there, an OpenVDB file of any generation included."""
-        directory = writeback.output_directory(self.scene)
-        levels = frame_files.frame_levels(directory, frame)
-        return (levels is not None and frame_files.stored_frame_key(directory, frame) == key
-                and all(os.path.isfile(path) for level in levels for path in level.paths.values())
-                and bool(frame_files.frame_vdb_files(directory, frame)))
+        return (frame_files.stored_frame_key(writeback.output_directory(self.scene), frame) == key
+                and self._files_exist(frame, any_generation=True))
 
     def _read_back(self, frame: int, job: pipeline.BakeJob) -> Optional[LightVolume]:
         """The volume of an earlier bake of `frame` from its files, every cascade level as it was

@@ -94,6 +94,10 @@ def _unflat(grid: Grid, flat: np.ndarray) -> np.ndarray:
     return np.stack([flat % ddims[0], (flat // ddims[0]) % ddims[1], flat // (ddims[0] * ddims[1])], axis=1)
 
 
+# The 8 corners of a dual cell as (x, y, z) offsets of 0 or 1, x fastest (the lookup's order).
+_CORNER_BITS = np.array([[(corner >> a) & 1 for a in range(3)] for corner in range(8)], dtype=np.int64)
+
+
 def _placements(grid: Grid, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(sample index, dual cell (N, 3), flat dual cell (N,)) for every distinct dual cell of each
     sample and of the points half a sample spacing from it along each axis: a surface counts in
@@ -117,9 +121,6 @@ def _placements(grid: Grid, points: np.ndarray) -> tuple[np.ndarray, np.ndarray,
         & ((up[None, :, 2] == 0) | has_step[:, None, 2])
     sample, corner = np.nonzero(distinct)
     return sample, lower[sample] + step[sample] * up[corner], flats[sample, corner]
-
-
-_CORNER_BITS = np.array([[(corner >> a) & 1 for a in range(3)] for corner in range(8)], dtype=np.int64)
 
 
 def _oriented(prepared, tri: np.ndarray) -> np.ndarray:
@@ -148,12 +149,7 @@ class FirstPass:
     plane_keys: tuple
     plane_of_cell: Optional[np.ndarray]
     count: int
-
-    @property
-    def probe_mask(self) -> np.ndarray:
-        if self.occupied is None:
-            return np.zeros(self.grid.shape_zyx, dtype=bool)
-        return probe_mask(self.grid, self.occupied.reshape(dual_dims(self.grid)[::-1]))
+    probe_mask: np.ndarray  # bool (nz, ny, nx), from occupied
 
     def finish(self) -> SurfaceData:
         """Passes 2 and 3: the pieces, their anchors and their traced visibility."""
@@ -184,9 +180,10 @@ def first_pass(triangles: np.ndarray, grid: Grid) -> FirstPass:
     """Pass 1 (_planes): the occupied dual cells, hence the probe mask, and each cell's planes."""
     prepared = occlusion.prepare_triangles(triangles, grid, SAMPLE_EDGE)
     if len(prepared.area) == 0:
-        return FirstPass(triangles, grid, prepared, None, (), None, 0)
+        return FirstPass(triangles, grid, prepared, None, (), None, 0, np.zeros(grid.shape_zyx, dtype=bool))
     occupied, plane_keys, plane_of_cell, count = _planes(prepared, grid)
-    return FirstPass(triangles, grid, prepared, occupied, plane_keys, plane_of_cell, count)
+    return FirstPass(triangles, grid, prepared, occupied, plane_keys, plane_of_cell, count,
+                     probe_mask(grid, occupied.reshape(dual_dims(grid)[::-1])))
 
 
 def _planes(prepared, grid: Grid):
@@ -375,10 +372,9 @@ def _piece_visibility(triangles: np.ndarray, grid: Grid, pieces: _Pieces) -> np.
     cell = _unflat(grid, pieces.chosen_key // (K << K))
     scale = float(np.max(np.abs(np.concatenate([grid.origin, grid.upper])))) + h
     offset_length = np.float32(scale * 2.0**-16)
-    picks = np.array([[(corner >> a) & 1 for a in range(3)] for corner in range(8)])
     p = pieces.chosen_point.astype(np.float32)
     normal = pieces.chosen_normal.astype(np.float32)
-    corners = (np.asarray(grid.origin) + (np.minimum(cell[:, None, :] + picks[None], dims - 1) + 0.5) * h).astype(np.float32)
+    corners = (np.asarray(grid.origin) + (np.minimum(cell[:, None, :] + _CORNER_BITS[None], dims - 1) + 0.5) * h).astype(np.float32)
     side = np.where(np.einsum("sci,si->sc", corners - p[:, None, :], normal) >= 0.0, offset_length, -offset_length)
     origin = p[:, None, :] + side[..., None] * normal[:, None, :]
     ray = corners - origin

@@ -93,18 +93,16 @@ def frame_vdb_files(directory: str, frame: int) -> list[str]:
     return _frame_files(directory, frame, _VDB_FILE)
 
 
-def link_or_copy(source: str, destination: str) -> str:
+def link_or_copy(source: str, destination: str) -> None:
     """`destination` becomes the same file as `source`: a hard link (no bytes written; a file
     that is replaced later gets a new inode, so the link keeps the old content), or a copy where
-    the file system has no hard links. Returns 'link' or 'copy'."""
+    the file system has no hard links."""
     try:
         os.link(source, destination)
-        return "link"
     except OSError:
         import shutil
 
         shutil.copyfile(source, destination)
-        return "copy"
 
 
 # --- the levels sidecar -------------------------------------------------------------------------

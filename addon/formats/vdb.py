@@ -37,11 +37,7 @@ def write_vdb(path: str, radiance: np.ndarray, grid: Grid) -> list[str]:
     density = radiance[0, 0] * np.float32(REC709_LUMINANCE[0] * sh.Y00)
     for c in (1, 2):
         density += radiance[c, 0] * np.float32(REC709_LUMINANCE[c] * sh.Y00)
-    grids = [("density", density)]
-    for c, colour in enumerate(COLOURS):
-        for k, coefficient in enumerate(SH_GRID_NAMES):
-            grids.append((f"{colour}_{coefficient}", radiance[c, k]))
-    assert tuple(name for name, _ in grids) == GRID_NAMES
+    grids = list(zip(GRID_NAMES, [density] + [radiance[c, k] for c in range(len(COLOURS)) for k in range(len(SH_GRID_NAMES))]))
     writer = VdbWriter(grid)
     with open(path, "wb") as f:
         writer.write(f, grids)
