@@ -93,7 +93,7 @@ OCCLUSION = {"on": True, "off": False, "auto": "auto"}
 # The Settings fields the command line sets, by argparse destination (memory is given in GB).
 SETTING_FIELDS = ("resolution", "cell_size", "bounds", "bounds_rule", "iterations", "converge_fraction", "rsm_size",
                   "occlusion", "bounces", "bounce_threshold", "cascades", "backend", "reemission", "transport", "rays",
-                  "probe_budget", "memory_budget_gb")
+                  "probe_budget", "ordinate_resolution", "memory_budget_gb")
 
 
 def _frame_options(command: argparse.ArgumentParser) -> None:
@@ -112,7 +112,7 @@ def _frame_options(command: argparse.ArgumentParser) -> None:
     settings.add_argument("--bounds", type=_bounds, metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX", help="a fixed box")
     settings.add_argument("--bounds-rule", dest="bounds_rule", choices=("lit", "all"),
                           help="automatic bounds: the lit surfaces or every triangle")
-    settings.add_argument("--iterations", type=int, help="propagation steps (transport lpv)")
+    settings.add_argument("--iterations", type=int, help="propagation steps (transports lpv, ordinates)")
     settings.add_argument("--converge-fraction", dest="converge_fraction", type=float,
                           help="stop propagating when this fraction of the flux is still to come")
     settings.add_argument("--rsm-size", dest="rsm_size", type=_int_or_auto, metavar="N|auto")
@@ -127,6 +127,8 @@ def _frame_options(command: argparse.ArgumentParser) -> None:
     settings.add_argument("--rays", type=_int_or_auto, metavar="N|auto", help="rays per probe (transport rays)")
     settings.add_argument("--probe-budget", dest="probe_budget", type=int,
                           help="about this many probes on the surfaces sets the cell size (transport rays)")
+    settings.add_argument("--ordinate-resolution", dest="ordinate_resolution", type=int, metavar="N",
+                          help="directions per cube-face edge, even (transport ordinates: 6 N^2 directions)")
     settings.add_argument("--memory-budget-gb", dest="memory_budget_gb", type=float,
                           help="refuse bakes estimated to need more (default: the machine's free memory)")
 

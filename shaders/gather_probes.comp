@@ -10,7 +10,8 @@
 //   - First bounce: radiance = (albedo / pi) sum_s E_s (n.l_s) V_s over the suns with n.l_s > 0,
 //     V_s from an any-hit shadow ray towards the sun; a black surface traces none. With
 //     FURTHER_BOUNCE: (albedo / pi) E_prev, E_prev the previous bounce's volume read at the
-//     shadow-ray start (probe_lookup.glsl), no shadow rays. float32 throughout, as the CPU.
+//     shadow-ray start (probe_lookup.glsl), no shadow rays; with LATTICE_BOUNCE E_prev is read
+//     from the lattice of the triangle hit where it has one. float32 throughout, as the CPU.
 //   - L_lm += radiance Y_lm(w) 4 pi / R: the weighted basis comes with each direction.
 // Result: 32 words per probe: the SH (3 colours x 9, sh.SH9_ORDER) as float bits, then the shadow
 // rays traced and the rays traced again. With RECORD_RAYS (tests) each ray also writes what it hit.
@@ -24,6 +25,49 @@ layout(std430, binding = 4) readonly buffer Probes { ivec4 probes[]; };  // cent
 layout(std430, binding = 5) writeonly buffer Result { uint result[]; };
 #ifdef FURTHER_BOUNCE
 #include "probe_lookup.glsl"
+#endif
+#ifdef LATTICE_BOUNCE
+// The previous bounce's light on a lattice over each triangle (surface_light.py): per original
+// triangle (its first vertex or -1, m), then per vertex the front irradiance RGB, then the back.
+layout(std430, binding = 9) readonly buffer Lattice { int lattice[]; };
+uniform int lattice_triangles;  // T: the vertices' light starts at word 2 T
+uniform int lattice_vertices;  // V: the back side's light starts V x 3 words after the front's
+
+int lattice_index(int a, int b, int m) { return a * (m + 1) - a * (a - 1) / 2 + b; }
+
+vec3 lattice_light(int vertex, bool front) {
+    int word = 2 * lattice_triangles + 3 * (front ? vertex : lattice_vertices + vertex);
+    return vec3(intBitsToFloat(lattice[word]), intBitsToFloat(lattice[word + 1]), intBitsToFloat(lattice[word + 2]));
+}
+
+// surface_light.hit_irradiance for a hit at p on sorted triangle `tri`: false where the triangle
+// has no lattice (the caller looks the point up itself). The barycentrics (u, v) along
+// (v1 - v0, v2 - v0) are solved from p (bvh.glsl stores v0, v0 - v1, v2 - v0).
+bool lattice_irradiance(int tri, vec3 p, bool front, out vec3 e) {
+    int original = bvh_original_index(tri);
+    int first = lattice[2 * original];
+    int m = lattice[2 * original + 1];
+    if (first < 0) return false;
+    vec3 v0 = intBitsToFloat(bvh_triangles[4 * tri].xyz);
+    vec3 a = -intBitsToFloat(bvh_triangles[4 * tri + 1].xyz);
+    vec3 b = intBitsToFloat(bvh_triangles[4 * tri + 2].xyz);
+    vec3 n = cross(a, b);
+    vec3 q = p - v0;
+    float inv = 1.0 / dot(n, n);
+    float fu = float(m) * dot(cross(q, b), n) * inv;
+    float fv = float(m) * dot(cross(a, q), n) * inv;
+    int i = clamp(int(floor(fu)), 0, m - 1);
+    int j = clamp(int(floor(fv)), 0, m - 1 - i);
+    float da = clamp(fu - float(i), 0.0, 1.0), db = clamp(fv - float(j), 0.0, 1.0);
+    bool down = da + db > 1.0 && i + j < m - 1;
+    vec3 w = down ? vec3(da + db - 1.0, 1.0 - db, 1.0 - da) : vec3(clamp(1.0 - da - db, 0.0, 1.0), da, db);
+    w /= (w.x + w.y + w.z);
+    int c0 = first + (down ? lattice_index(i + 1, j + 1, m) : lattice_index(i, j, m));
+    int c1 = first + lattice_index(i + 1, j, m);
+    int c2 = first + lattice_index(i, j + 1, m);
+    e = w.x * lattice_light(c0, front) + w.y * lattice_light(c1, front) + w.z * lattice_light(c2, front);
+    return true;
+}
 #endif
 #ifdef RECORD_RAYS
 // 2 per ray: (original triangle or -1, distance bits, retraced, shadow-ray visibility bits), (radiance RGB bits, 0).
@@ -71,7 +115,17 @@ void main() {
             int original = bvh_original_index(tri);
             vec3 reflectance = vec3(albedo[3 * original], albedo[3 * original + 1], albedo[3 * original + 2]) * INV_PI;
 #ifdef FURTHER_BOUNCE
+#ifdef LATTICE_BOUNCE
+            vec3 e_lattice;
+            bool front = dot(bvh_normal(tri), d) <= 0.0;  // the ray meets the winding normal's side
+            if (lattice_irradiance(tri, origin + d * t, front, e_lattice)) {
+                radiance = reflectance * e_lattice;
+            } else {
+                radiance = reflectance * lookup_irradiance(start, normalize(n));
+            }
+#else
             radiance = reflectance * lookup_irradiance(start, normalize(n));
+#endif
 #else
             bool reflects = any(greaterThan(reflectance, vec3(0.0)));
             vec3 e = vec3(0.0);

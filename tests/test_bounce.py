@@ -174,3 +174,23 @@ def test_a_bright_closed_box_wants_a_second_bounce_and_a_dark_one_does_not():
     # volume, scales with rho, and the reinjected flux with rho^2: the fraction goes as rho.
     np.testing.assert_allclose(bright / dark, 0.9 / 0.02, rtol=1e-4)
     np.testing.assert_allclose(bright_flux / dark_flux, (0.9 / 0.02) ** 2, rtol=1e-4)
+
+
+def test_bounce_tail_sums_a_geometric_series_and_stays_bounded():
+    """Bounces whose light falls by r per bounce (per colour): the tail after bounce K is the
+    series' rest, bounce K r / (1 - r); a ratio above the brightest albedo is cut to it."""
+    from addon.engine.bounce import bounce_tail
+
+    rng = np.random.default_rng(3)
+    shape = rng.uniform(0.5, 1.5, (3, 9, 4, 5, 6))
+    r = np.array([0.3, 0.6, 0.9])
+    bounce_k = [shape * (r ** k)[:, None, None, None, None] for k in range(3)]
+    tail, ratio = bounce_tail(bounce_k[1], bounce_k[2], albedo_max=(1.0, 1.0, 1.0))
+    np.testing.assert_allclose(ratio, r)
+    exact = sum(shape * (r ** k)[:, None, None, None, None] for k in range(3, 400))
+    np.testing.assert_allclose(tail, exact, rtol=1e-9)
+    capped, ratio = bounce_tail(bounce_k[1], bounce_k[2], albedo_max=(0.5, 0.5, 0.5))
+    np.testing.assert_allclose(ratio, [0.3, 0.5, 0.5])
+    np.testing.assert_allclose(capped[1], bounce_k[2][1])  # 0.5 / (1 - 0.5) = 1
+    nothing, ratio = bounce_tail(np.zeros_like(shape), bounce_k[2], albedo_max=(1.0, 1.0, 1.0))
+    assert not np.any(nothing) and not np.any(ratio)

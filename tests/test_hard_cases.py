@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, assume, given
 from hypothesis import settings as hyp_settings
 from hypothesis import strategies as st
 
-from addon.engine import SceneData, SceneError, Settings, Sun, bake, occlusion, propagate
+from addon.engine import SceneData, SceneError, Settings, Sun, bake, occlusion, planner, propagate
 from addon.engine import rsm as rsm_stage
 from addon.engine.gl import FixedPointSum
 from addon.engine.grid import grid_for
@@ -491,7 +491,12 @@ def test_property_mirror_symmetry(seed, sun, kw, half_size):
     x = (corner + (np.arange(settings.rsm_size) + 0.5) * view.texel_size) * axis[0]
     u = (x - grid.origin[0]) / grid.cell_size
     assume(np.abs(u - np.round(u)).min() > 1e-3)
-    vol = bake(scene, settings)
+    try:
+        vol = bake(scene, settings)
+    except planner.NothingToBake:
+        # A sun along the floor (hypothesis found (0, 1, 0)) may light nothing a 16^2 shadow map
+        # sees: a clear error, checked elsewhere, not a volume to mirror.
+        assume(False)
     check_sane(vol, scene)
     a = vol.intensity_sh
     mirrored = a[..., ::-1].copy()

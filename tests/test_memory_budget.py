@@ -137,3 +137,23 @@ def test_the_estimate_follows_the_stages_constants(stage, constant, value, term,
     before = estimate_bake_bytes(grid, settings, scene, backend)[term]
     monkeypatch.setattr(stage, constant, value)
     assert estimate_bake_bytes(grid, settings, scene, backend)[term] != before
+
+
+@pytest.mark.parametrize("bounces", [1, 2])
+def test_the_ordinates_estimate_is_within_a_factor_of_two_of_the_measured_peak(bounces):
+    """Transport 'ordinates' (memory._ordinates_estimate): its states (12 D bytes per cell each)
+    dominate; the estimate the budget is checked against stays within 2x of tracemalloc's peak."""
+    scene, bounds = random_scene(3)
+    settings = Settings(transport="ordinates", ordinate_resolution=4, resolution=24, bounds=bounds, iterations=8, rsm_size=256,
+                        backend="cpu", bounces=bounces)
+    estimate = estimate_bake_bytes(grid_for(scene.bounds(), bounds, 24), settings, scene, "cpu")["peak"]
+    tracemalloc.start()
+    try:
+        vol = bake(scene, settings)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert vol.stats["memory_estimate_bytes"] == estimate
+    print(f"\nordinates, {bounces} bounce(s): estimate {estimate / 1e6:.1f} MB, measured peak {peak / 1e6:.1f} MB "
+          f"(ratio {estimate / peak:.2f})")
+    assert 0.5 < estimate / peak < 2.0

@@ -8,13 +8,15 @@ differently from Embree. Such a ray is counted, not failed: it must be a tiny fr
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
 import pytest
 
-from addon.engine import LightVolume, SceneData, Sun, lookup, probes, probes_gpu, sh, visibility
+from addon.engine import LightVolume, SceneData, Sun, lookup, probes, probes_gpu, sh, surface_light, visibility
 from addon.engine.grid import Grid, make_grid
+from addon.engine.lookup import volume_irradiance_cpu
 from addon.engine.rays import CpuRayTracer
 from addon.engine.scene import SceneError
 from lpv_testing import box, quad, random_scene
@@ -162,7 +164,10 @@ def test_further_bounce_matches_the_cpu(gpu, cpu, name, kind):
                                plane_visibility=surfaces.plane_visibility, lookup="visible")
     else:
         previous = LightVolume(grid, first.radiance_sh, lookup="offset")
-    out = compare_gathers(gpu, cpu, scene, grid, mask, previous)
+    # The previous bounce's light on the triangles' lattice (surface_light.py), read on the CPU
+    # once: both backends then interpolate the same values at their hits.
+    light = surface_light.surface_light(previous, scene.triangles, grid, functools.partial(volume_irradiance_cpu, previous))
+    out = compare_gathers(gpu, cpu, scene, grid, mask, light)
     assert out["result"].shadow_rays == 0
     assert out["lit"] > 0
 

@@ -138,13 +138,15 @@ def sealed_box(thickness: float):
     return scene, np.concatenate(inside), np.concatenate(inside_n), outside, outside_n
 
 
-@pytest.mark.parametrize("thickness_cells", [0.0, 0.1])
-@pytest.mark.parametrize("resolution", [16, 32])
-def test_sealed_box_stays_dark_inside(thickness_cells, resolution):
+@pytest.mark.parametrize("thickness_cells, resolution, bounces", [(0.0, 16, 1), (0.1, 16, 1), (0.0, 32, 1), (0.1, 32, 1), (0.0, 16, 3)])
+def test_sealed_box_stays_dark_inside(thickness_cells, resolution, bounces):
+    """With bounces the later ones read the bounce before them on the surfaces: at the box's
+    corners too (surface_light.INSET), where reading it on the walls' own edges let the outside in."""
     bounds = ((-1.5, -1.5, 0.0), (1.5, 1.5, 2.5))
     cell = 3.0 / resolution
     scene, inside, inside_n, outside, outside_n = sealed_box(thickness_cells * cell)
-    vol = bake(scene, Settings(transport="rays", resolution=resolution, bounds=bounds, rays=64, backend="cpu"))
+    vol = bake(scene, Settings(transport="rays", resolution=resolution, bounds=bounds, rays=64, backend="cpu", bounces=bounces))
+    assert vol.stats["bounces"] == bounces
     outer = vol.irradiance(outside, outside_n)
     inner = vol.irradiance(inside, inside_n)
     assert outer.mean() > 0.3  # the ground lights the outer wall
@@ -169,6 +171,43 @@ def test_closed_box_bounces_sum_to_the_geometric_series():
     # Later bounces lose what escapes through the 0.2 x 0.2 m hole (1% of the box's surface).
     for r in ratios[1:]:
         assert r == pytest.approx(rho, rel=0.1), ratios
+
+
+@pytest.mark.parametrize("rho", [0.5, 0.8])
+def test_closed_box_with_a_uniform_source_gives_the_geometric_series_bounce_by_bounce(rho):
+    """A closed box of albedo rho filled with uniform radiance L (the known source): every wall
+    receives E = pi L and sends back rho E / pi = rho L, so bounce k + 1 is rho^k L at every probe,
+    and the bounces sum to L (1 - rho^K) / (1 - rho). Each bounce is gathered once from the one
+    before it alone (the bake's loop: the probes' rays meet the walls, the previous level's lookup
+    gives their irradiance), so the test fails if the lookup misses or double-counts light, if the
+    reflectance is not rho / pi, or if a bounce adds a previous one again."""
+    from addon.engine import probes, sh, visibility
+    from addon.engine.bake import probe_level
+    from addon.engine.bounce import bounce_tail
+    from addon.engine.grid import grid_for
+
+    bounds = ((-1.0, -1.0, 0.0), (1.0, 1.0, 2.0))
+    tris = box(*bounds)
+    scene = SceneData(tris, np.full((len(tris), 3), rho, np.float32), ZENITH)
+    grid = grid_for(scene.bounds(), bounds, 10)
+    surfaces = visibility.first_pass(tris, grid).finish()
+    mask = surfaces.probe_mask
+    band0 = 4.0 * math.pi * sh.Y00  # the band-0 coefficient of uniform radiance 1: its integral against Y00
+    source = np.zeros((3, 9) + grid.shape_zyx, dtype=np.float32)
+    source[:, 0][:, mask] = band0  # L = 1 W m^-2 sr^-1 at every probe, no direction
+    bounces, total = [source], source.astype(np.float64)
+    for _ in range(4):
+        result = probes.gather_cpu(scene, grid, mask, 64, previous=probe_level(grid, surfaces, bounces[-1]))
+        bounces.append(result.radiance_sh)
+        total += result.radiance_sh
+    for k, radiance in enumerate(bounces):
+        at_probes = radiance[:, 0][:, mask] / band0  # (3, probes): the mean radiance at each probe
+        assert at_probes.min() == pytest.approx(rho**k, rel=0.02) and at_probes.max() == pytest.approx(rho**k, rel=0.02), k
+    series = (1.0 - rho**5) / (1.0 - rho)
+    assert (total[:, 0][:, mask] / band0).mean() == pytest.approx(series, rel=0.02)
+    # bounces 'auto' closes the series after the last bounce gathered with its geometric tail.
+    tail, _ = bounce_tail(bounces[-2], bounces[-1], scene.albedo.max(axis=0))
+    assert ((total + tail)[:, 0][:, mask] / band0).mean() == pytest.approx(1.0 / (1.0 - rho), rel=0.02)
 
 
 def surface_points(scene: SceneData, bounds, count: int, seed: int = 0):

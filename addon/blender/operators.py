@@ -239,9 +239,9 @@ class LPV_OT_apply_preset(bpy.types.Operator):
         else:
             # A preset is a fixed bake, the one the accuracy tool measured: its numbers are what
             # runs (no automatic shadow map size, every iteration propagated, the geometry volume
-            # built, one bounce).
-            values = {"use_cell_size": False, "rsm_size_auto": False, "converge": False, "occlusion": "ON", "bounces_auto": False,
-                      "bounces": 1, "cascades_auto": False, "cascades": 1, **scene_properties(PRESETS[self.preset])}
+            # built, the bounces its light calls for: settings.PRESETS).
+            values = {"use_cell_size": False, "rsm_size_auto": False, "converge": False, "occlusion": "ON",
+                      "cascades_auto": False, "cascades": 1, **scene_properties(PRESETS[self.preset])}
         for name, value in values.items():
             setattr(settings, name, value)
         self.report({"INFO"}, f"LPV preset {self.preset}: " + ", ".join(f"{k} {v}" for k, v in values.items()))

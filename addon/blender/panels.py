@@ -105,7 +105,10 @@ def draw_simulation(layout, context) -> None:
     sub.active = settings.converge
     sub.prop(settings, "converge_fraction", text="Fraction")
     col.prop(settings, "iterations", text="Most Iterations" if settings.converge else "Iterations")
-    col.prop(settings, "reemission")
+    if settings.transport == "ordinates":
+        col.prop(settings, "ordinate_resolution")
+    else:
+        col.prop(settings, "reemission")
 
 
 def draw_output(layout, context) -> None:

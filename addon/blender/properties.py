@@ -17,7 +17,8 @@ converged (iterations is then the cap). Every such decision has a switch here th
     cascades_auto, cascades          Settings.cascades 'auto' or the int (with a cell size: nested
                                      levels of `resolution` cells when the bounds need more),
                                      centred on the active camera (Settings.cascade_centre)
-    transport 'rays' / 'lpv'         Settings.transport (new scenes: PLANNED's, else 'rays')
+    transport 'rays' / 'lpv' / 'ordinates'  Settings.transport (new scenes: PLANNED's, else 'rays')
+    ordinate_resolution              Settings.ordinate_resolution (made even)
     rays_auto, rays                  Settings.rays 'auto' or the int (transport 'rays')
     probe_budget                     Settings.probe_budget with transport 'rays' (0: None, the
                                      resolution decides the cells), else None"""
@@ -28,7 +29,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, PointerProperty, StringProperty
 
 from ..engine import Settings
-from ..engine.settings import AUTO, PLANNED, TRANSPORTS
+from ..engine.settings import AUTO, DEFAULT_ORDINATE_RESOLUTION, PLANNED, TRANSPORTS
 
 BACKEND_ITEMS = [
     ("auto", "Auto", "GPU compute where an OpenGL 4.3 context can be created, otherwise numpy"),
@@ -67,6 +68,8 @@ TRANSPORT_TEXT = {
                      "follows the geometry and does not leak through walls"),
     "lpv": ("LPV", "The classic light propagation volume: the sunlit surfaces' light spreads from cell to cell (blurrier, "
                    "can leak through thin walls; kept to compare with)"),
+    "ordinates": ("LPV Directions", "A light propagation volume that keeps the light's direction from cell to cell (fixed "
+                                    "directions per cell instead of a blurred lobe; more memory, can leak through thin walls)"),
 }
 TRANSPORT_ITEMS = [(name, *TRANSPORT_TEXT.get(name, (name.title(), f"The engine's '{name}' transport"))) for name in TRANSPORTS]
 DEFAULT_TRANSPORT = PLANNED.get("transport", "rays")  # the add-on bakes with rays unless the planner says otherwise
@@ -216,6 +219,15 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
         min=0,
         soft_max=200000,
     )
+    ordinate_resolution: IntProperty(
+        name="Directions",
+        description="With LPV Directions: directions per edge of each cube-map face (6 n^2 directions per cell; more: sharper "
+                    "light, more memory and time)",
+        default=DEFAULT_ORDINATE_RESOLUTION,
+        min=2,
+        max=16,
+        step=2,
+    )
     intensity: FloatProperty(
         name="Intensity",
         description="Multiplier on the baked indirect light (1 is physically correct)",
@@ -323,6 +335,7 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
             transport=self.transport,
             rays=AUTO if self.rays_auto else self.rays,
             probe_budget=self.probe_budget if self.transport == "rays" and self.probe_budget > 0 else None,
+            ordinate_resolution=self.ordinate_resolution + self.ordinate_resolution % 2,  # even (ordinates.py)
             memory_budget_bytes=int(self.memory_budget_gb * 1e9) if self.memory_budget_gb > 0.0 else None,
         )
 

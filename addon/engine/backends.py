@@ -9,7 +9,7 @@ from typing import Optional
 
 import numpy as np
 
-from . import inject, lookup, occlusion, probes, probes_gpu, propagate, rsm, settings
+from . import inject, lookup, occlusion, ordinates, probes, probes_gpu, propagate, rsm, settings
 from .gl import get_gpu
 from .grid import Grid
 from .rays import available as rays_available
@@ -35,6 +35,12 @@ class CpuBackend:
     def propagate(self, injected, transmittance, grid: Grid, iterations: int, reemission: str = settings.DEFAULT_REEMISSION, progress=None, *,
                   converge_fraction: float = 0.0):
         return propagate.propagate_cpu(injected, transmittance, iterations, reemission, progress, converge_fraction=converge_fraction)
+
+    def propagate_ordinates(self, source: np.ndarray, transmittance, grid: Grid, iterations: int, directions, progress=None, *,
+                            converge_fraction: float = 0.0):
+        """Transport 'ordinates': the direction-preserving propagation of a source state (numpy in,
+        ordinates.OrdinatesPropagation out, on both backends)."""
+        return ordinates.propagate_cpu(source, transmittance, grid, iterations, directions, progress, converge_fraction=converge_fraction)
 
     def irradiance(self, volume: np.ndarray, grid: Grid, points, normals) -> np.ndarray:
         """The 'lpv' transport's lookup of an accumulated intensity volume (3, 4, nz, ny, nx)."""
@@ -102,6 +108,15 @@ class GpuBackend:
         try:
             run.run(iterations, progress, converge_fraction)
             return run.read(injected_flux)
+        finally:
+            run.release()
+
+    def propagate_ordinates(self, source: np.ndarray, transmittance, grid: Grid, iterations: int, directions, progress=None, *,
+                            converge_fraction: float = 0.0):
+        run = ordinates.OrdinatesGpu(self.gpu, grid, source, transmittance, directions)
+        try:
+            run.run(iterations, progress, converge_fraction)
+            return run.read()
         finally:
             run.release()
 

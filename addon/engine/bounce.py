@@ -109,6 +109,21 @@ def surface_samples(scene: SceneData, grid: Grid, spacing_cells: float = SAMPLE_
     )
 
 
+def reemitted_vpls(irradiance, samples: SurfaceSamples, chunk: int = CHUNK_SAMPLES):
+    """Chunks of the next bounce's VPLs, `chunk` samples (2 chunk VPLs, both sides) at a time:
+    (positions, normals, emitted rho E A (W)) of the lit ones and the chunk's emitted flux (3,),
+    with E = irradiance(points, normals) the previous bounce's, on each side."""
+    for start in range(0, len(samples), chunk):
+        part = slice(start, start + chunk)
+        p, n = samples.points[part], samples.normals[part]
+        positions = np.concatenate([p, p])
+        normals = np.concatenate([n, -n])  # front, then back
+        reflectance = np.tile(samples.albedo[part] * samples.area[part, None], (2, 1))  # rho A, (2k, 3)
+        emitted = reflectance * irradiance(positions, normals)  # rho E A, W
+        lit = np.any(emitted > 0.0, axis=1)  # dark VPLs add nothing: skip their binning
+        yield positions[lit], normals[lit], emitted[lit], emitted.sum(axis=0)
+
+
 def reinjection(volume_sh: np.ndarray, grid: Grid, samples: SurfaceSamples, chunk: int = CHUNK_SAMPLES) -> Reinjection:
     """The injected state of the next bounce, lit by the light volume `volume_sh` (3, 4, nz, ny,
     nx) of this bounce alone. Samples are processed `chunk` at a time to bound memory; the chunks'
@@ -116,17 +131,11 @@ def reinjection(volume_sh: np.ndarray, grid: Grid, samples: SurfaceSamples, chun
     out = np.zeros((3, 4) + grid.shape_zyx, dtype=np.float32)
     flux = np.zeros(3)
     flux_outside = np.zeros(3)
-    for start in range(0, len(samples), chunk):
-        part = slice(start, start + chunk)
-        p, n = samples.points[part], samples.normals[part]
-        positions = np.concatenate([p, p])
-        normals = np.concatenate([n, -n])  # front, then back
-        reflectance = np.tile(samples.albedo[part] * samples.area[part, None], (2, 1))  # rho A, (2k, 3)
-        emitted = reflectance * irradiance_cpu(volume_sh, grid, positions, normals)  # rho E A, W
-        lit = np.any(emitted > 0.0, axis=1)  # dark VPLs add nothing: skip their binning
-        splat = splat_vpls(positions[lit], normals[lit], emitted[lit], grid)
+    lookup = lambda points, normals: irradiance_cpu(volume_sh, grid, points, normals)  # noqa: E731
+    for positions, normals, emitted, emitted_flux in reemitted_vpls(lookup, samples, chunk):
+        splat = splat_vpls(positions, normals, emitted, grid)
         out += splat.intensity_sh
-        flux += emitted.sum(axis=0)
+        flux += emitted_flux
         flux_outside += splat.flux_outside
     return Reinjection(out, flux, flux_outside)
 
@@ -142,6 +151,27 @@ def estimated_extra_fraction(reinjected_flux, flux_so_far) -> float:
     if so_far <= 0.0:
         return 0.0 if extra <= 0.0 else math.inf
     return extra / so_far
+
+
+def bounce_tail(before_last: np.ndarray, last: np.ndarray, albedo_max) -> tuple[np.ndarray, np.ndarray]:
+    """The bounces after the last one baked, summed: last * r / (1 - r) per colour, with r the
+    measured ratio of the last bounce's light to the one before it (band 0 summed over the cells).
+    Returns (the tail, same shape as `last`, float64; r (3,)).
+
+    Why this is the sum: bounce k + 1 is T applied to bounce k, T the one-bounce transport, which is
+    linear and acts on each colour alone. Repeated, T leaves its dominant eigenvector v, with
+    eigenvalue lambda < 1 (every surface reflects less than it receives): bounce k tends to
+    c lambda^k v, the ratio of successive bounces to lambda, and the rest of the series after
+    bounce K to bounce K * (lambda + lambda^2 + ...) = bounce K * lambda / (1 - lambda). In a closed
+    box of uniform albedo rho, T of uniform light is rho times it: r = rho, and the tail is exact.
+    r is bounded by the brightest albedo of the scene, per colour (light cannot come back brighter
+    than the brightest surface reflects it), and at 0 (nothing left)."""
+    before = np.asarray(before_last, dtype=np.float64)[:, 0].reshape(3, -1).sum(axis=1)
+    after = np.asarray(last, dtype=np.float64)[:, 0].reshape(3, -1).sum(axis=1)
+    ratio = np.divide(after, before, out=np.zeros(3), where=before > 0.0)
+    ratio = np.clip(ratio, 0.0, np.minimum(np.asarray(albedo_max, dtype=np.float64), 1.0 - 1e-6))
+    factor = ratio / (1.0 - ratio)
+    return np.asarray(last, dtype=np.float64) * factor.reshape((3,) + (1,) * (np.ndim(last) - 1)), ratio
 
 
 # --- memory ---------------------------------------------------------------------------------------

@@ -63,13 +63,18 @@ def splat_vpls(positions: np.ndarray, normals: np.ndarray, flux: np.ndarray, gri
     return Injection(out.reshape(3, 4, nz, ny, nx), flux[~inside].sum(axis=0))
 
 
-def inject_cpu(rsms: list[Rsm], grid: Grid) -> Injection:
-    """Every RSM (one per sun) adds to the same grid: each lit texel is a VPL of its flux."""
+def rsm_vpls(rsms: list[Rsm]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The VPLs of every RSM (one per sun): each lit texel's (position, normal, flux), (N, 3) each."""
     lit = [r.covered & np.any(r.flux > 0.0, axis=-1) for r in rsms]
     pos = np.concatenate([r.position[m] for r, m in zip(rsms, lit)])
     nrm = np.concatenate([r.normal[m] for r, m in zip(rsms, lit)])
     flux = np.concatenate([r.flux[m] for r, m in zip(rsms, lit)])
-    return splat_vpls(pos, nrm, flux, grid)
+    return pos, nrm, flux
+
+
+def inject_cpu(rsms: list[Rsm], grid: Grid) -> Injection:
+    """Every RSM (one per sun) adds to the same grid: each lit texel is a VPL of its flux."""
+    return splat_vpls(*rsm_vpls(rsms), grid)
 
 
 # --- GPU ------------------------------------------------------------------------------------------

@@ -20,7 +20,7 @@ from __future__ import annotations
 import os
 from typing import Optional
 
-from . import bounce, inject, occlusion, probes, propagate, rsm, visibility
+from . import bounce, inject, occlusion, ordinates, probes, propagate, rsm, visibility
 from .grid import Grid
 
 # The stages in the order a bake runs them, each with its memory_bytes.
@@ -58,6 +58,8 @@ def estimate_bake_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> di
     at once (what the budget is checked against). backend: 'cpu' (numpy) or 'gpu'."""
     if getattr(settings, "transport", "lpv") == "rays":
         return _rays_estimate(grid, settings, scene, backend)
+    if getattr(settings, "transport", "lpv") == "ordinates":
+        return _ordinates_estimate(grid, settings, scene, backend)
     stages = stage_bytes(grid, settings, scene, backend)
     out: dict = {}
     for terms in stages.values():
@@ -101,6 +103,32 @@ def _rays_estimate(grid: Grid, settings, scene, backend: str) -> dict:
     surfaces_stage = sum(surfaces.values())
     gather_stage = surfaces["surface_data"] + sum(gather.values())
     out["peak"] = int(max(surfaces_stage, gather_stage))
+    return {k: int(v) for k, v in out.items()}
+
+
+def _ordinates_estimate(grid: Grid, settings, scene, backend: str) -> dict:
+    """Transport 'ordinates': the shadow maps and the geometry volume as the 'lpv' transport's,
+    the injection and propagation ordinates.memory_bytes states, further bounces the samples and
+    lookups of bounce.py beside one more source state."""
+    shadow_maps = rsm.memory_bytes(grid, settings, scene, backend)
+    geometry = occlusion.memory_bytes(grid, settings, scene, backend)
+    transport = ordinates.memory_bytes(grid, 6 * settings.ordinate_resolution**2, backend, bool(settings.occlusion))
+    bounces = bounce.memory_bytes(grid, settings, scene, backend)
+    out = {**shadow_maps, **geometry, **transport, **bounces}
+    rsm_stage = sum(shadow_maps.values())
+    # Injection reads the shadow maps back to the host (float32 position, normal, flux and the
+    # covered mask: 37 B per texel) and gathers the lit texels' VPLs from them (inject.rsm_vpls:
+    # the masks and three float32 (N, 3) copies, ~40 B more) while the source state and its float64
+    # sums are built.
+    out["vpl_arrays"] = 77 * len(scene.suns) * int(settings.rsm_size) ** 2
+    inject_stage = rsm_stage + out["vpl_arrays"] + transport["source"] + transport["inject_temporaries"]
+    geometry_stage = transport["source"] + sum(geometry.values())
+    propagate_keys = ("state", "next_state", "accumulated", "source", "transmittance", "step_temporaries", "report", "readback")
+    propagate_stage = sum(transport.get(k, 0) for k in propagate_keys)
+    # A further bounce: the bounces' SH9 sum (float64, 216 B per cell) and the previous one's
+    # (float32, 108 B) stay while the next source is injected and propagated like the first.
+    bounce_stage = propagate_stage + sum(bounces.values()) + transport["inject_temporaries"] + 324 * grid.cell_count if bounces else 0
+    out["peak"] = int(max(rsm_stage, inject_stage, geometry_stage, propagate_stage, bounce_stage))
     return {k: int(v) for k, v in out.items()}
 
 

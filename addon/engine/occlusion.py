@@ -184,6 +184,47 @@ def face_transmittance_cpu(blocking_sh: np.ndarray) -> list[np.ndarray]:
     return out
 
 
+def axis_face_transmittance(prepared: SampledTriangles, grid: Grid) -> list[np.ndarray]:
+    """Transport 'ordinates' (ordinates.py): the transmittance of the interior faces normal to x,
+    y, z for light crossing them along that axis, each (1, nz, ny, nx - 1), (1, nz, ny - 1, nx),
+    (1, nz - 1, ny, nx) (one entry: ordinates.SHARED_FACE).
+
+    Light that crosses the face between two cells goes from one cell centre to the other, so what
+    blocks it is the surface inside the face's own box: the face's square, h deep along the axis
+    from one centre to the other. A surface of area A and normal n there covers A |n_a| / h^2 of
+    the face seen along the axis a (its projection), exactly; T = 1 - clamp(sum, 0, 1). The
+    geometry volume above stores the blocking per corner cell in SH bands 0 and 2, whose |n.w|
+    is 0.19 instead of 0 at 90 degrees, and averages four corners on each face: a floor on a
+    face plane then blocks 9% of the light crossing each face of the layer above it sideways (half
+    of its corners lie on it), which measured -37% on every surface of cornell_open
+    (python -m tools.accuracy.ordinates). Here a floor projects to a line on those faces and
+    blocks none of it, and a wall on a face plane covers its faces whole: nothing passes it."""
+    nx, ny, nz = grid.dims
+    dims = (nx, ny, nz)
+    h = grid.cell_size
+    origin = np.asarray(nudged_origin(grid.origin, h, GEOMETRY_NUDGE))
+    counts = prepared.subdivisions**2
+    weight = prepared.area / (np.maximum(counts, 1) * h * h)  # a sample's share of its triangle, in face areas
+    sums = [np.zeros(int(np.prod([d - 1 if a == axis else d for a, d in enumerate(dims)]))) for axis in range(3)]
+    for tri, p in sample_points(prepared, SAMPLE_CHUNK):
+        u = (p - origin) / h  # position in cells
+        for axis in range(3):
+            # The face box of face k along the axis spans cell centres k - 1/2 .. k + 1/2: k = round(u).
+            along = np.floor(u[:, axis] + 0.5).astype(np.int64)
+            index = [np.floor(u[:, a]).astype(np.int64) for a in range(3)]
+            index[axis] = along - 1  # interior faces 1 .. n - 1 are entries 0 .. n - 2
+            shape = [d - 1 if a == axis else d for a, d in enumerate(dims)]
+            inside = np.all([(index[a] >= 0) & (index[a] < shape[a]) for a in range(3)], axis=0)
+            flat = (index[2][inside] * shape[1] + index[1][inside]) * shape[0] + index[0][inside]
+            covered = weight[tri[inside]] * np.abs(prepared.normal[tri[inside], axis])
+            sums[axis] += np.bincount(flat, weights=covered, minlength=len(sums[axis]))
+    out = []
+    for axis in range(3):
+        shape = [d - 1 if a == axis else d for a, d in enumerate(dims)]
+        out.append((1.0 - np.clip(sums[axis], 0.0, 1.0)).astype(np.float32).reshape(1, shape[2], shape[1], shape[0]))
+    return out
+
+
 # --- GPU ------------------------------------------------------------------------------------------
 
 

@@ -34,16 +34,20 @@ back-face weight (lookup.py) drops such a probe for receivers on that surface.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Callable, Optional
 
 import numpy as np
 
-from . import sh
+from . import sh, surface_light
 from .grid import Grid
+from .lookup import volume_irradiance_cpu
+from .occlusion import sample_count_bound
 from .rays import CpuRayTracer
 from .scene import SceneData
+from .surface_light import SurfaceLight
 
 DEFAULT_RAYS = 256
 DIRECTION_SETS = 16
@@ -113,7 +117,7 @@ def gather_cpu(scene: SceneData, grid: Grid, probe_mask: np.ndarray, rays: int =
     should_cancel() is polled between chunks: a cancelled gather returns None (the caller raises).
     previous: for a further bounce, the previous bounce's LightVolume level; the surfaces then
     send back rho E / pi with E that volume's irradiance at the hit (its lookup, on the side the
-    ray arrives from) instead of the sunlight."""
+    ray arrives from) instead of the sunlight, read from a lattice on the triangles (surface_light.py says why)."""
     nx, ny, nz = grid.dims
     cells = np.flatnonzero(probe_mask.reshape(-1))
     h = grid.cell_size
@@ -128,6 +132,8 @@ def gather_cpu(scene: SceneData, grid: Grid, probe_mask: np.ndarray, rays: int =
     order = np.argsort(probe_set, kind="stable")  # probes of one set together: one product per set
     per_chunk = max(1, CHUNK_RAYS // rays)
     centres = np.asarray(grid.origin) + (np.stack([cells % nx, (cells // nx) % ny, cells // (nx * ny)], axis=1) + 0.5) * h
+    if previous is not None and not isinstance(previous, SurfaceLight):
+        previous = surface_light.surface_light(previous, scene.triangles, grid, functools.partial(volume_irradiance_cpu, previous))
 
     with CpuRayTracer.shared(scene.triangles) as tracer:
 
@@ -169,23 +175,29 @@ def hit_radiance(tracer: CpuRayTracer, origins: np.ndarray, directions: np.ndarr
         hits.primitive[close] = again.primitive
         hits.distance[close] = again.distance + np.float32(2.0 * on_surface)
         hits.normal[close] = again.normal
+        hits.u[close], hits.v[close] = again.u, again.v
     # Whole arrays with misses masked out, rather than gathering the hits first: elementwise work
     # on all rays costs less than the gathers and scatters (measured ~35% of a chunk's numpy time).
     miss = hits.primitive < 0
     distance = np.where(miss, np.float32(0.0), hits.distance)
     normal = hits.normal  # zero for a miss
-    normal *= np.where(np.einsum("ij,ij->i", normal, directions) > 0.0, np.float32(-1.0), np.float32(1.0))[:, None]  # towards the probe
+    arrives_on_front = np.einsum("ij,ij->i", normal, directions) <= 0.0  # the ray meets the winding normal's side
+    normal *= np.where(arrives_on_front, np.float32(1.0), np.float32(-1.0))[:, None]  # towards the probe
     # rays.offset_origin's offset: every hit lies inside the scene's bounds, so the larger of its
     # coordinates and the scene's is the scene's: one constant for all.
     start = origins + directions * distance[:, None] + normal * np.float32(scale * 2.0**-16)
     reflectance = albedo[np.maximum(hits.primitive, 0)] * np.float32(1.0 / math.pi)
     reflectance[miss] = 0.0
     if previous is not None:
-        from .lookup import volume_irradiance_cpu
-
         hit = np.flatnonzero(~miss)
         radiance = np.zeros((len(origins), 3), dtype=np.float32)
-        radiance[hit] = reflectance[hit] * volume_irradiance_cpu(previous, start[hit], normal[hit])
+        if isinstance(previous, SurfaceLight):  # the previous bounce's light on a lattice (surface_light.py)
+            lookup = functools.partial(volume_irradiance_cpu, previous.level)
+            e = surface_light.hit_irradiance(previous, hits.primitive[hit], hits.u[hit], hits.v[hit], arrives_on_front[hit],
+                                             start[hit], normal[hit], lookup)
+        else:
+            e = volume_irradiance_cpu(previous, start[hit], normal[hit])
+        radiance[hit] = reflectance[hit] * e
         return radiance, 0, len(close)
     irradiance = np.zeros((len(origins), 3), dtype=np.float32)
     shadow = 0
@@ -267,4 +279,11 @@ def memory_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> dict[str,
         "gather_chunk_temporaries": 200 * per_chunk * worker_count(),
         # Every direction set's directions (float32) and weighted SH basis (float64 9).
         "direction_sets": DIRECTION_SETS * R * (12 + 72),
+        # A further bounce's lattice (surface_light.py): at most m^2 + 3 vertices per triangle
+        # ((m + 1)(m + 2) / 2), front and back irradiance float32 (24 B) plus the barycentrics and
+        # triangle index made for them (24 B), and one chunk of lookups: 1.7 kB per point
+        # (tracemalloc's peak of lookup.volume_irradiance_cpu on plane_room), float64 points and
+        # normals.
+        "bounce_lattice": (48 * (sample_count_bound(scene.triangles, grid, surface_light.SPACING) + 3 * T)
+                           + 1800 * surface_light.LOOKUP_CHUNK) if more else 0,
     }

@@ -24,6 +24,7 @@ Buffers (std430):
   5     result: 32 words per probe (27 SH floats, shadow rays, rays traced again)
   6, 7  a further bounce's previous volume (probe_lookup.glsl): radiance SH9; planes and mask
   8     with record_rays (tests): 2 ivec4 per ray, what it hit
+  9     a further bounce's lattice (surface_light.py): the previous bounce's light per triangle
 """
 
 from __future__ import annotations
@@ -37,10 +38,11 @@ from typing import Callable, Optional
 import numpy as np
 
 from . import bvh as bvh_module
-from . import lookup, sh
+from . import lookup, sh, surface_light
 from .grid import Grid
 from .probes import DEFAULT_RAYS, DIRECTION_SETS, ON_SURFACE, GatherResult, direction_sets, set_of, sun_terms
 from .scene import SceneData
+from .surface_light import SurfaceLight
 
 GATHER_GROUP = 64  # local_size_x of gather_probes.comp (one probe per invocation)
 LOOKUP_GROUP = 64  # local_size_x of lookup_probes.comp and trace_rays.comp
@@ -107,6 +109,23 @@ def _empty_buffer(gpu, nbytes: int, what: str):
     if nbytes > _max_block(gpu):
         raise GpuLimitExceeded(f"{what}: {nbytes} bytes exceed this GPU's largest storage buffer ({_max_block(gpu)} bytes)")
     return gpu.ctx.buffer(reserve=max(int(nbytes), 16))
+
+
+LATTICE_BINDING = 9  # gather_probes.comp's Lattice buffer
+
+
+def _lattice_buffer(gpu, light: SurfaceLight):
+    """A SurfaceLight as gather_probes.comp's Lattice buffer: (first vertex, m) per triangle as
+    int32, then the front and the back irradiance (V, 3) float32 as their bits."""
+    limit = gpu.ctx.info.get("GL_MAX_SHADER_STORAGE_BUFFER_BINDINGS", 0)
+    if limit and limit <= LATTICE_BINDING:
+        raise GpuLimitExceeded(f"the lattice needs storage buffer binding {LATTICE_BINDING}; this GPU has {limit} bindings")
+    if light.vertices >= 2**31 // 3 or len(light.first) >= 2**30:
+        raise GpuLimitExceeded("the lattice is too large for 32-bit indices")
+    triangles = np.stack([light.first, light.subdivisions], axis=1).astype(np.int32).reshape(-1)
+    words = np.concatenate([triangles.view(np.uint32), np.ascontiguousarray(light.front, np.float32).reshape(-1).view(np.uint32),
+                            np.ascontiguousarray(light.back, np.float32).reshape(-1).view(np.uint32)])
+    return _buffer(gpu, words, "the previous bounce's lattice")
 
 
 def lookup_basis() -> tuple:
@@ -316,11 +335,18 @@ def gather_gpu(gpu, scene: SceneData, grid: Grid, probe_mask: np.ndarray, rays: 
         result = _empty_buffer(gpu, 128 * count, "the probes' light")
         owned.append(result)
         defines: tuple = ()
-        level = None
+        level = lattice = None
         if previous is not None:
-            level = _LevelBuffers(gpu, previous)
+            if not isinstance(previous, SurfaceLight):
+                # The previous bounce read once per lattice vertex, as probes.gather_cpu does
+                # (surface_light.py), here with the GPU's lookup.
+                previous = surface_light.surface_light(previous, scene.triangles, grid,
+                                                       lambda p, n, level=previous: volume_irradiance_gpu(gpu, level, p, n))
+            level = _LevelBuffers(gpu, previous.level)  # for the triangles without a lattice
             owned.append(level)
-            defines += ("FURTHER_BOUNCE",) + level.defines
+            lattice = _lattice_buffer(gpu, previous)
+            owned.append(lattice)
+            defines += ("FURTHER_BOUNCE", "LATTICE_BOUNCE") + level.defines
         record = None
         if record_rays:
             defines += ("RECORD_RAYS",)
@@ -334,6 +360,9 @@ def gather_gpu(gpu, scene: SceneData, grid: Grid, probe_mask: np.ndarray, rays: 
         result.bind_to_storage_buffer(5)
         if level is not None:
             level.bind(prog)
+            lattice.bind_to_storage_buffer(LATTICE_BINDING)
+            _set(prog, "lattice_triangles", len(previous.first))
+            _set(prog, "lattice_vertices", previous.vertices)
         if record is not None:
             record.bind_to_storage_buffer(8)
         _set(prog, "rays", rays)

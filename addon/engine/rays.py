@@ -55,11 +55,13 @@ def worker_count() -> int:
 class Hits:
     """What rays hit: primitive (triangle index, -1 for a miss), distance (metres along the unit
     direction; inf for a miss), unit geometric normal of the hit triangle (its winding's, not
-    turned to face the ray)."""
+    turned to face the ray), and the hit's barycentrics u, v along (v1 - v0, v2 - v0)."""
 
     primitive: np.ndarray  # int32 (N,)
     distance: np.ndarray  # float32 (N,)
     normal: np.ndarray  # float32 (N, 3)
+    u: Optional[np.ndarray] = None  # float32 (N,)
+    v: Optional[np.ndarray] = None
 
 
 class CpuRayTracer:
@@ -132,7 +134,8 @@ class CpuRayTracer:
         """Closest hits of rays (N, 3) float32 with unit directions, traced on the calling thread."""
         n = len(origins)
         if n == 0 or len(self.triangles) == 0:
-            return Hits(np.full(n, -1, np.int32), np.full(n, np.inf, np.float32), np.zeros((n, 3), np.float32))
+            return Hits(np.full(n, -1, np.int32), np.full(n, np.inf, np.float32), np.zeros((n, 3), np.float32), np.zeros(n, np.float32),
+                        np.zeros(n, np.float32))
         result = self._scene.run(np.ascontiguousarray(origins, dtype=np.float32),
                                  np.ascontiguousarray(directions, dtype=np.float32), output=1)
         primitive = result["primID"].astype(np.int32, copy=False)
@@ -141,7 +144,7 @@ class CpuRayTracer:
         distance[miss] = np.inf
         normal = self._normals[np.maximum(primitive, 0)]
         normal[miss] = 0.0
-        return Hits(primitive, distance, normal)
+        return Hits(primitive, distance, normal, result["u"], result["v"])
 
     def occluded(self, origins: np.ndarray, directions: np.ndarray, distances: Optional[np.ndarray] = None) -> np.ndarray:
         """bool (N,): whether something lies on each ray before `distances` (inf: anywhere)."""

@@ -86,6 +86,9 @@ class BakeReport:
     occlusion: Any = None
     bounces: int = 0
     bounce_flux: list = field(default_factory=list)
+    # Bounces 'auto': the light of the bounces after the last one baked, added as the geometric tail
+    # of the last two (bounce.bounce_tail), band 0 per colour as bounce_flux; zeros otherwise.
+    bounce_tail: list = field(default_factory=lambda: [0.0, 0.0, 0.0])
     suns: int = 0
     triangles: int = 0
     seconds: dict = field(default_factory=dict)

@@ -14,9 +14,12 @@ BOUNDS_RULES = ("all", "lit")  # what automatic bounds cover (planner.py)
 REEMISSION_MODES = ("directional", "beam", "cosine")  # how propagated light is re-emitted (propagate.py)
 DEFAULT_REEMISSION = "directional"
 # How the light gets from the sunlit surfaces into the cells: 'rays' (probes.py: rays from every
-# cell against the real triangles, read with visibility, lookup.probe_irradiance_cpu) or 'lpv'
-# (the light propagation volume: shadow-map injection and cell-to-cell propagation).
-TRANSPORTS = ("rays", "lpv")
+# cell against the real triangles, read with visibility, lookup.probe_irradiance_cpu), 'lpv'
+# (the classic light propagation volume: shadow-map injection and cell-to-cell propagation of
+# band 0+1 SH) or 'ordinates' (the same injection and propagation with the radiance kept in fixed
+# directions, which a step carries on unchanged: ordinates.py).
+TRANSPORTS = ("rays", "lpv", "ordinates")
+DEFAULT_ORDINATE_RESOLUTION = 4  # directions per cube-face edge: D = 6 n^2 = 96 (ordinates.py; docs/accuracy.md)
 DEFAULT_TRANSPORT = "lpv"  # the engine API default for now; the add-on bakes with "rays"
 
 Bounds = tuple[tuple[float, float, float], tuple[float, float, float]]
@@ -24,16 +27,22 @@ Bounds = tuple[tuple[float, float, float], tuple[float, float, float]]
 # The quality presets a user picks from (panel buttons, docs/manual.md): points of the accuracy
 # sweep (python -m tools.accuracy, docs/accuracy.md) on the rays transport's measured front against
 # Cycles. They fix the probe budget (the cell size follows from the surfaces in the bounds:
-# probe_layout.budget_cell_size) and the rays per probe, and bake one bounce; `resolution` and
-# `iterations` are the 'lpv' transport's, unused by 'rays'.
+# probe_layout.budget_cell_size) and the rays per probe; they bake every bounce that carries light
+# (bounces 'auto', then the geometric tail: Cycles' diffuse GI is what an artist compares with,
+# and one bounce is 28-72% darker than it on the sample scenes, python -m
+# tools.accuracy.bounces); `resolution` and `iterations` are the 'lpv' transport's.
 PRESETS = {
-    "preview": {"transport": "rays", "probe_budget": 5000, "rays": 64, "resolution": 16, "iterations": 8, "rsm_size": 1024},
-    "balanced": {"transport": "rays", "probe_budget": 20000, "rays": 128, "resolution": 32, "iterations": 16, "rsm_size": 1024},
-    "final": {"transport": "rays", "probe_budget": 40000, "rays": 256, "resolution": 32, "iterations": 32, "rsm_size": 1024},
+    "preview": {"transport": "rays", "probe_budget": 5000, "rays": 64, "resolution": 16, "iterations": 8, "rsm_size": 1024,
+                "bounces": AUTO},
+    "balanced": {"transport": "rays", "probe_budget": 20000, "rays": 128, "resolution": 32, "iterations": 16, "rsm_size": 1024,
+                 "bounces": AUTO},
+    "final": {"transport": "rays", "probe_budget": 40000, "rays": 256, "resolution": 32, "iterations": 32, "rsm_size": 1024,
+              "bounces": AUTO},
 }
 
 # The planner's settings (planner.py): the rays transport with Final's probe budget and rays per
-# probe left to the planner, one bounce, bounds from the lit surfaces. The add-on's defaults for a
+# probe left to the planner, the bounces the measured light calls for (bounces 'auto', as the
+# presets), bounds from the lit surfaces. The add-on's defaults for a
 # new scene are these. `iterations` etc. are the 'lpv' transport's, for a user who switches to it:
 # there `iterations` is only the cap: propagation stops when the flux still to come is under 1% of
 # what is baked (the tail bound in propagate.converged), or when light has crossed the occupied
@@ -47,7 +56,7 @@ PLANNED = {
     "rsm_size": AUTO,
     "occlusion": AUTO,
     "converge_fraction": 0.01,
-    "bounces": 1,
+    "bounces": AUTO,
     "bounds_rule": "lit",
     "cascades": 1,
 }
@@ -89,8 +98,11 @@ class Settings:
     over the face's solid angle) or 'cosine' (Kaplanyan's cosine lobe along the face normal, the
     classic scheme); see propagate.py.
     transport: 'rays' (the first bounce traced from every probe against the real triangles,
-    probes.py; further bounces traced again from the probes) or 'lpv' (shadow-map injection and
-    cell-to-cell propagation, the classic light propagation volume; kept to compare against).
+    probes.py; further bounces traced again from the probes), 'lpv' (shadow-map injection and
+    cell-to-cell propagation, the classic light propagation volume; kept to compare against) or
+    'ordinates' (the same with direction-preserving propagation, ordinates.py).
+    ordinate_resolution: transport 'ordinates': directions per edge of each cube-map face, even,
+    2 to 16 (D = 6 n^2 directions per cell).
     rays: rays per probe (transport 'rays'), or 'auto' (planner.rays_decision).
     probe_budget: transport 'rays' without a cell size: the cell size is chosen so that about
     this many probes cover the surfaces inside the bounds (probe_layout.budget_cell_size); None: the
@@ -118,6 +130,7 @@ class Settings:
     transport: str = DEFAULT_TRANSPORT
     rays: Union[int, str] = 256
     probe_budget: Optional[int] = None
+    ordinate_resolution: int = DEFAULT_ORDINATE_RESOLUTION
 
     def __post_init__(self) -> None:
         res = np.asarray(self.resolution).reshape(-1)
@@ -162,6 +175,10 @@ class Settings:
             if int(self.probe_budget) != self.probe_budget or int(self.probe_budget) < 8:
                 raise ValueError("probe_budget must be an integer of at least 8, or None")
             object.__setattr__(self, "probe_budget", int(self.probe_budget))
+        n = self.ordinate_resolution
+        if int(n) != n or not 2 <= int(n) <= 16 or int(n) % 2:
+            raise ValueError("ordinate_resolution must be an even integer from 2 to 16")
+        object.__setattr__(self, "ordinate_resolution", int(n))
         if self.reemission not in REEMISSION_MODES:
             raise ValueError(f"reemission must be one of {REEMISSION_MODES}, got {self.reemission!r}")
         if self.memory_budget_bytes is not None:

@@ -127,7 +127,9 @@ def test_quality_presets_set_the_measured_settings(sample):
         scene.lpv.rsm_size_auto, scene.lpv.converge = True, True
         assert bpy.ops.lpv.apply_preset(preset=name) == {"FINISHED"}
         assert not scene.lpv.rsm_size_auto and not scene.lpv.converge
-        assert {k: getattr(scene.lpv, k) for k in values} == values
+        fields = {k: v for k, v in values.items() if k != "bounces"}  # 'auto' is the Auto Bounces toggle
+        assert {k: getattr(scene.lpv, k) for k in fields} == fields
+        assert scene.lpv.bounces_auto == (values["bounces"] == "auto")
     engine = scene.lpv.to_engine_settings(None)
     assert {k: getattr(engine, k) for k in PRESETS["final"]} == PRESETS["final"]
     assert engine.converge_fraction == 0.0  # a preset is a fixed bake: every iteration runs

@@ -5,8 +5,9 @@
     python -m tools.accuracy --planner       # the bake planner against the Final preset -> planner.md, planner.json
 
 For each sample scene (sample_scenes/<name>.blend, its camera and its "LPV Bounds" empty): the
-Cycles reference (cached under --cache), Cycles at low sample counts and EEVEE's volume light probe
-as peers, then every sweep point baked through the engine API and sampled at the reference's
+Cycles reference (cached under --cache), Cycles at low sample counts as a peer (EEVEE's volume
+probe bakes several bounces and cannot bake one: it is compared with Cycles' multi-bounce
+reference by tools.accuracy.bounces instead), then every sweep point baked through the engine API and sampled at the reference's
 positions and normals. Writes accuracy.csv (every row), accuracy.md (one table per scene and the
 presets), accuracy.png (error versus time, Pareto front marked) and <scene>_strip.png (reference |
 LPV at the "final" preset | relative error, written with sources.md, the error-source
@@ -44,7 +45,6 @@ def parse(argv):
     parser.add_argument("--backend", choices=("gpu", "cpu"), default="gpu", help="backend of the sweep's main rows")
     parser.add_argument("--repeats", type=int,
                         help="bakes per point whose median time is reported (default 3; --planner 5, with --quick 1)")
-    parser.add_argument("--no-eevee", action="store_true", help="skip the EEVEE light probe peer")
     parser.add_argument("--only-peers", action="store_true", help="measure the peers only (no LPV points)")
     parser.add_argument("--only-sources", action="store_true",
                         help="only the error-source measurements (sources.md): the floor's self-illumination and each "
@@ -113,7 +113,6 @@ def run(args, width: int, height: int, samples: int) -> None:
     rows: list[sweep.Row] = []
     started = time.perf_counter()
     for scene_index, name in enumerate(scenes):
-        blend = REPO_ROOT / "sample_scenes" / f"{name}.blend"
         scene_data, bounds, ref = _open_with_reference(name, args.cache, width, height, samples)
         pixels = sweep.ScenePixels.from_reference(ref)
         _log(name)(f"{pixels.position.shape[0]} surface pixels; reference noise "
@@ -124,8 +123,6 @@ def run(args, width: int, height: int, samples: int) -> None:
             return math.pi * arrays["diffuse_indirect"], seconds
 
         rows += sweep.cycles_peer_rows(name, cycles_render, ref.surface, pixels, peer_samples)
-        if not args.no_eevee and not args.quick:
-            rows.append(_eevee_row(name, blend, width, height, ref, pixels))
         for index, point in enumerate([] if args.only_peers else points):
             repeats = args.repeats if sweep.expected_seconds(point) < 10.0 else 1
             row = sweep.measure_point(name, scene_data, bounds, point, pixels, repeats)
@@ -301,34 +298,6 @@ def _image_of(volume, ref):
     image = np.zeros(ref.surface.shape + (3,), dtype=np.float64)
     image[ref.surface] = volume.irradiance(ref.position[ref.surface], ref.normal[ref.surface])
     return image
-
-
-def _eevee_row(name, blend, width, height, ref, pixels):
-    """EEVEE's volume probe, measured in a subprocess (eevee_peer.main says why)."""
-    import subprocess
-    import tempfile
-
-    import numpy as np
-
-    from tools.accuracy.sweep import Row
-
-    with tempfile.TemporaryDirectory(prefix="lpv_eevee_") as folder:
-        out = Path(folder) / "eevee.npz"
-        done = subprocess.run([sys.executable, "-m", "tools.accuracy.eevee_peer", str(blend), str(width), str(height), str(out)],
-                              cwd=REPO_ROOT, capture_output=True, text=True, timeout=1800)
-        if done.returncode != 0 or not out.exists():
-            tail = (done.stderr.strip().splitlines() or [f"exit status {done.returncode}"])[-1]
-            _log(name)(f"EEVEE volume probe: not measured: {tail}")
-            return Row(name, "eevee", "EEVEE volume probe", "EEVEE volume probe", math.nan, note=f"not measured: {tail}")
-        with np.load(out) as data:
-            result = {k: data[k] for k in data.files}
-    estimate = result["irradiance"][ref.surface].astype("float64")
-    resolution = "x".join(str(int(v)) for v in result["resolution"])
-    row = Row(name, "eevee", "EEVEE volume probe", f"EEVEE volume probe {resolution} (several bounces)",
-              float(result["bake_seconds"]), settings={"render_seconds": float(result["render_seconds"])},
-              metrics=pixels.compare(estimate), note=str(result["notes"]))
-    _log(name)(f"EEVEE volume probe: bake {row.seconds:.1f} s, rel. RMSE {100 * row.metrics.rrmse:.1f}%")
-    return row
 
 
 def _device(backend: str) -> str:

@@ -13,7 +13,8 @@ E / pi (a sun of strength 3 on a floor at cos 0.732 reads 0.699 = 3 * 0.732 / pi
 lamp's diffuse factor set to 0 after the bake and ray tracing off, only the baked probe (and the
 world sphere probe, black here) is left in it, so E_ind = pi * pass.
 
-Limits a reader must keep in mind when comparing with the one-bounce Cycles reference:
+Limits a reader must keep in mind (tools.accuracy.bounces compares it with Cycles' multi-bounce
+reference only: it has no one-bounce setting):
 
 - The bake propagates light between surfels over its samples, so the probe holds several diffuse
   bounces, not one; EEVEE has no one-bounce setting (its "capture indirect" switch gates the
@@ -201,11 +202,33 @@ def _render_passes(scene, view_layer) -> tuple[dict, float]:
     return render_pass_files(scene, view_layer, (DIFFUSE_LIGHT_SOCKET, COLOR_SOCKET))
 
 
+def measure_in_subprocess(blend, width: int, height: int, timeout: float = 1800.0):
+    """eevee_probe_indirect in a process of its own (main, below): its result dict (irradiance,
+    bake_seconds, render_seconds, resolution, notes), or a one-line string saying why it could
+    not be measured."""
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    import numpy as np
+
+    root = Path(__file__).resolve().parents[2]
+    with tempfile.TemporaryDirectory(prefix="lpv_eevee_") as folder:
+        out = Path(folder) / "eevee.npz"
+        done = subprocess.run([sys.executable, "-m", "tools.accuracy.eevee_peer", str(blend), str(width), str(height), str(out)],
+                              cwd=root, capture_output=True, text=True, timeout=timeout)
+        if done.returncode != 0 or not out.exists():
+            return (done.stderr.strip().splitlines() or [f"exit status {done.returncode}"])[-1]
+        with np.load(out) as data:
+            return {k: data[k] for k in data.files}
+
+
 def main(argv=None) -> int:
     """`python -m tools.accuracy.eevee_peer BLEND WIDTH HEIGHT OUT.npz`: the peer in a process of
-    its own. The sweep runs it so: a segfault seen after EEVEE's probe bake in the sweep's
-    process (bpy 5.0.1, llvmpipe, the engine's own EGL context beside EEVEE's) then costs one
-    row, not the run."""
+    its own. The tools run it so (measure_in_subprocess): a segfault seen after EEVEE's probe
+    bake in the calling process (bpy 5.0.1, llvmpipe, the engine's own EGL context beside
+    EEVEE's) then costs one row, not the run."""
     import sys
 
     import numpy as np

@@ -35,7 +35,7 @@ def rows_for(name: str, width: int, height: int, samples: int, cache: Path, back
     m = reference.surface
     rows = []
     for label, preset in [*((p, PRESETS[p]) for p in ("preview", "balanced", "final")), ("classic final", LPV_FINAL)]:
-        volume = bake(sample.scene, Settings(bounds=sample.bounds, backend=backend, bounces=1, **preset))
+        volume = bake(sample.scene, Settings(bounds=sample.bounds, backend=backend, **{**preset, "bounces": 1}))
         estimate = volume.irradiance(reference.position[m], reference.normal[m])
         result = metrics.compare(estimate, reference.indirect_irradiance[m], reference.direct_irradiance[m],
                                  reference.diffuse_color[m], reference.indirect_noise_irradiance[m])

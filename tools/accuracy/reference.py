@@ -1,8 +1,11 @@
 """Ground truth: Cycles renders of a scene's camera with the passes the comparison needs.
 
-Ground truth: with diffuse-only, single-bounce settings and a black world, Cycles'
-Diffuse Indirect pass is the one-bounce indirect irradiance divided by pi with the albedo divided
-out, so the reference indirect irradiance is E_ind = pi * DiffInd. Position and Normal give the
+Ground truth: with diffuse-only settings and a black world, Cycles' Diffuse Indirect pass is the
+indirect irradiance divided by pi with the albedo divided out, so the reference indirect
+irradiance is E_ind = pi * DiffInd. `diffuse_bounces` says how many bounces it holds: 1 (camera ->
+surface -> surface -> sun: what a one-bounce bake holds, the default) or more (Cycles' diffuse GI
+with that many bounces: what a bake of several bounces, and EEVEE's volume probe, compare with;
+MULTI_BOUNCE is the count the tools use, stated in every report). Position and Normal give the
 shading points the light volume is sampled at; Diffuse Direct and Diffuse Color give the shaded
 image a user sees, albedo * (E_direct + E_ind) / pi.
 
@@ -35,6 +38,12 @@ import numpy as np
 
 # Raise this when what a reference holds or how it is rendered changes: old cache files then miss.
 REFERENCE_FORMAT = 2  # 2: Gaussian 0.01 px filter (Cycles' box filter is always 1 px wide)
+
+# The diffuse bounces of the multi-bounce reference. Why 16: bounce k carries about rho^(k-1) of the
+# first bounce's light, so K bounces leave out rho^K of the series' sum 1 / (1 - rho): at the
+# sample scenes' white walls (rho = 0.73) 16 bounces leave out 0.65%, below the reference's own
+# noise, where 8 would leave out 8% and Cycles' default of 4 diffuse bounces 28%.
+MULTI_BOUNCE = 16
 
 # Render Layers outputs -> the name each array has here.
 PASSES = {
@@ -91,34 +100,40 @@ class Reference:
         return cls(**values)
 
 
-def reference_key(blend_path: Path, width: int, height: int, samples: int) -> str:
-    """Hash of everything the reference depends on."""
+def reference_key(blend_path: Path, width: int, height: int, samples: int, diffuse_bounces: int = 1) -> str:
+    """Hash of everything the reference depends on (one-bounce keys are those of before bounces
+    were a parameter, so their cache entries stay valid)."""
     import bpy
 
     digest = hashlib.sha256(Path(blend_path).read_bytes())
-    digest.update(f"{REFERENCE_FORMAT}|{width}x{height}|{samples}|{bpy.app.version_string}".encode())
+    bounces = "" if diffuse_bounces == 1 else f"|{diffuse_bounces} diffuse bounces"
+    digest.update(f"{REFERENCE_FORMAT}|{width}x{height}|{samples}|{bpy.app.version_string}{bounces}".encode())
     return digest.hexdigest()[:24]
 
 
-def cached_reference(blend_path: Path, width: int, height: int, samples: int, cache_dir: Path, log=print) -> Reference:
-    """The reference for the open scene (which must be `blend_path`, freshly opened), from the
-    cache where it is there, else rendered and stored."""
+def cached_reference(blend_path: Path, width: int, height: int, samples: int, cache_dir: Path, log=print,
+                     diffuse_bounces: int = 1) -> Reference:
+    """The reference of `blend_path`'s camera, from the cache where it is there, else rendered
+    (the file is opened first unless it is the open one) and stored."""
     import bpy
 
-    key = reference_key(blend_path, width, height, samples)
-    path = Path(cache_dir) / f"{Path(blend_path).stem}_{width}x{height}_{samples}spp_{key}.npz"
+    key = reference_key(blend_path, width, height, samples, diffuse_bounces)
+    bounces = "" if diffuse_bounces == 1 else f"_{diffuse_bounces}b"
+    path = Path(cache_dir) / f"{Path(blend_path).stem}_{width}x{height}_{samples}spp{bounces}_{key}.npz"
     if path.exists():
         log(f"reference {path.name}: from the cache")
         return Reference.load(path)
-    log(f"reference {path.name}: rendering 2 x {samples} spp at {width}x{height} with Cycles")
-    reference = render_reference(bpy.context.scene, width, height, samples, key)
+    log(f"reference {path.name}: rendering 2 x {samples} spp at {width}x{height} with Cycles, {diffuse_bounces} diffuse bounce(s)")
+    if Path(bpy.data.filepath or "").resolve() != Path(blend_path).resolve():
+        bpy.ops.wm.open_mainfile(filepath=str(blend_path))
+    reference = render_reference(bpy.context.scene, width, height, samples, key, diffuse_bounces)
     reference.save(path)
     return reference
 
 
-def render_reference(scene, width: int, height: int, samples: int, key: str = "") -> Reference:
-    first, seconds_first = render_passes(scene, width, height, samples, seed=1)
-    second, seconds_second = render_passes(scene, width, height, samples, seed=2)
+def render_reference(scene, width: int, height: int, samples: int, key: str = "", diffuse_bounces: int = 1) -> Reference:
+    first, seconds_first = render_passes(scene, width, height, samples, seed=1, diffuse_bounces=diffuse_bounces)
+    second, seconds_second = render_passes(scene, width, height, samples, seed=2, diffuse_bounces=diffuse_bounces)
     normal = first["normal"]
     # The Normal pass averages the samples: the black world gives zero, a surface unit length, and
     # the few pixels whose samples (within 0.005 px of the centre) straddle a silhouette something
@@ -138,8 +153,9 @@ def render_reference(scene, width: int, height: int, samples: int, key: str = ""
     )
 
 
-def configure_cycles(scene, width: int, height: int, samples: int, seed: int) -> None:
-    """Diffuse-only single-bounce path tracing on the CPU, as the ground truth (docs/accuracy.md) needs."""
+def configure_cycles(scene, width: int, height: int, samples: int, seed: int, diffuse_bounces: int = 1) -> None:
+    """Diffuse-only path tracing on the CPU with `diffuse_bounces` bounces (module docstring), as
+    the ground truth (docs/accuracy.md) needs."""
     cycles = scene.cycles
     cycles.device = "CPU"
     cycles.samples = samples
@@ -147,8 +163,8 @@ def configure_cycles(scene, width: int, height: int, samples: int, seed: int) ->
     cycles.use_animated_seed = False
     cycles.use_adaptive_sampling = False  # a fixed sample count: the noise estimate assumes it
     cycles.use_denoising = False
-    cycles.max_bounces = 1
-    cycles.diffuse_bounces = 1  # camera -> surface -> surface -> sun: what a one-bounce LPV holds
+    cycles.max_bounces = diffuse_bounces
+    cycles.diffuse_bounces = diffuse_bounces  # 1: camera -> surface -> surface -> sun, what a one-bounce LPV holds
     cycles.glossy_bounces = 0
     cycles.transmission_bounces = 0
     cycles.volume_bounces = 0
@@ -166,9 +182,9 @@ def configure_cycles(scene, width: int, height: int, samples: int, seed: int) ->
     _black_world(scene)
 
 
-def render_passes(scene, width: int, height: int, samples: int, seed: int) -> tuple[dict, float]:
+def render_passes(scene, width: int, height: int, samples: int, seed: int, diffuse_bounces: int = 1) -> tuple[dict, float]:
     """One Cycles render; returns {array name: float32 (height, width, 3)} and its seconds."""
-    configure_cycles(scene, width, height, samples, seed)
+    configure_cycles(scene, width, height, samples, seed, diffuse_bounces)
     layer = scene.view_layers[0]
     for option in ("diffuse_indirect", "diffuse_direct", "diffuse_color", "position", "normal"):
         setattr(layer, f"use_pass_{option}", True)
