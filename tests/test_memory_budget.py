@@ -69,10 +69,14 @@ def test_estimate_lists_every_buffer():
     assert "geometry_volume" not in without and without["peak"] <= estimate["peak"]
 
 
-@pytest.mark.parametrize("which,rsm_size,bounces", [("random", 512, 1), ("random", 64, 1), ("floor", 512, 1), ("floor", 64, 1), ("random", 64, 3)])
-def test_estimate_within_a_factor_of_two_of_the_measured_peak(which, rsm_size, bounces):
+@pytest.mark.parametrize("which,rsm_size,bounces,transport", [("random", 512, 1, "lpv"), ("random", 64, 1, "lpv"), ("floor", 512, 1, "lpv"),
+                                                               ("floor", 64, 1, "lpv"), ("random", 64, 3, "lpv"),
+                                                               ("random", 256, 1, "ordinates"), ("random", 256, 2, "ordinates")])
+def test_estimate_within_a_factor_of_two_of_the_measured_peak(which, rsm_size, bounces, transport):
+    """The estimate the budget is checked against, within 2x of tracemalloc's peak. Transport
+    'ordinates' (memory._ordinates_estimate): its four states of 12 D bytes per cell dominate."""
     scene, bounds = random_scene(3) if which == "random" else (floor_scene(8.0), ((-4, -4, -0.01), (4, 4, 8)))
-    settings = Settings(resolution=32, bounds=bounds, iterations=8, rsm_size=rsm_size, backend="cpu", bounces=bounces)
+    settings = Settings(resolution=32, bounds=bounds, iterations=8, rsm_size=rsm_size, backend="cpu", bounces=bounces, transport=transport)
     grid = grid_for(scene.bounds(), bounds, 32)
     estimate = estimate_bake_bytes(grid, settings, scene, "cpu")["peak"]
     tracemalloc.start()
@@ -82,7 +86,7 @@ def test_estimate_within_a_factor_of_two_of_the_measured_peak(which, rsm_size, b
     finally:
         tracemalloc.stop()
     assert vol.stats["memory_estimate_bytes"] == estimate
-    print(f"\n{which} scene, grid {grid.dims}, rsm {rsm_size}, {bounces} bounce(s): estimate {estimate / 1e6:.1f} MB, "
+    print(f"\n{which} scene, {transport}, grid {grid.dims}, rsm {rsm_size}, {bounces} bounce(s): estimate {estimate / 1e6:.1f} MB, "
           f"measured peak {peak / 1e6:.1f} MB (ratio {estimate / peak:.2f})")
     assert 0.5 < estimate / peak < 2.0
 
@@ -137,23 +141,3 @@ def test_the_estimate_follows_the_stages_constants(stage, constant, value, term,
     before = estimate_bake_bytes(grid, settings, scene, backend)[term]
     monkeypatch.setattr(stage, constant, value)
     assert estimate_bake_bytes(grid, settings, scene, backend)[term] != before
-
-
-@pytest.mark.parametrize("bounces", [1, 2])
-def test_the_ordinates_estimate_is_within_a_factor_of_two_of_the_measured_peak(bounces):
-    """Transport 'ordinates' (memory._ordinates_estimate): its states (12 D bytes per cell each)
-    dominate; the estimate the budget is checked against stays within 2x of tracemalloc's peak."""
-    scene, bounds = random_scene(3)
-    settings = Settings(transport="ordinates", ordinate_resolution=4, resolution=24, bounds=bounds, iterations=8, rsm_size=256,
-                        backend="cpu", bounces=bounces)
-    estimate = estimate_bake_bytes(grid_for(scene.bounds(), bounds, 24), settings, scene, "cpu")["peak"]
-    tracemalloc.start()
-    try:
-        vol = bake(scene, settings)
-        peak = tracemalloc.get_traced_memory()[1]
-    finally:
-        tracemalloc.stop()
-    assert vol.stats["memory_estimate_bytes"] == estimate
-    print(f"\nordinates, {bounces} bounce(s): estimate {estimate / 1e6:.1f} MB, measured peak {peak / 1e6:.1f} MB "
-          f"(ratio {estimate / peak:.2f})")
-    assert 0.5 < estimate / peak < 2.0

@@ -317,17 +317,11 @@ def _bake_ordinates(backend, reason, scene, settings, the_plan, estimate, second
                     fluxes.append(_rgb(result.flux_injected))
                     total += radiance[-1]
                     if wanted == AUTO:
-                        why = f"bounce {len(radiance)} adds {fraction:.1%} of the flux injected before it"
-                        if fraction < settings.bounce_threshold:
-                            why += f", under the {settings.bounce_threshold:.0%} threshold: the last one propagated"
+                        why, stop = _auto_bounce(len(radiance), fraction, settings.bounce_threshold, limit, "propagated")
+                        if stop:
                             break
-                        if len(radiance) == limit:
-                            why += f"; {limit} is the most the planner propagates (planner.MAX_AUTO_BOUNCES)"
                 if wanted == AUTO and len(radiance) >= 2:
-                    tail, ratio = bounce.bounce_tail(radiance[-2], radiance[-1], scene.albedo.max(axis=0))
-                    total += tail
-                    tail_rgb = _band0_rgb(tail)
-                    why += f"; the bounces after it added as its geometric tail (ratio {float(np.mean(ratio)):.2f} of the last two)"
+                    tail_rgb, why = _add_tail(total, radiance[-2], radiance[-1], scene, why)
         the_plan.decide("bounces", len(radiance), why, wanted == AUTO and limit > 1)
     finally:
         backend.release(*live)
@@ -423,19 +417,11 @@ def _bake_rays(backend, reason, scene, settings, the_plan, estimate, seconds, st
                 total += result.radiance_sh
                 so_far += added
                 if wanted == AUTO:
-                    why = f"bounce {len(results)} adds {fraction:.1%} of the light before it"
-                    if fraction < settings.bounce_threshold:
-                        why += f", under the {settings.bounce_threshold:.0%} threshold: the last one gathered"
+                    why, stop = _auto_bounce(len(results), fraction, settings.bounce_threshold, limit, "gathered")
+                    if stop:
                         break
-                    if len(results) == limit:
-                        why += f"; {limit} is the most the planner gathers (planner.MAX_AUTO_BOUNCES)"
             if wanted == AUTO and len(results) >= 2:
-                # The bounces not gathered, as the geometric tail of the last two (bounce.bounce_tail).
-                tail, ratio = bounce.bounce_tail(results[-2].radiance_sh, results[-1].radiance_sh, scene.albedo.max(axis=0))
-                total += tail
-                tail_rgb = _band0_rgb(tail)
-                why += (f"; the bounces after it added as its geometric tail (ratio {float(np.mean(ratio)):.2f} of the last two, "
-                        f"+{sum(tail_rgb) / max(so_far, 1e-300):.1%} of the light)")
+                tail_rgb, why = _add_tail(total, results[-2].radiance_sh, results[-1].radiance_sh, scene, why)
     the_plan.decide("bounces", len(results), why, wanted == AUTO and limit > 1)
     seconds["total"] = sum(seconds.get(s, 0.0) for s in RAYS_STAGES)
     volume = level(total.astype(np.float32))
@@ -467,6 +453,28 @@ def probe_level(grid, surfaces: visibility.SurfaceData, radiance_sh: np.ndarray)
     traced = surfaces.plane_visibility is not None
     return LightVolume(grid, radiance_sh, probe_mask=surfaces.probe_mask, planes=surfaces.planes, lookup="visible",
                        plane_visibility=surfaces.plane_visibility, anchors=surfaces.anchors if traced else None)
+
+
+def _auto_bounce(count: int, fraction: float, threshold: float, limit: int, done: str) -> tuple[str, bool]:
+    """Bounces 'auto', after bounce `count` (gathered or propagated: `done`) added `fraction` of
+    the light before it: the decision's reason, and whether it is the last."""
+    why = f"bounce {count} adds {fraction:.1%} of the light before it"
+    if fraction < threshold:
+        return why + f", under the {threshold:.0%} threshold: the last one {done}", True
+    if count == limit:
+        why += f"; {limit} is the most the planner bakes (planner.MAX_AUTO_BOUNCES)"
+    return why, False
+
+
+def _add_tail(total: np.ndarray, before_last: np.ndarray, last: np.ndarray, scene, why: str) -> tuple[list[float], str]:
+    """Adds the bounces not baked to `total` (radiance SH9, float64), as the geometric tail of the
+    last two (bounce.bounce_tail). Returns its band 0 per colour and the reason with it."""
+    baked = _band0_total(total)
+    tail, ratio = bounce.bounce_tail(before_last, last, scene.albedo.max(axis=0))
+    total += tail
+    tail_rgb = _band0_rgb(tail)
+    return tail_rgb, (f"{why}; the bounces after it added as their geometric tail (ratio {float(np.mean(ratio)):.2f} of the "
+                      f"last two, +{sum(tail_rgb) / max(baked, 1e-300):.1%} of the light)")
 
 
 def _band0_total(radiance_sh: np.ndarray) -> float:

@@ -66,7 +66,7 @@ from . import inject, sh
 from .gl import dispatch_size
 from .grid import Grid
 from .probes_gpu import _buffer, _empty_buffer
-from .propagate import DIRECTIONS, LATERAL, converged
+from .propagate import DIRECTIONS, LATERAL, converged, run_gpu_steps
 
 # The classic tables' 'far' face (propagate.FACES): the transmittance of the face two cells share,
 # evaluated straight through it (module docstring; tests/test_ordinates.py checks it against FACES).
@@ -395,26 +395,18 @@ class OrdinatesGpu:
         self.table.bind_to_storage_buffer(4)
         for axis, buf in enumerate(self.transmittance):
             buf.bind_to_storage_buffer(5 + axis)
-        for k in range(iterations):
+        def step() -> None:
             self.state.bind_to_storage_buffer(0)
             self.spare.bind_to_storage_buffer(1)
             self.prog.run(*self.groups)
             self.gpu.ctx.memory_barrier()
             self.state, self.spare = self.spare, self.state
-            self.iterations_run += 1
-            stop = False
-            if measure:
-                flux = float(self._report_section(2).sum())
-                self.step_flux.append(flux)
-                accumulated_flux += flux
-                stop = converged(previous, flux, accumulated_flux, converge_fraction)
-                previous = flux
-            if progress is not None:
-                self.gpu.ctx.finish()
-                progress(k + 1, iterations)
-            if stop:
-                break
-        self.gpu.ctx.finish()
+
+        def measured() -> float:
+            return float(self._report_section(2).sum())
+
+        run_gpu_steps(self, step, measured if measure else None, iterations, progress, converge_fraction, previous,
+                      accumulated_flux if measure else 0.0)
 
     def read(self) -> OrdinatesPropagation:
         shape = state_shape(self.grid, self.directions)

@@ -519,7 +519,7 @@ class PropagationGpu:
         self.report.bind_to_storage_buffer(4)
         for axis, buf in enumerate(self.transmittance):
             buf.bind_to_storage_buffer(5 + axis)
-        for k in range(iterations):
+        def step() -> None:
             self.state.bind_to_storage_buffer(0)
             self.spare.bind_to_storage_buffer(1)
             self._set_scale_offsets(self.step_prog, write=1 - self.scale_half, read=self.scale_half)
@@ -527,20 +527,9 @@ class PropagationGpu:
             self.gpu.ctx.memory_barrier()
             self.state, self.spare = self.spare, self.state
             self.scale_half = 1 - self.scale_half
-            self.iterations_run += 1
-            stop = False
-            if measure:
-                flux = self.pending_flux()
-                self.step_flux.append(flux)
-                accumulated_flux += flux
-                stop = converged(previous, flux, accumulated_flux, converge_fraction)
-                previous = flux
-            if progress is not None:
-                self.gpu.ctx.finish()
-                progress(k + 1, iterations)
-            if stop:
-                break
-        self.gpu.ctx.finish()
+
+        run_gpu_steps(self, step, self.pending_flux if measure else None, iterations, progress, converge_fraction, previous,
+                      accumulated_flux)
 
     def read(self, injected_flux: np.ndarray) -> Propagation:
         nz, ny, nx = self.grid.shape_zyx
@@ -570,6 +559,30 @@ class PropagationGpu:
 
 
 # --- memory ---------------------------------------------------------------------------------------
+
+
+def run_gpu_steps(run, step, measured_flux, iterations: int, progress, converge_fraction: float, previous: Optional[float],
+                  accumulated_flux: float) -> None:
+    """The GPU propagations' loop (PropagationGpu, ordinates.OrdinatesGpu): at most `iterations`
+    calls of step() (one dispatch), counted in run.iterations_run; with measured_flux (the flux of
+    the state just written, W) each step's flux goes to run.step_flux and `converged` decides, with
+    `previous` the step before's flux and `accumulated_flux` the accumulated volume's so far."""
+    for k in range(iterations):
+        step()
+        run.iterations_run += 1
+        stop = False
+        if measured_flux is not None:
+            flux = measured_flux()
+            run.step_flux.append(flux)
+            accumulated_flux += flux
+            stop = converged(previous, flux, accumulated_flux, converge_fraction)
+            previous = flux
+        if progress is not None:
+            run.gpu.ctx.finish()
+            progress(k + 1, iterations)
+        if stop:
+            break
+    run.gpu.ctx.finish()
 
 
 def memory_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> dict[str, int]:

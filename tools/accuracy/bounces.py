@@ -33,26 +33,15 @@ from sample_scenes import procedural
 
 from . import eevee_peer, metrics
 from .__main__ import SCENES
-from .reference import MULTI_BOUNCE, cached_reference
+from .reference import MULTI_BOUNCE, add_reference_arguments, cached_reference
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 BOUNCE_COUNTS = (1, 2, 4, "auto")
 
 
-def _compare(volume_or_estimate, reference) -> metrics.Metrics:
-    m = reference.surface
-    estimate = volume_or_estimate
-    if not isinstance(estimate, np.ndarray):
-        estimate = volume_or_estimate.irradiance(reference.position[m], reference.normal[m])
-    return metrics.compare(estimate, reference.indirect_irradiance[m], reference.direct_irradiance[m],
-                           reference.diffuse_color[m], reference.indirect_noise_irradiance[m])
-
-
 def _row(scene: str, label: str, versus: str, seconds: float, result: metrics.Metrics, **extra) -> dict:
     row = {"scene": scene, "setting": label, "versus": versus, "seconds": seconds, **result.as_dict(), **extra}
-    print(f"{scene:13s} {label:26s} vs {versus:9s} {seconds:6.1f} s  rRMSE {100 * result.rrmse:5.1f}% "
-          f"(noise out {100 * result.rrmse_noise_corrected:5.1f}%)  bias {100 * result.bias:+6.1f}%  "
-          f"image {100 * result.image_rrmse:4.1f}% (no indirect {100 * result.image_rrmse_no_indirect:4.1f}%)", flush=True)
+    print(f"{scene:13s} {label:26s} vs {versus:9s} {seconds:6.1f} s  {result.summary()}", flush=True)
     return row
 
 
@@ -71,8 +60,8 @@ def rows_for(name: str, width: int, height: int, samples: int, cache: Path, back
                  "bounce_flux": stats["bounce_flux"]}
         seconds = stats["seconds"]["total"]
         if bounces == 1:
-            rows.append(_row(name, label, "1 bounce", seconds, _compare(volume, one), **extra))
-        rows.append(_row(name, label, multi, seconds, _compare(volume, several), **extra))
+            rows.append(_row(name, label, "1 bounce", seconds, one.compare(volume), **extra))
+        rows.append(_row(name, label, multi, seconds, several.compare(volume), **extra))
     if eevee:
         rows += _eevee_rows(name, blend, width, height, several)
     rows.append({"scene": name, "setting": "references", "versus": "", "seconds": several.render_seconds,
@@ -92,18 +81,14 @@ def _eevee_rows(name: str, blend: Path, width: int, height: int, several) -> lis
     resolution = "x".join(str(int(v)) for v in result["resolution"])
     estimate = result["irradiance"][several.surface].astype(np.float64)
     return [_row(name, f"EEVEE volume probe {resolution}", f"{MULTI_BOUNCE} bounces", float(result["bake_seconds"]),
-                 _compare(estimate, several), render_seconds=float(result["render_seconds"]))]
+                 several.compare(estimate), render_seconds=float(result["render_seconds"]))]
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scenes", default=",".join(SCENES))
-    parser.add_argument("--width", type=int, default=240)
-    parser.add_argument("--height", type=int, default=180)
-    parser.add_argument("--samples", type=int, default=1024)
+    add_reference_arguments(parser, SCENES)
     parser.add_argument("--backend", choices=("cpu", "gpu", "auto"), default="cpu")
     parser.add_argument("--no-eevee", action="store_true", help="skip EEVEE's volume probe")
-    parser.add_argument("--cache", type=Path, default=REPO_ROOT / "out" / "accuracy_cache")
     parser.add_argument("--output", type=Path, default=REPO_ROOT / "docs" / "accuracy" / "bounces.json")
     args = parser.parse_args(argv)
     started = time.perf_counter()

@@ -47,6 +47,12 @@ class Metrics:
     def as_dict(self) -> dict:
         return asdict(self)
 
+    def summary(self) -> str:
+        """One progress line's figures: relative RMSE (and with the reference's noise out), bias,
+        shaded image error (and with no indirect light)."""
+        return (f"rRMSE {100 * self.rrmse:5.1f}% (noise out {100 * self.rrmse_noise_corrected:5.1f}%)  bias {100 * self.bias:+6.1f}%  "
+                f"image {100 * self.image_rrmse:4.1f}% (no indirect {100 * self.image_rrmse_no_indirect:4.1f}%)")
+
 
 def relative_rmse(estimate: np.ndarray, reference: np.ndarray) -> float:
     scale = math.sqrt(float(np.mean(np.square(reference, dtype=np.float64))))

@@ -20,10 +20,9 @@ from addon.engine import Settings, bake
 from addon.engine.settings import PRESETS
 from sample_scenes import procedural
 
-from . import metrics
 from .__main__ import SCENES
 from .planner_check import LPV_FINAL
-from .reference import cached_reference
+from .reference import add_reference_arguments, cached_reference
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -32,32 +31,22 @@ REPO_ROOT = Path(__file__).resolve().parents[2]
 def rows_for(name: str, width: int, height: int, samples: int, cache: Path, backend: str) -> list[dict]:
     sample = procedural.load(name)
     reference = cached_reference(REPO_ROOT / "sample_scenes" / f"{name}.blend", width, height, samples, cache)
-    m = reference.surface
     rows = []
     for label, preset in [*((p, PRESETS[p]) for p in ("preview", "balanced", "final")), ("classic final", LPV_FINAL)]:
         volume = bake(sample.scene, Settings(bounds=sample.bounds, backend=backend, **{**preset, "bounces": 1}))
-        estimate = volume.irradiance(reference.position[m], reference.normal[m])
-        result = metrics.compare(estimate, reference.indirect_irradiance[m], reference.direct_irradiance[m],
-                                 reference.diffuse_color[m], reference.indirect_noise_irradiance[m])
+        result = reference.compare(volume)
         rows.append({"scene": name, "setting": label, "transport": preset["transport"], "seconds": volume.stats["seconds"]["total"],
                      "rrmse": result.rrmse, "rrmse_noise_corrected": result.rrmse_noise_corrected, "bias": result.bias,
                      "image_rrmse": result.image_rrmse, "image_rrmse_no_indirect": result.image_rrmse_no_indirect,
                      "mean_estimate": result.mean_estimate, "mean_reference": result.mean_reference})
-        r = rows[-1]
-        print(f"{name:13s} {label:14s} {r['seconds']:6.1f} s  rRMSE {100 * r['rrmse']:5.1f}% "
-              f"(noise out {100 * r['rrmse_noise_corrected']:5.1f}%)  bias {100 * r['bias']:+6.1f}%  "
-              f"image {100 * r['image_rrmse']:4.1f}% (no indirect {100 * r['image_rrmse_no_indirect']:4.1f}%)", flush=True)
+        print(f"{name:13s} {label:14s} {rows[-1]['seconds']:6.1f} s  {result.summary()}", flush=True)
     return rows
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scenes", default=",".join(SCENES))
-    parser.add_argument("--width", type=int, default=240)
-    parser.add_argument("--height", type=int, default=180)
-    parser.add_argument("--samples", type=int, default=1024)
+    add_reference_arguments(parser, SCENES)
     parser.add_argument("--backend", choices=("cpu", "gpu", "auto"), default="cpu")
-    parser.add_argument("--cache", type=Path, default=REPO_ROOT / "out" / "accuracy_cache")
     parser.add_argument("--output", type=Path, default=REPO_ROOT / "docs" / "accuracy" / "presets.json")
     args = parser.parse_args(argv)
     rows = []

@@ -83,6 +83,18 @@ class Reference:
     def indirect_noise_irradiance(self) -> np.ndarray:
         return math.pi * self.indirect_noise
 
+    def compare(self, estimate):
+        """metrics.compare of an estimate over this reference's surface pixels: `estimate` is the
+        indirect irradiance there (N, 3), or anything with irradiance(points, normals) (a
+        LightVolume), read at the pixels' positions and normals."""
+        from . import metrics
+
+        m = self.surface
+        if not isinstance(estimate, np.ndarray):
+            estimate = estimate.irradiance(self.position[m], self.normal[m])
+        return metrics.compare(estimate, self.indirect_irradiance[m], self.direct_irradiance[m], self.diffuse_color[m],
+                               self.indirect_noise_irradiance[m])
+
     def save(self, path: Path) -> None:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -98,6 +110,17 @@ class Reference:
         values["render_seconds"] = float(values["render_seconds"])
         values["key"] = str(values["key"])
         return cls(**values)
+
+
+def add_reference_arguments(parser, scenes) -> None:
+    """The tools' common options: which sample scenes, and the references' size and samples and
+    cache folder (the sweep's defaults: 240x180, 2 x 1024 samples, out/accuracy_cache)."""
+    root = Path(__file__).resolve().parents[2]
+    parser.add_argument("--scenes", default=",".join(scenes))
+    parser.add_argument("--width", type=int, default=240)
+    parser.add_argument("--height", type=int, default=180)
+    parser.add_argument("--samples", type=int, default=1024)
+    parser.add_argument("--cache", type=Path, default=root / "out" / "accuracy_cache")
 
 
 def reference_key(blend_path: Path, width: int, height: int, samples: int, diffuse_bounces: int = 1) -> str:

@@ -26,9 +26,8 @@ from addon.engine import Settings, bake, memory
 from addon.engine.grid import grid_for
 from sample_scenes import procedural
 
-from . import metrics
 from .__main__ import SCENES
-from .reference import cached_reference
+from .reference import add_reference_arguments, cached_reference
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 VARIANTS = (("classic", {"transport": "lpv"}), *((f"ordinates n={n}", {"transport": "ordinates", "ordinate_resolution": n}) for n in (2, 4, 6)))
@@ -38,7 +37,6 @@ MAX_BYTES = 6e9
 
 def rows_for(name: str, resolutions, width: int, height: int, samples: int, cache: Path) -> list[dict]:
     reference = cached_reference(REPO_ROOT / "sample_scenes" / f"{name}.blend", width, height, samples, cache)
-    m = reference.surface
     sample = procedural.load(name)
     rows = []
     for label, variant in VARIANTS:
@@ -52,28 +50,21 @@ def rows_for(name: str, resolutions, width: int, height: int, samples: int, cach
             started = time.perf_counter()
             volume = bake(sample.scene, settings)
             wall = time.perf_counter() - started
-            estimate_points = volume.irradiance(reference.position[m], reference.normal[m])
-            result = metrics.compare(estimate_points, reference.indirect_irradiance[m], reference.direct_irradiance[m],
-                                     reference.diffuse_color[m], reference.indirect_noise_irradiance[m])
+            result = reference.compare(volume)
             stats = volume.stats
             row = {"scene": name, "variant": label, "resolution": resolution, "seconds": stats["seconds"]["total"], "wall_seconds": wall,
                    "propagate_seconds": stats["seconds"].get("propagate", 0.0), "iterations": stats["iterations"],
                    "memory_bytes": stats["memory_estimate_bytes"], **result.as_dict()}
             rows.append(row)
             print(f"{name:13s} {label:15s} {resolution:3d}^3 {row['seconds']:6.1f} s ({row['iterations']} steps, "
-                  f"{row['memory_bytes'] / 1e6:5.0f} MB)  rRMSE {100 * result.rrmse:5.1f}%  bias {100 * result.bias:+6.1f}%  "
-                  f"image {100 * result.image_rrmse:4.1f}%", flush=True)
+                  f"{row['memory_bytes'] / 1e6:5.0f} MB)  {result.summary()}", flush=True)
     return rows
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scenes", default=",".join(SCENES))
+    add_reference_arguments(parser, SCENES)
     parser.add_argument("--resolutions", default="16,32,64")
-    parser.add_argument("--width", type=int, default=240)
-    parser.add_argument("--height", type=int, default=180)
-    parser.add_argument("--samples", type=int, default=1024)
-    parser.add_argument("--cache", type=Path, default=REPO_ROOT / "out" / "accuracy_cache")
     parser.add_argument("--output", type=Path, default=REPO_ROOT / "docs" / "accuracy" / "transports.json")
     args = parser.parse_args(argv)
     resolutions = [int(r) for r in args.resolutions.split(",")]
