@@ -2,22 +2,14 @@
 symmetrically, a step keeps a uniform field and moves a beam along its own direction, flux is
 conserved step by step (up to what leaves or is occluded), an infinite emitting plane gives its
 radiance and irradiance back, an opaque wall blocks everything, and the GPU runs the same maths.
-
-`python tests/test_ordinates.py` prints the seconds per step at 32^3 (numpy, and the GPU where
-there is an OpenGL 4.3 context)."""
+The seconds per step: python -m tools.bench.ordinates."""
 
 from __future__ import annotations
 
 import math
-import sys
-import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-if __name__ == "__main__":  # the benchmark, run as a script
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from addon.engine import inject, ordinates
 from addon.engine.grid import make_grid
@@ -513,40 +505,10 @@ def test_memory_estimate_counts_the_gpu_buffers(gpu):
         run.release()
 
 
-# --- benchmark ------------------------------------------------------------------------------------
-
-
-def seconds_per_step(n: int, cells: int, gpu_backend=None, steps: int = 3) -> float:
-    """Seconds per step of a full state (every direction lit) on a cells^3 grid with occlusion."""
-    directions = cube_directions(n)
-    grid = cube_grid(cells, cells, cells)
-    source = np.ones(ordinates.state_shape(grid, directions), dtype=np.float32)
-    transmittance = random_transmittance(0, grid, lowest=0.5)
-    if gpu_backend is None:
-        step_cpu(source, transmittance, grid, directions)  # warm the caches
-        start = time.perf_counter()
-        propagate_cpu(source, transmittance, grid, steps, directions)
-        return (time.perf_counter() - start) / steps
-    run = OrdinatesGpu(gpu_backend.gpu, grid, source, transmittance, directions)
-    try:
-        run.run(1)  # compile and warm
-        start = time.perf_counter()
-        run.run(steps)
-        return (time.perf_counter() - start) / steps
-    finally:
-        run.release()
+# --- benchmark (tools/bench/ordinates.py) ------------------------------------------------------
 
 
 def test_benchmark_runs():
-    assert seconds_per_step(2, 8, steps=1) > 0.0
+    from tools.bench.ordinates import classic_seconds_per_step, ordinates_seconds_per_step
 
-
-if __name__ == "__main__":
-    from addon.engine.backends import gpu_backend
-
-    device = gpu_backend()
-    for n in RESOLUTIONS:
-        line = f"n = {n} (D = {6 * n * n}), 32^3, with occlusion: numpy {seconds_per_step(n, 32):.3f} s/step"
-        if device is not None:
-            line += f", GPU ({device.device}) {seconds_per_step(n, 32, device):.3f} s/step"
-        print(line)
+    assert ordinates_seconds_per_step(2, 8, steps=1) > 0.0 and classic_seconds_per_step(8, steps=1) > 0.0

@@ -119,17 +119,21 @@ def table(rows: list[dict], run: dict) -> str:
              "reference; the rays transport's Final preset with the bounces in the row, and EEVEE's volume probe (which bakes "
              "several bounces and cannot bake one), all measured in the same run on "
              f"{run['machine']} ({run['seconds']} s in all). Bake seconds: the engine's stages (numpy/Embree), EEVEE: its "
-             "probe bake (a software GL here, shader compilation included).", "",
+             "probe bake (a software GL here, shader compilation included). The sealed room's exact answer is 0: its rows give "
+             "the mean irradiance baked inside.", "",
              "| scene | setting | bounces baked | against | bake s | rel. RMSE | noise out | bias | image error | no indirect |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if r["setting"] == "references":
             continue
-        sealed = r["scene"] == "sealed_room"
+        if r["mean_reference"] < 1e-6 * max(r["mean_estimate"], 1e-300) or r["mean_reference"] < 1e-6:
+            # No light in the reference (the sealed room: exact answer 0): the mean light baked in.
+            lines.append(f"| {r['scene']} | {r['setting']} | {r.get('bounces_baked', '')} | {r['versus']} | {r['seconds']:.1f} | "
+                         f"mean {r['mean_estimate']:.2g} W/m² (Cycles' noise: {r['mean_reference']:.2g}) | | | | |")
+            continue
         lines.append(f"| {r['scene']} | {r['setting']} | {r.get('bounces_baked', '')} | {r['versus']} | {r['seconds']:.1f} | "
-                     f"{_pct(r['rrmse']) if not sealed else 'n/a'} | {_pct(r['rrmse_noise_corrected']) if not sealed else 'n/a'} | "
-                     f"{_pct(r['bias'], True) if not sealed else 'n/a'} | {_pct(r['image_rrmse']) if not sealed else 'n/a'} | "
-                     f"{_pct(r['image_rrmse_no_indirect']) if not sealed else 'n/a'} |")
+                     f"{_pct(r['rrmse'])} | {_pct(r['rrmse_noise_corrected'])} | {_pct(r['bias'], True)} | {_pct(r['image_rrmse'])} | "
+                     f"{_pct(r['image_rrmse_no_indirect'])} |")
     lines += ["", "The references: mean indirect irradiance over the surface pixels (W/m²), and Cycles' render seconds "
               "(both seeds).", "", f"| scene | 1 bounce | {multi} | ratio | render s, 1 bounce | render s, {multi} |",
               "|---|---|---|---|---|---|"]
