@@ -70,10 +70,9 @@ def test_walls_on_face_planes_keep_almost_all_light_out():
     transmittance closes the faces they cover, so its inner faces stay nearly dark however thin
     the walls are. Not entirely: sub-triangles are binned whole by their centroid, so a face
     along a triangle's edges gets 0.9-1.05 of its cover (the tilted-plane test) and lets up to a
-    tenth through; measured 4.4% of the lit outside wall at most, where the classic kernel and
-    no occlusion let in the same order as outside. (Walls inside a cell are not sealed at all:
-    the half-cell offset lookup of a point near one reads the cell across it, the classic LPV's
-    leak; the rays transport's visibility lookup is what seals those.)"""
+    tenth through; measured 4.4% of the lit outside wall at most. (Walls that cut a cell are not
+    sealed: that cell holds the light of both sides; the rays transport's probes are what seal
+    those.)"""
     ground = quad((-20, -20, 0), (40, 0, 0), (0, 40, 0))
     tris = np.concatenate([ground, box((-1.0, -1.0, 0.0), (1.0, 1.0, 2.0))])
     from addon.engine import SceneData, Sun

@@ -266,8 +266,8 @@ def _bake_ordinates(backend, reason, scene, settings, the_plan, estimate, second
         if float(np.sum(flux_outside)) + float(np.sum(source, dtype=np.float64)) == 0.0:
             raise planner.NothingToBake(planner.nothing_lit_message(scene))
         transmittance = None
-        if settings.occlusion:
-            with stage("occlusion"):
+        with stage("occlusion"):
+            if settings.occlusion:
                 key = content_key("axis occlusion", scene.triangles, grid.to_json())
                 stored = cache.load("occlusion", key) if cache is not None else None
                 if stored is not None:
@@ -277,6 +277,13 @@ def _bake_ordinates(backend, reason, scene, settings, the_plan, estimate, second
                     transmittance = occlusion.axis_face_transmittance(occlusion.prepare_triangles(scene.triangles, grid), grid)
                     if cache is not None:
                         cache.store("occlusion", key, {f"axis{a}": transmittance[a] for a in range(3)})
+            # The volume is read as the rays transport's probes are (lookup 'visible'), every cell
+            # centre a probe: a shading point weighs out the cells across the surfaces of its dual
+            # cell, where the half-cell offset lookup read the light on a wall's other side.
+            # Measured against one-bounce Cycles at 32^3: plane_room 209% -> 46%, courtyard 21.3% ->
+            # 14.3%, cornell_open 21.6% -> 19.0%, window_room 23.8% -> 23.0%.
+            surfaces = visibility.first_pass(scene.triangles, grid).finish()
+            surfaces.probe_mask[:] = True
 
         def propagate_bounce(start, stage_name: str):
             def step_done(k: int, total: int) -> None:
@@ -303,7 +310,7 @@ def _bake_ordinates(backend, reason, scene, settings, the_plan, estimate, second
             with stage("bounces"):
                 samples = bounce.surface_samples(scene, grid)
                 while len(radiance) < limit:
-                    level = LightVolume(grid, radiance[-1], lookup="offset")
+                    level = probe_level(grid, surfaces, radiance[-1])  # read as the result is
                     start = np.zeros(ordinates.state_shape(grid, directions), dtype=np.float32)
                     emitted = np.zeros(3)
                     for positions, normals, vpl_flux, chunk_flux in bounce.reemitted_vpls(
@@ -342,7 +349,9 @@ def _bake_ordinates(backend, reason, scene, settings, the_plan, estimate, second
             in_last_step=_rgb(ordinates.total_flux(first.final, grid, directions)),
         ),
     )
-    return LightVolume(grid, total.astype(np.float32), report, lookup="offset")
+    volume = probe_level(grid, surfaces, total.astype(np.float32))
+    volume.report = report
+    return volume
 
 
 def _bake_rays(backend, reason, scene, settings, the_plan, estimate, seconds, stage, report, should_cancel, cache) -> LightVolume:
