@@ -19,7 +19,10 @@ DEFAULT_REEMISSION = "directional"
 # band 0+1 SH) or 'ordinates' (the same injection and propagation with the radiance kept in fixed
 # directions, which a step carries on unchanged: ordinates.py).
 TRANSPORTS = ("rays", "lpv", "ordinates")
-DEFAULT_ORDINATE_RESOLUTION = 4  # directions per cube-face edge: D = 6 n^2 = 96 (ordinates.py; docs/accuracy.md)
+# Directions per cube-face edge: D = 6 n^2 = 96, the knee of the measured curve (python -m
+# tools.accuracy.transports, docs/accuracy.md): 24 directions rise again at 64^3, 216 gain 0.1-1.2
+# points of the mean error for 1.3-2.1x the time and 1.2-1.8x the memory.
+DEFAULT_ORDINATE_RESOLUTION = 4
 DEFAULT_TRANSPORT = "lpv"  # the engine API default for now; the add-on bakes with "rays"
 
 Bounds = tuple[tuple[float, float, float], tuple[float, float, float]]

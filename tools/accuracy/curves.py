@@ -22,6 +22,7 @@ import matplotlib
 
 matplotlib.use("Agg")  # files only
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -85,6 +86,8 @@ def main(argv=None) -> int:
     right.set_ylabel("relative RMSE of the indirect light (%)")
     right.set_title(f"Against Cycles with {multi}", fontsize=10)
     right.set_yscale("log")
+    right.set_yticks([5, 10, 20, 40, 70], ["5", "10", "20", "40", "70"])
+    right.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     right.grid(True, which="both", alpha=0.3)
     right.legend(fontsize=8)
     fig.tight_layout()
