@@ -152,3 +152,21 @@ def test_error_falls_with_resolution_and_beats_the_classic_kernel_on_cornell_ope
     print(f"\nordinates {ordinates}, classic at 32^3 {classic:.3f}")
     assert ordinates[1] < ordinates[0]
     assert ordinates[1] < 0.6 * classic
+
+
+def test_a_moving_sun_reuses_the_surfaces_from_the_stage_cache(tmp_path):
+    """The lookup's surface pieces (the rays transport's stage 'surfaces') depend on the triangles
+    and the grid only: a second frame with another sun reads them from the cache, with the face
+    transmittance, and still reads every cell (its probe mask is all set)."""
+    from addon.engine import SceneData, Sun
+    from addon.engine.cache import StageCache
+
+    scene, bounds = random_scene(1)
+    cache = StageCache(tmp_path)
+    settings = Settings(resolution=10, bounds=bounds, backend="cpu", **ORDINATES)
+    first = bake(scene, settings, cache=cache)
+    assert "surfaces" not in first.stats["reused"]
+    moved = SceneData(scene.triangles, scene.albedo, Sun((0.3, -0.2, -1.0), (3.0, 3.0, 3.0)))
+    second = bake(moved, settings, cache=cache)
+    assert {"surfaces", "occlusion"} <= set(second.stats["reused"])
+    assert first.probe_mask.all() and second.probe_mask.all()

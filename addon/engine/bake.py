@@ -248,6 +248,27 @@ def _face_transmittance(backend, scene, grid, settings, stage, cache, reused: li
     return transmittance
 
 
+def _load_surfaces(cache, key: str, reused: list):
+    """The surfaces stage's result (visibility.SurfaceData) from the stage cache, or None."""
+    cached = cache.load("surfaces", key) if cache is not None else None
+    if cached is None:
+        return None
+    reused.append("surfaces")
+    return visibility.SurfaceData(cached["probe_mask"], cached["planes"], int(cached["dropped_planes"]), int(cached["samples"]),
+                                  cached.get("plane_visibility"), cached.get("anchors"))
+
+
+def _store_surfaces(cache, key: str, surfaces: visibility.SurfaceData) -> None:
+    if cache is None:
+        return
+    arrays = {"probe_mask": surfaces.probe_mask, "planes": surfaces.planes,
+              "dropped_planes": np.array(surfaces.dropped_planes), "samples": np.array(surfaces.samples)}
+    if surfaces.plane_visibility is not None:
+        arrays["plane_visibility"] = surfaces.plane_visibility
+        arrays["anchors"] = surfaces.anchors
+    cache.store("surfaces", key, arrays)
+
+
 def _bake_ordinates(backend, reason, scene, settings, the_plan, estimate, seconds, stage, cache) -> LightVolume:
     """Transport 'ordinates': shadow maps, their texels injected into fixed directions, the
     geometry volume, direction-preserving propagation (ordinates.py); further bounces re-emitted
@@ -281,9 +302,14 @@ def _bake_ordinates(backend, reason, scene, settings, the_plan, estimate, second
             # centre a probe: a shading point weighs out the cells across the surfaces of its dual
             # cell, where the half-cell offset lookup read the light on a wall's other side.
             # Measured against one-bounce Cycles at 32^3: plane_room 209% -> 46%, courtyard 21.3% ->
-            # 14.3%, cornell_open 21.6% -> 19.0%, window_room 23.8% -> 23.0%.
-            surfaces = visibility.first_pass(scene.triangles, grid).finish()
-            surfaces.probe_mask[:] = True
+            # 14.3%, cornell_open 21.6% -> 19.0%, window_room 23.8% -> 23.0%. The surfaces are the rays
+            # transport's (the same stage cache entry); only the probe mask differs.
+            surfaces_key = content_key("surfaces", scene.triangles, grid.to_json())
+            surfaces = _load_surfaces(cache, surfaces_key, reused)
+            if surfaces is None:
+                surfaces = visibility.first_pass(scene.triangles, grid).finish()
+                _store_surfaces(cache, surfaces_key, surfaces)
+            surfaces = dataclasses.replace(surfaces, probe_mask=np.ones(grid.shape_zyx, dtype=bool))
 
         def propagate_bounce(start, stage_name: str):
             def step_done(k: int, total: int) -> None:
@@ -363,12 +389,8 @@ def _bake_rays(backend, reason, scene, settings, the_plan, estimate, seconds, st
     surfaces = first_pass = None
     with stage("surfaces"):
         surfaces_key = content_key("surfaces", scene.triangles, grid.to_json())
-        cached = cache.load("surfaces", surfaces_key) if cache is not None else None
-        if cached is not None:
-            reused.append("surfaces")
-            surfaces = visibility.SurfaceData(cached["probe_mask"], cached["planes"], int(cached["dropped_planes"]), int(cached["samples"]),
-                                              cached.get("plane_visibility"), cached.get("anchors"))
-        else:
+        surfaces = _load_surfaces(cache, surfaces_key, reused)
+        if surfaces is None:
             first_pass = visibility.first_pass(scene.triangles, grid)
 
     def gathered(stage_name: str, previous=None, probe_mask=None):
@@ -391,13 +413,7 @@ def _bake_rays(backend, reason, scene, settings, the_plan, estimate, seconds, st
                 surfaces = rest.result()
         finally:
             helper.shutdown(wait=False)  # a failed or cancelled gather does not wait for the surfaces
-        if cache is not None:
-            arrays = {"probe_mask": surfaces.probe_mask, "planes": surfaces.planes,
-                      "dropped_planes": np.array(surfaces.dropped_planes), "samples": np.array(surfaces.samples)}
-            if surfaces.plane_visibility is not None:
-                arrays["plane_visibility"] = surfaces.plane_visibility
-                arrays["anchors"] = surfaces.anchors
-            cache.store("surfaces", surfaces_key, arrays)
+        _store_surfaces(cache, surfaces_key, surfaces)
     else:
         with stage("gather"):
             first = gathered("gather")

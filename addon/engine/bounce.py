@@ -23,6 +23,7 @@ from .inject import splat_vpls
 from .lookup import irradiance_cpu
 from .occlusion import clip_to_box, sample_count_bound, sub_triangle_barycentrics
 from .scene import SceneData
+from .surface_light import subdivisions
 
 # Samples per chunk of reinjection(): a chunk's 2 * 2^18 VPLs (both sides) make the lookup's (N, 12)
 # float64 interpolation arrays about 50 MB each, whatever the sample count; beside them the splat
@@ -75,7 +76,6 @@ def surface_samples(scene: SceneData, grid: Grid, spacing_cells: float = SAMPLE_
     not spend its samples outside."""
     if spacing_cells <= 0.0:
         raise ValueError("spacing_cells must be positive")
-    h = grid.cell_size
     lo, hi = np.asarray(grid.origin), np.asarray(grid.upper)
     tris = scene.triangles.astype(np.float64)
     source = np.flatnonzero(np.all(tris.max(axis=1) >= lo, axis=1) & np.all(tris.min(axis=1) <= hi, axis=1))
@@ -91,8 +91,7 @@ def surface_samples(scene: SceneData, grid: Grid, spacing_cells: float = SAMPLE_
     double_area = np.linalg.norm(cross, axis=1)
     keep = double_area > 0.0
     tris, cross, double_area, source = tris[keep], cross[keep], double_area[keep], source[keep]
-    edges = np.stack([tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 1], tris[:, 0] - tris[:, 2]], axis=1)
-    m = np.maximum(1, np.ceil(np.linalg.norm(edges, axis=2).max(axis=1) / (spacing_cells * h))).astype(np.int64)
+    m = subdivisions(tris, grid, spacing_cells)
     counts = m * m
     tri = np.repeat(np.arange(len(tris)), counts)
     q = np.arange(len(tri)) - np.repeat(np.cumsum(counts) - counts, counts)  # sub-triangle within its triangle

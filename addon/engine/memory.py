@@ -108,13 +108,15 @@ def _rays_estimate(grid: Grid, settings, scene, backend: str) -> dict:
 
 def _ordinates_estimate(grid: Grid, settings, scene, backend: str) -> dict:
     """Transport 'ordinates': the shadow maps and the geometry volume as the 'lpv' transport's,
-    the injection and propagation ordinates.memory_bytes states, further bounces the samples and
+    the injection and propagation ordinates.memory_bytes states, the surfaces' pieces the lookup
+    reads (visibility.py, held from the occlusion stage on), further bounces the samples and
     lookups of bounce.py beside one more source state."""
     shadow_maps = rsm.memory_bytes(grid, settings, scene, backend)
     geometry = occlusion.memory_bytes(grid, settings, scene, backend)
     transport = ordinates.memory_bytes(grid, 6 * settings.ordinate_resolution**2, backend, bool(settings.occlusion))
     bounces = bounce.memory_bytes(grid, settings, scene, backend)
-    out = {**shadow_maps, **geometry, **transport, **bounces}
+    surfaces = visibility.memory_bytes(grid, settings, scene, backend)  # the lookup's pieces
+    out = {**shadow_maps, **geometry, **transport, **bounces, **surfaces}
     rsm_stage = sum(shadow_maps.values())
     # Injection reads the shadow maps back to the host (float32 position, normal, flux and the
     # covered mask: 37 B per texel) and gathers the lit texels' VPLs from them (inject.rsm_vpls:
@@ -122,9 +124,10 @@ def _ordinates_estimate(grid: Grid, settings, scene, backend: str) -> dict:
     # sums are built.
     out["vpl_arrays"] = 77 * len(scene.suns) * int(settings.rsm_size) ** 2
     inject_stage = rsm_stage + out["vpl_arrays"] + transport["source"] + transport["inject_temporaries"]
-    geometry_stage = transport["source"] + sum(geometry.values())
+    # The occlusion stage builds the face transmittance, then the surfaces' pieces, beside the source.
+    geometry_stage = transport["source"] + sum(geometry.values()) + sum(surfaces.values())
     propagate_keys = ("state", "next_state", "accumulated", "source", "transmittance", "step_temporaries", "report", "readback")
-    propagate_stage = sum(transport.get(k, 0) for k in propagate_keys)
+    propagate_stage = sum(transport.get(k, 0) for k in propagate_keys) + surfaces["surface_data"]
     # A further bounce: the bounces' SH9 sum (float64, 216 B per cell) and the previous one's
     # (float32, 108 B) stay while the next source is injected and propagated like the first.
     bounce_stage = propagate_stage + sum(bounces.values()) + transport["inject_temporaries"] + 324 * grid.cell_count if bounces else 0

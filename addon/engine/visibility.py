@@ -406,9 +406,10 @@ def probe_mask(grid: Grid, occupied: np.ndarray) -> np.ndarray:
 
 
 def memory_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> dict[str, int]:
-    """Bytes analyse() allocates (memory.py sums the stages), transport 'rays' only. T triangles,
-    C cells, D dual cells, S surface samples (occlusion.sample_count_bound at SAMPLE_EDGE)."""
-    if getattr(settings, "transport", "lpv") != "rays":
+    """Bytes analyse() allocates (memory.py sums the stages), transports 'rays' and 'ordinates'
+    (whose lookup reads the same pieces). T triangles, C cells, D dual cells, S surface samples
+    (occlusion.sample_count_bound at SAMPLE_EDGE)."""
+    if getattr(settings, "transport", "lpv") not in ("rays", "ordinates"):
         return {}
     T = int(len(scene.triangles))
     C = grid.cell_count
