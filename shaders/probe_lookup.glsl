@@ -90,8 +90,9 @@ vec3 lookup_offset(lvec3 p, lvec3 n) {
 #ifdef LOOKUP_VISIBLE
 // probe_irradiance_cpu: the 8 probes of the dual cell, trilinear weights times the visibility
 // weights (probe mask, back-face ramp, the dual cell's plane tests or, on a plane's surface piece
-// with LOOKUP_PLANE_VISIBILITY, its traced fractions), normalised by the larger of their sum and
-// FALLBACK of the traced probes' trilinear weight (lookup.py's comment block gives the formula).
+// with LOOKUP_PLANE_VISIBILITY, its traced fractions); where the visible probes hold less than
+// FALLBACK of the traced probes' trilinear weight, a point on a piece fades to 0 and a point on no
+// piece blends in the probes in front of it (lookup.py's comment block gives the formula).
 vec3 lookup_visible(lvec3 p, lvec3 n) {
     ivec3 dims = lookup_dims;
     lreal h = lookup_cell;
@@ -147,9 +148,15 @@ vec3 lookup_visible(lvec3 p, lvec3 n) {
     int cells = dims.x * dims.y * dims.z;
     float b[9];
     lookup_irradiance_basis(vec3(n), b);
-    vec3 total = vec3(0.0);
+    // Two passes over the corners: the visible and traced weights first (alpha, kappa), then the
+    // blend with weights w_i m_i (v'_i + kappa b_i).
+    lreal seen_weight[8], back_weight[8];
+    int cell_of[8];
     lreal visible = 0.0, traced = 0.0;
     for (int corner = 0; corner < 8; ++corner) {
+        seen_weight[corner] = 0.0;
+        back_weight[corner] = 0.0;
+        cell_of[corner] = 0;
         ivec3 pick = ivec3(corner & 1, (corner >> 1) & 1, (corner >> 2) & 1);
         ivec3 ci = min(i0 + pick, dims - 1);
         int cell = ci.x + dims.x * (ci.y + dims.y * ci.z);
@@ -173,13 +180,26 @@ vec3 lookup_visible(lvec3 p, lvec3 n) {
         tests = on_share * piece + (1.0 - on_share) * tests;
 #endif
 #endif
-        lreal ui = wm * v * tests;
-        if (ui != 0.0) total += float(ui) * lookup_cell_irradiance(cell, cells, b);
-        visible += ui;
+        seen_weight[corner] = wm * v * tests;
+        back_weight[corner] = wm * v;
+        cell_of[corner] = cell;
+        visible += seen_weight[corner];
         traced += wm;
     }
-    lreal weight = max(visible, lookup_fallback * traced);
-    vec3 e = (weight > 0.0) ? total / float(weight) : vec3(0.0);
+    lreal alpha = (traced > 0.0) ? min(visible / (lookup_fallback * traced), lreal(1.0)) : lreal(0.0);
+#if LOOKUP_PLANES > 0 && defined(LOOKUP_PLANE_VISIBILITY)
+    lreal kappa = (1.0 - alpha) * (1.0 - on_share);
+#else
+    lreal kappa = 1.0 - alpha;
+#endif
+    vec3 total = vec3(0.0);
+    lreal weight = 0.0;
+    for (int corner = 0; corner < 8; ++corner) {
+        lreal ui = seen_weight[corner] + kappa * back_weight[corner];
+        if (ui != 0.0) total += float(ui) * lookup_cell_irradiance(cell_of[corner], cells, b);
+        weight += ui;
+    }
+    vec3 e = (weight > 0.0) ? total * float((alpha + kappa) / weight) : vec3(0.0);
     return max(e, vec3(0.0));
 }
 #endif

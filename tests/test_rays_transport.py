@@ -79,6 +79,54 @@ def test_infinite_floor_does_not_light_itself_and_lights_a_wall_by_half(resoluti
     np.testing.assert_allclose(side, ALBEDO * SUN / 2, rtol=0.05)
 
 
+
+def prism(centre, radius: float, height: float, sides: int) -> np.ndarray:
+    """A closed vertical prism of `sides` faces round (x, y) = centre, z in [0, height]."""
+    angles = np.linspace(0.0, 2 * math.pi, sides + 1)
+    ring = np.column_stack([centre[0] + radius * np.cos(angles), centre[1] + radius * np.sin(angles)])
+    tris = []
+    for (x0, y0), (x1, y1) in zip(ring[:-1], ring[1:]):
+        tris += [[(x0, y0, 0), (x1, y1, 0), (x1, y1, height)], [(x0, y0, 0), (x1, y1, height), (x0, y0, height)]]
+        tris.append([(centre[0], centre[1], height), (x0, y0, height), (x1, y1, height)])
+    return np.asarray(tris, dtype=np.float32)
+
+
+def column_on_the_floor(resolution: int):
+    """The column test's bake, and points on the column's side with their normals."""
+    bounds = ((-2.0, -2.0, 0.0), (2.0, 2.0, 2.0))
+    h = 4.0 / resolution
+    radius = 0.3 * h
+    tris = np.concatenate([infinite_floor().triangles, prism((0.03 * h, -0.02 * h), radius, 1.5, 24)])
+    scene = SceneData(tris, np.full((len(tris), 3), ALBEDO, np.float32), ZENITH)
+    vol = bake(scene, Settings(transport="rays", resolution=resolution, bounds=bounds, rays=512, backend="cpu"))
+    rng = np.random.default_rng(resolution)
+    angle = rng.uniform(0.0, 2 * math.pi, 60)
+    normals = np.column_stack([np.cos(angle), np.sin(angle), np.zeros(60)])
+    # On the side, a little outside the faces (the circle's chords lie inside it), from a cell
+    # above the floor (nearer, the floor's corner with the column is a concave contact) to 1.3 m.
+    points = np.column_stack([0.03 * h + radius * normals[:, 0], -0.02 * h + radius * normals[:, 1], rng.uniform(h, 1.3, 60)])
+    return vol, points, normals
+
+
+@pytest.mark.parametrize("resolution", [16, 32])
+def test_a_column_thinner_than_a_cell_reads_the_floor_on_every_side(resolution):
+    """A round column 0.6 cells across standing on the infinite sunlit floor under a zenith sun:
+    its side is convex, so every point on it sees the floor's half-plane, rho S / 2 (its footprint,
+    the one shadow, lies behind the tangent plane). Its 24 faces are more planes than a dual cell
+    keeps pieces of, and the tangent planes of the faces beside a point's own drop every probe
+    round it; the lookup then reads the probes in front of the point (lookup.py). Before it did,
+    these points read 0."""
+    vol, points, normals = column_on_the_floor(resolution)
+    side = vol.irradiance(points, normals)[:, 0]
+    np.testing.assert_allclose(np.median(side), ALBEDO * SUN / 2, rtol=0.05)
+    assert side.min() >= 0.7 * ALBEDO * SUN / 2, side.min() / (ALBEDO * SUN / 2)
+
+
+def test_the_gpu_lookup_reads_the_column_as_the_cpu_does(gpu):
+    """The fallback to the probes in front (lookup.py) in probe_lookup.glsl: the same light."""
+    vol, points, normals = column_on_the_floor(16)
+    np.testing.assert_allclose(vol.irradiance(points, normals, backend="gpu"), vol.irradiance(points, normals), rtol=1e-3, atol=1e-5)
+
 def floor_and_wall(resolution: int):
     """A 4 x 4 m floor (y in [0, 4]) lit from the zenith and an unlit 2 m wall along its y = 0 edge,
     facing +y: the wall receives the floor's light only."""

@@ -10,8 +10,10 @@ that level's lookup (the engine's lookup.py defines both):
     back-face ramp b_i and the tests against the dual cell's K planes (read once, at the dual
     cell, from the planes image), blended, for a point on one of the dual cell's surface pieces,
     with the piece's traced visibility of each corner (_piece_visibility: the pieces' anchors and
-    visibility pages), E = sum_i u_i E_i / max(sum_i u_i, FALLBACK sum_i w_i m_i)
-    (_visibility_factors, _weight_tree).
+    visibility pages); where the visible probes hold less than FALLBACK of the traced ones'
+    trilinear weight, a point on a piece fades to 0 and a point on no piece blends in the probes in
+    front of it (u_i + kappa w_i m_i b_i, lookup.py's comment block; _visibility_factors,
+    _weight_tree).
 Every corner's probe is read from 'Closest' texels: its tile texel is computed once per z slice
 (_slice_uv), and each page's, corner's and slice's texel is that UV plus a constant offset (a
 Mapping node: _offset_uv). The coefficients are blended over the corners first (E is linear in

@@ -401,7 +401,7 @@ def _piece_visibility(build: NodeBuilder, tag: str, shared: Shared, count: int, 
     return share, values
 
 
-def _visibility_factors(build: NodeBuilder, tag: str, source: GroupLevel, shared: Shared, textures: dict, offset, offset_xyz) -> dict:
+def _visibility_factors(build: NodeBuilder, tag: str, source: GroupLevel, shared: Shared, textures: dict, offset, offset_xyz) -> tuple:
     """Per corner (_corners), the visibility of its probe over FALLBACK: v'_i / FALLBACK (lookup.py;
     the scale makes the weights' sum comparable with the traced probes' weight directly,
     _visible_level), from `textures` (_plane_textures) and `offset` = x - the dual cell's centre
@@ -418,7 +418,10 @@ def _visibility_factors(build: NodeBuilder, tag: str, source: GroupLevel, shared
     neighbour's V; one Map Range per corner and group does the ramps of its planes (to_min 1 - a_j
     and from_max sgn(s_j) TOL h from two Map Ranges of s_j(x)). The back-face row is done with
     floats, its ramp's to range [0, 1 / FALLBACK]. With pieces, the planes' product is blended
-    with the pieces' traced visibility (_piece_visibility) before the back-face factor."""
+    with the pieces' traced visibility (_piece_visibility) before the back-face factor.
+
+    Returns (v'_i / FALLBACK by corner, b_i / FALLBACK by corner, o: the share of x on pieces, None
+    for a level without them): lookup.py's fallback blends in b_i where x is on no piece."""
     grid = source.grid
     h = grid.cell_size
     tol = lookup.TOLERANCE * h
@@ -449,7 +452,7 @@ def _visibility_factors(build: NodeBuilder, tag: str, source: GroupLevel, shared
 
     # Corner by corner (the nodes of one corner together, so that few values are alive at a time):
     # V from the corner with its first set axis cleared, each group's ramps, their product.
-    out = {}
+    out, backs = {}, {}
     for corner in _corners(grid):
         label = "".join(map(str, corner))
         if corner != (0, 0, 0):
@@ -460,7 +463,7 @@ def _visibility_factors(build: NodeBuilder, tag: str, source: GroupLevel, shared
                                for group, before in zip(groups, sides_before)])
         back_value, sides = starts[corner]
         name = f"{tag}Visibility {label}"
-        value = build.map_range(back_value, 0.0, tol, 0.0, 1.0 / lookup.FALLBACK, f"{name} Back Face", False)
+        value = backs[corner] = build.map_range(back_value, 0.0, tol, 0.0, 1.0 / lookup.FALLBACK, f"{name} Back Face", False)
         if groups:
             tests = [build.map_range(side, (0.0, 0.0, 0.0), from_max, one_minus_a, (1.0,) * 3, f"{group.name} Corner {label} Tests", True)
                      for group, side, (one_minus_a, from_max) in zip(groups, sides, ramps)]
@@ -471,7 +474,7 @@ def _visibility_factors(build: NodeBuilder, tag: str, source: GroupLevel, shared
                 planes = build.mix("FLOAT", share, planes, traced[c], f"{name} Pieces Or Planes")
             value = build.math("MULTIPLY", value, planes, label=f"{name} Times")
         out[corner] = value
-    return out
+    return out, backs, (pieces[0] if pieces is not None else None)
 
 
 def _weight_tree(build: NodeBuilder, tag: str, grid: Grid, weights: dict, fraction) -> tuple[dict, object]:
@@ -510,27 +513,41 @@ def _visible_level(build: NodeBuilder, tag: str, source: GroupLevel, shared: Sha
     if planes:  # each component as a vector (x, x, x): a float into a vector socket is a conversion node for Cycles
         offset_xyz = [part.combine(c, c, c, f"{tag}From Dual Centre {'XYZ'[axis]}")
                       for axis, c in enumerate(part.separate(offset, f"{tag}From Dual Centre XYZ")[:3])]
-    factors = _visibility_factors(part, tag, source, shared, planes, offset, offset_xyz)
-    names = {corner: "Corner " + "".join(map(str, corner)) for corner in factors}
-    outputs = part.finish({names[corner]: value for corner, value in factors.items()})
-    visibility = {corner: outputs[names[corner]] for corner in factors}
+    factors, backs, on_share = _visibility_factors(part, tag, source, shared, planes, offset, offset_xyz)
+    names = {corner: "".join(map(str, corner)) for corner in factors}
+    extra = {"Pieces Share": on_share} if on_share is not None else {}
+    outputs = part.finish({**{f"Corner {names[c]}": value for c, value in factors.items()},
+                           **{f"Back {names[c]}": value for c, value in backs.items()}, **extra})
     first = reader.page(0)  # page 0's alpha is the probe mask; read after the visibility, which needs many values at once
     masks = {corner: first[corner].outputs["Alpha"] for corner in first}
-    weights = {corner: build.math("MULTIPLY", masks[corner], visibility[corner], label=f"{tag}Masked {''.join(map(str, corner))}")
-               for corner in first}
-    factors, visible = _weight_tree(build, tag, grid, weights, fraction)
+    seen = {c: build.math("MULTIPLY", masks[c], outputs[f"Corner {names[c]}"], label=f"{tag}Masked {names[c]}") for c in first}
+
+    def trilinear(values: dict, name: str):
+        return _merge(grid, values, lambda axis, key, a, b: build.mix(
+            "FLOAT", fraction[axis], a, b, f"{tag}{name} {'XYZ'[axis]} {''.join(map(str, key))}"))
+
+    # lookup.py: alpha = min(1, V / (FALLBACK W)) (the weights carry 1 / FALLBACK already; a zero W
+    # gives 0, Blender's safe division, as the engine's alpha), kappa = (1 - alpha) (1 - o),
+    # u_i = w_i m_i (v'_i + kappa b_i), E = (alpha + kappa) sum_i u_i E_i / sum_i u_i.
+    traced = trilinear(masks, "Traced")
+    alpha = build.math("DIVIDE", trilinear(seen, "Visible"), traced, label=f"{tag}Visible Share", clamp=True)
+    kappa = build.math("SUBTRACT", 1.0, alpha, label=f"{tag}Fallback")
+    if on_share is not None:
+        off_pieces = build.math("SUBTRACT", 1.0, outputs["Pieces Share"], label=f"{tag}Off Pieces")
+        kappa = build.math("MULTIPLY", kappa, off_pieces, label=f"{tag}Fallback Off Pieces")
+    weights = {c: build.math("MULTIPLY_ADD", build.math("MULTIPLY", masks[c], outputs[f"Back {names[c]}"], label=f"{tag}Masked Back {names[c]}"),
+                             kappa, seen[c], label=f"{tag}Corner Weight {names[c]}") for c in first}
+    factors, total = _weight_tree(build, tag, grid, weights, fraction)
     # The other pages are read after the weights: each reads its texels through UVs that depend on
     # them (+ 1e-30 times the weights' sum, nothing in float32). Without that Cycles compiled every
     # page's texels before the weights (they need no later value) and held them on its stack.
-    reader.after(visible)
+    reader.after(total)
     irradiance = _irradiance(build, tag, shared, source, reader, factors, first)
-    # E = sum_i u_i E_i / max(sum_i u_i, FALLBACK sum_i w_i m_i): the blend (sum_i u_i E_i / sum_i u_i)
-    # times min(1, sum_i u_i / (FALLBACK sum_i w_i m_i)); the weights carry 1 / FALLBACK already,
-    # and a zero sum gives 0 (a safe division), as the engine's E is where nothing counts.
-    traced = _merge(grid, masks, lambda axis, key, a, b: build.mix(
-        "FLOAT", fraction[axis], a, b, f"{tag}Traced {'XYZ'[axis]} {''.join(map(str, key))}"))
-    share = build.math("DIVIDE", visible, traced, label=f"{tag}Visible Share", clamp=True)
-    irradiance = build.scale(irradiance, share, f"{tag}Times Visible Share")
+    # (alpha + kappa), and 0 where no weight counts at all (the blend then gives a corner's probe;
+    # the engine gives 0).
+    anything = build.math("GREATER_THAN", total, 0.0, label=f"{tag}Any Weight")
+    scale = build.math("MULTIPLY", build.math("ADD", alpha, kappa, label=f"{tag}Visible Or Fallback"), anything, label=f"{tag}Light Share")
+    irradiance = build.scale(irradiance, scale, f"{tag}Times Visible Share")
     return build.vector_math("MAXIMUM", irradiance, (0.0, 0.0, 0.0), label=f"{tag}Clamp")
 
 

@@ -147,12 +147,24 @@ def irradiance_gpu(gpu, volume_buffer, grid: Grid, points, normals) -> np.ndarra
 # a wall near the wall's, and a floor inside a room is coplanar with the ground outside it, but the
 # wall's piece, or the ground's, sees the wall's other side), o = min(1, sum_j o_j),
 #   v'_i = b_i (o sum_j o_j V_ji / sum_j o_j + (1 - o) prod_j p_ij).
-# E(x, n) = sum_i u_i E_i(n) / max(sum_i u_i, FALLBACK sum_i w_i m_i) with u_i = w_i m_i v'_i,
-# v'_i = b_i prod_j p_ij: only visible probes count (a hidden probe adds nothing, not even a little:
-# through a wall a little is a leak); where the visible ones hold less than FALLBACK of the traced
-# probes' trilinear weight (a point in a gap narrower than a cell, such as behind a cabinet 2 cm
-# from its wall, where every probe lies through a surface) E fades to 0 with their weight: such a
-# point is shut off from the light, and the fade keeps E continuous.
+# Only visible probes count (a hidden probe adds nothing, not even a little: through a wall a
+# little is a leak). With V = sum_i w_i m_i v'_i (the visible weight), W = sum_i w_i m_i (the
+# traced probes') and alpha = min(1, V / (FALLBACK W)):
+#   E(x, n) = (alpha + kappa) sum_i u_i E_i(n) / sum_i u_i,  u_i = w_i m_i (v'_i + kappa b_i),
+#   kappa = (1 - alpha) (1 - o).
+# Where the visible probes hold at least FALLBACK of the traced weight (alpha = 1) only they count.
+# Where they hold less, two cases differ by what says the probes are hidden:
+# - x on a surface piece (o = 1): the piece's traced segments. Then x is shut off from the light
+#   (a gap narrower than a cell, such as behind a cabinet 2 cm from its wall, where every probe
+#   lies through a surface) and E fades to 0 with the visible weight (kappa = 0), which keeps it
+#   continuous.
+# - x on no piece (o = 0): only the plane tests, which stand for whole planes and so also drop the
+#   probes past every convex edge. On a detail narrower than a cell with more faces than a dual
+#   cell keeps pieces (a column's shaft, a baluster, a plinth beside a slab) they drop all 8; such
+#   a point is in the open, so it reads the probes in front of its own surface (b_i alone), blended
+#   in as the visible weight falls (kappa -> 1). Measured on the atrium at Final (one bounce, 2.3%
+#   of its pixels read 0 where Cycles has 0.5-21x the mean indirect light): relative RMSE 39.0% ->
+#   29.6%, bias -7.7% -> -0.4%; no other sample scene changed by 0.05%.
 # TOLERANCE is in cells: planes stand for curved surfaces to within it (a radius of 5 cells bends
 # away from its tangent plane by 0.01 cell across half a cell), and float32 positions hold it.
 TOLERANCE = 0.05
@@ -206,21 +218,23 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
         w = np.prod(np.where(pick, f, 1.0 - f), axis=1)
         c = np.asarray(grid.origin) + (c_index + 0.5) * h
         flat = c_index[:, 0] + nx * (c_index[:, 1] + ny * c_index[:, 2])
-        v = np.clip(np.einsum("ij,ij->i", c - p, n) / tolerance, 0.0, 1.0)
+        v = np.clip(np.einsum("ij,ij->i", c - p, n) / tolerance, 0.0, 1.0)  # b_i
         side_c = np.einsum("kjn,nj->kn", plane[:, :3], c - centre) + plane[:, 3]
         tests = np.prod(1.0 - a * (1.0 - np.clip(sign_x * side_c / tolerance, 0.0, 1.0)), axis=0)
         if plane_visibility is not None:
             tests = on_share * piece[corner] + (1.0 - on_share) * tests
-        v = v * tests
-        corners.append((w * flat_mask[flat], v, flat))
+        corners.append((w * flat_mask[flat], v, v * tests, flat))
+    visible = sum(wm * seen for wm, _, seen, _ in corners)
+    traced = sum(wm for wm, _, _, _ in corners)
+    alpha = np.minimum(np.divide(visible, FALLBACK * traced, out=np.zeros_like(visible), where=traced > 0.0), 1.0)
+    kappa = (1.0 - alpha) * (1.0 - on_share if plane_visibility is not None else 1.0)
     total = np.zeros((len(p), 3))
-    visible = np.zeros(len(p))
-    for wm, v, flat in corners:
-        u_i = wm * v
+    weight = np.zeros(len(p))
+    for wm, back, seen, flat in corners:
+        u_i = wm * (seen + kappa * back)
         total += u_i[:, None] * np.einsum("cjn,nj->nc", flat_sh[:, :, flat], basis)
-        visible += u_i
-    weight = np.maximum(visible, FALLBACK * sum(wm for wm, _, _ in corners))
-    e = np.divide(total, weight[:, None], out=np.zeros_like(total), where=weight[:, None] > 0.0)
+        weight += u_i
+    e = np.divide(total * (alpha + kappa)[:, None], weight[:, None], out=np.zeros_like(total), where=weight[:, None] > 0.0)
     e[~np.any(n != 0.0, axis=1)] = 0.0
     return np.maximum(e, 0.0).astype(np.float32)
 

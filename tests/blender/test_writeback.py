@@ -78,6 +78,11 @@ def visibility_triangles() -> np.ndarray:
         triangles += _quad_triangles([(x, y, _plane_height(plane, x, y)) for x, y in ((x0, y0), (x1, y0), (x1, y1), (x0, y1))])
     triangles += _quad_triangles([(-0.83, -1.2, -0.4), (-0.83, 1.2, -0.4), (-0.83, 1.2, 1.6), (-0.83, -1.2, 1.6)])
     triangles += _quad_triangles([(-0.05, -1.2, -0.4), (0.45, 1.2, -0.4), (0.45, 1.2, 1.6), (-0.05, -1.2, 1.6)])
+    # Two walls 0.8 cells apart across the first plane, between two probe rows (y = 0.325 and
+    # 0.575): on the strip between them the planes drop every probe, and a point on no piece
+    # falls back to the probes in front of it (lookup.py).
+    for y in (0.35, 0.55):
+        triangles += _quad_triangles([(-1.3, y, -0.4), (-0.4, y, -0.4), (-0.4, y, 1.6), (-1.3, y, 1.6)])
     return np.array(triangles, dtype=np.float64)
 
 
@@ -97,7 +102,12 @@ def visible_volume(grid: Grid = GRID, seed: int = 0, scale: float = 1.0) -> Ligh
                        plane_visibility=surfaces.plane_visibility, anchors=surfaces.anchors)
 
 
-VOLUME_KINDS = {"offset": smooth_volume, "visible": visible_volume}
+def planes_volume(grid: Grid = GRID, seed: int = 0, scale: float = 1.0) -> LightVolume:
+    """visible_volume without its pieces: the planes' tests alone, as a bake without Embree."""
+    return dataclasses.replace(visible_volume(grid, seed, scale), plane_visibility=None, anchors=None)
+
+
+VOLUME_KINDS = {"offset": smooth_volume, "visible": visible_volume, "planes": planes_volume}
 
 
 # The finest level of the cascaded test volumes: small enough that the camera's shading points
@@ -358,6 +368,12 @@ def _max_relative_error(rendered: np.ndarray, expected: np.ndarray) -> float:
 # sample at the pixel centre; EEVEE averages 16 over the filter, up to half its width from the
 # centre: 0.375 mm here.
 FOOTPRINTS = {"CYCLES": 0.0, EEVEE: 0.005 * CAMERA_WIDTH / RESOLUTION}
+# Both renderers' shading positions are float32, from a camera 10 m away: off the plane by up to
+# about 10 m x 6e-8 (float32's epsilon) along the view, the normal here. The 'visible' lookup's
+# fallback weight (1 - o) (lookup.py) ramps over a millimetre of the distance from a piece's plane
+# where a point on no piece borders one: there a 1e-7 m step moved the engine's light from 8e-6 to
+# 3e-4 of its mean.
+DEPTH = 1e-6
 
 
 def _footprint_errors(light, rendered: np.ndarray, points: np.ndarray, normals: np.ndarray, footprint: float) -> np.ndarray:
@@ -365,10 +381,12 @@ def _footprint_errors(light, rendered: np.ndarray, points: np.ndarray, normals: 
     normals)`) over the footprint the render averages: the centre and 24 points on the surface
     within `footprint` of it. Where the field is smooth the range is the centre's value to 1e-3;
     where a 'visible' lookup switches surface pieces (an anchors' boundary) it spans both sides,
-    and a render that averages its samples over the footprint (EEVEE) lies between them."""
+    and a render that averages its samples over the footprint (EEVEE) lies between them. Each
+    point is also moved up to DEPTH along its normal."""
     unit = normals / np.linalg.norm(normals, axis=1, keepdims=True)
     offsets = np.random.default_rng(7).uniform(-footprint, footprint, size=(24, len(points), 3))
     offsets -= np.sum(offsets * unit, axis=2, keepdims=True) * unit  # along the surface, not off it
+    offsets += np.random.default_rng(8).uniform(-DEPTH, DEPTH, size=(24, len(points), 1)) * unit  # and the depth's float32 error
     centre = light(points, normals).astype(np.float64)
     around = np.stack([centre] + [light(points + o, normals) for o in offsets])
     outside = np.maximum(around.min(axis=0) - rendered, rendered - around.max(axis=0)).clip(min=0.0)
@@ -376,11 +394,13 @@ def _footprint_errors(light, rendered: np.ndarray, points: np.ndarray, normals: 
 
 
 @pytest.mark.parametrize("engine", ["CYCLES", EEVEE])
-@pytest.mark.parametrize("kind", ["offset", "visible"])
+@pytest.mark.parametrize("kind", ["offset", "visible", "planes"])
 def test_node_group_irradiance_matches_engine(scene, tmp_path, engine, kind):
     """The node group computes lookup.volume_irradiance_cpu: the 'offset' lookup of an 'lpv'
     volume and the 'visible' lookup (mask, back-face ramp, the dual cells' planes) of a 'rays'
-    one, within 2% at every pixel (of the engine's light over its footprint)."""
+    one, with its pieces and without ('planes': where the planes drop every probe of a point on no
+    piece it reads those in front of it), within 2% at every pixel (of the engine's light over
+    its footprint)."""
     volume = VOLUME_KINDS[kind](scale=0.8)
     scene.lpv.intensity = 1.25
     writeback.write_back(scene, volume, 1, [])
