@@ -123,7 +123,8 @@ def _frame_options(command: argparse.ArgumentParser) -> None:
     settings.add_argument("--cascades", type=_int_or_auto, metavar="N|auto")
     settings.add_argument("--backend", choices=BACKENDS)
     settings.add_argument("--reemission", choices=REEMISSION_MODES)
-    settings.add_argument("--transport", choices=TRANSPORTS)
+    settings.add_argument("--transport", choices=("auto",) + TRANSPORTS,
+                          help="auto: rays wherever a ray tracer runs, else ordinates")
     settings.add_argument("--rays", type=_int_or_auto, metavar="N|auto", help="rays per probe (transport rays)")
     settings.add_argument("--probe-budget", dest="probe_budget", type=int,
                           help="about this many probes on the surfaces sets the cell size (transport rays)")

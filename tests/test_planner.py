@@ -72,7 +72,8 @@ def planned(**overrides) -> Settings:
 
 
 def rays_planned(**overrides) -> Settings:
-    return Settings(**{**PLANNED, "backend": "cpu", **overrides})
+    """The planner's settings with the transport it picks where Embree runs."""
+    return Settings(**{**PLANNED, "transport": "rays", "backend": "cpu", **overrides})
 
 
 # --- bounds --------------------------------------------------------------------------------------
@@ -298,3 +299,50 @@ def test_the_rays_grid_keeps_every_axis_aligned_surface_off_the_probe_planes():
             for c in coordinates:
                 phase = ((c - grid.origin[axis]) / grid.cell_size - 0.5) % 1.0
                 assert min(phase, 1.0 - phase) >= probe_layout.PROBE_CLEARANCE - 1e-6, (budget, axis, c, grid)
+
+
+# --- transport -----------------------------------------------------------------------------------
+
+
+def test_transport_auto_is_rays_where_embree_runs_and_the_plan_says_why_first():
+    pytest.importorskip("embreex")
+    vol = bake(ground_and_box(6.0), Settings(**{**PLANNED, "probe_budget": 500, "rays": 16, "bounces": 1, "backend": "cpu"}))
+    assert vol.stats["transport"] == "rays"
+    first = vol.stats["plan"][0]
+    assert first["decision"] == "transport" and first["value"] == "rays" and first["automatic"] and "Embree" in first["reason"]
+    set_by_hand = bake(ground_and_box(6.0), planned(resolution=8, iterations=4, bounces=1))
+    assert decision(set_by_hand.stats, "transport") == {"decision": "transport", "value": "lpv", "reason": "set in the settings",
+                                                        "automatic": False}
+
+
+def test_transport_auto_without_a_ray_tracer_is_ordinates_with_both_reasons(monkeypatch):
+    from addon.engine import backends
+
+    monkeypatch.setattr(backends, "rays_available", lambda: (False, "no embreex wheel for this platform"))
+    monkeypatch.setattr(backends, "get_gpu", lambda: (None, "no OpenGL 4.3 context"))
+    transport, why = backends.transport_decision("auto", "auto")
+    assert transport == "ordinates" and "no embreex wheel" in why and "no OpenGL 4.3 context" in why
+    assert backends.transport_decision("auto", "cpu")[0] == "ordinates"  # the CPU asked for: the GPU is not looked at
+
+    class Gpu:
+        def describe(self):
+            return "a test GPU"
+
+    monkeypatch.setattr(backends, "get_gpu", lambda: (Gpu(), ""))
+    transport, why = backends.transport_decision("auto", "auto")
+    assert transport == "rays" and "a test GPU" in why
+    assert backends.transport_decision("ordinates", "auto") == ("ordinates", "set in the settings")
+
+
+def test_planning_needs_the_transport_decided_and_a_sequence_plans_for_the_decided_one():
+    pytest.importorskip("embreex")
+    from addon.engine import sequence
+
+    scene = ground_and_box(6.0)
+    auto = Settings(**{**PLANNED, "backend": "cpu"})
+    with pytest.raises(ValueError, match="decided before planning"):
+        planner.plan(scene, auto)
+    region = sequence.frame_region(scene, auto)
+    by_auto = sequence.plan_sequence({1: region}, [1], auto, scene, "cpu")
+    by_rays = sequence.plan_sequence({1: region}, [1], rays_planned(), scene, "cpu")
+    assert by_auto.levels == by_rays.levels and by_auto.sizing["transport"] == "rays"

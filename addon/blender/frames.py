@@ -59,6 +59,7 @@ from ..engine.cache import content_key
 from ..engine.grid import Grid
 from ..engine.report import BakeReport
 from ..engine.scene import SceneError
+from ..engine.settings import TRANSPORT_LOOKUPS
 from ..engine.volume import FORMAT_VERSION
 from ..formats import frame_files
 from . import extract, nodegroup, pipeline, writeback
@@ -172,11 +173,11 @@ def no_light(exc: BaseException) -> bool:
 
 def empty_volume(levels: list[Grid], message: str, transport: str = "rays") -> LightVolume:
     """The all-black volume of a frame with nothing to bake, on every level of its layout, of the
-    kind the transport bakes (so that it stays in the sequence): 'rays', 'visible' levels with no
-    probe traced and empty planes; 'lpv', 'offset' levels of no intensity."""
+    kind the transport bakes (so that it stays in the sequence): 'rays' and 'ordinates', 'visible'
+    levels with no probe traced and empty planes; 'lpv', 'offset' levels of no intensity."""
     volumes = []
     for grid in levels:
-        if transport == "rays":
+        if TRANSPORT_LOOKUPS[transport] == "visible":
             dual = tuple(max(int(n) - 1, 1) for n in grid.shape_zyx)
             count = visibility.PLANES_PER_DUAL_CELL
             pieces = visibility.tracer_available()  # the pieces' pages, as visibility.analyse gives them
@@ -313,7 +314,7 @@ class BakeRun:
         kept = None
         if stored and others and "grid" in stored:
             kept = sequence.KeptGrid(Grid.from_json(stored["grid"]), stored.get("sizing"), others)
-        settings = first.settings
+        settings = pipeline.with_decided_transport(first.settings)  # decided on the worker thread, where the GPU lives
         self.sequence = sequence.plan_sequence(regions, self.grid_frames, settings, first.extraction.scene,
                                                pipeline.backend_name(settings), kept, settings.cascade_centre, box)
 
@@ -427,7 +428,8 @@ class BakeRun:
     def _write_empty(self, job, key: str, message: str, started: float, grid: Optional[Grid] = None) -> None:
         levels = [grid] if grid is not None else self._levels(job)
         log.warning("LPV: frame %d has nothing to bake (%s); its light volume is black", job.frame, message)
-        transport = job.settings.transport if job.settings is not None else self.scene.lpv.transport
+        transport = pipeline.transport_name(job.settings.transport, job.settings.backend) if job.settings is not None else \
+            pipeline.transport_name(self.scene.lpv.transport, self.scene.lpv.backend)
         self._write(job, key, empty_volume(levels, message, transport), {"action": "empty", "reason": message}, started)
 
     def _levels(self, job) -> list[Grid]:
@@ -435,7 +437,8 @@ class BakeRun:
         bounds (with the backend that runs)."""
         if job.layout is not None:
             return list(job.layout.levels)
-        return planner.volume_layout(job.extraction.scene, job.settings, pipeline.backend_name(job.settings)).levels
+        settings = pipeline.with_decided_transport(job.settings)  # as the bake decides it: the grid depends on it
+        return planner.volume_layout(job.extraction.scene, settings, pipeline.backend_name(settings)).levels
 
     def _start_without_light(self, frame: int, message: str, grid: Grid) -> None:
         """A frame whose extraction found no light (no sun with any strength): a black volume on
@@ -532,9 +535,10 @@ class BakeRun:
             expected = self._levels(job)
             if len(levels) != len(expected) or not all(nodegroup.same_grid(a.grid, b) for a, b in zip(levels, expected)):
                 raise ValueError(f"its files hold {len(levels)} level(s) on other grids than the {len(expected)} these settings bake")
-            wanted = "visible" if settings.transport == "rays" else "offset"
+            transport = pipeline.transport_name(settings.transport, settings.backend)
+            wanted = TRANSPORT_LOOKUPS[transport]
             if any(level.lookup != wanted for level in levels):
-                raise ValueError(f"its files hold {levels[0].lookup} levels, the {settings.transport} transport bakes {wanted} ones")
+                raise ValueError(f"its files hold {levels[0].lookup} levels, the {transport} transport bakes {wanted} ones")
             volumes = [frame_files.read_level(level) for level in levels]
         except Exception as exc:  # unreadable files: bake instead
             log.warning("LPV: could not read back frame %d (%s); baking it", frame, exc)
@@ -543,7 +547,7 @@ class BakeRun:
         finest.cascades = volumes[1:]
         finest.report = BakeReport.read_back([(v.grid.to_json(), v.grid.cell_count) for v in volumes], frame,
                                              settings.iterations, settings.rsm_size)
-        finest.report.transport = settings.transport
+        finest.report.transport = transport
         return finest
 
     def _finish_run(self) -> None:

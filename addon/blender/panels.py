@@ -63,10 +63,11 @@ def draw_volume(layout, context) -> None:
             col.prop(settings, "cascades")
         col.prop(settings, "resolution", text="Cells per Level")
     else:
-        if settings.transport == "rays":
+        rays = settings.transport in ("rays", "auto")  # Auto bakes rays wherever a ray tracer runs
+        if rays:
             col.prop(settings, "probe_budget")
         sub = col.column()
-        sub.active = settings.transport != "rays" or settings.probe_budget == 0
+        sub.active = not rays or settings.probe_budget == 0
         sub.prop(settings, "resolution")
         if not settings.cascades_auto:
             col.prop(settings, "cascades")
@@ -76,7 +77,7 @@ def draw_simulation(layout, context) -> None:
     settings = context.scene.lpv
     col = _column(layout)
     col.prop(settings, "transport")
-    rays = settings.transport == "rays"
+    rays = settings.transport in ("rays", "auto")  # Auto bakes rays wherever a ray tracer runs (backends.transport_decision)
     if rays:
         row = col.row(heading="Rays")
         row.prop(settings, "rays_auto", text="Auto")

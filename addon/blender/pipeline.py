@@ -24,9 +24,11 @@ import time
 from typing import Callable, Optional
 
 from ..engine import LightVolume, Settings, bake
-from ..engine.backends import select_backend
+from ..engine.backends import select_backend, transport_decision, with_transport
 from ..engine.cache import StageCache
 from ..engine.planner import VolumeLayout
+from ..engine.rays import available as rays_available
+from ..engine.settings import AUTO
 from . import extract, writeback
 from .properties import AUTOMATIC_BOUNDS
 
@@ -103,7 +105,23 @@ def backend_name(settings: Settings) -> str:
     """The backend a bake of `settings` runs on ('gpu' or 'cpu'), asked on the worker thread,
     where the engine's GPU context lives (creating it there once, for the bakes that follow):
     what plans the grid for the memory budget must size it for the backend that runs."""
-    return worker().submit(lambda: select_backend(settings.backend, settings.transport)[0].name).result()
+    return worker().submit(lambda: select_backend(settings.backend, with_transport(settings)[0].transport)[0].name).result()
+
+
+def transport_name(transport: str, backend: str = "auto") -> str:
+    """The transport a bake with these settings runs ('auto' decided by the engine,
+    backends.transport_decision), asked on the worker thread as backend_name is."""
+    if transport != AUTO:
+        return transport
+    if backend != "gpu" and rays_available()[0]:  # decided without the GPU: no need to wait for the worker
+        return transport_decision(transport, backend)[0]
+    return worker().submit(lambda: transport_decision(transport, backend)[0]).result()
+
+
+def with_decided_transport(settings: Settings) -> Settings:
+    """`settings` with the transport a bake of them runs (transport_name): what plans a grid
+    before the bake must plan it for that transport."""
+    return dataclasses.replace(settings, transport=transport_name(settings.transport, settings.backend))
 
 
 def finish(scene, job: BakeJob, volume: LightVolume, write_volume: bool = True, frame_key: Optional[str] = None,

@@ -78,7 +78,7 @@ def refinement_steps(lpv_settings) -> list[dict]:
     cornell_open take 3.2 s on llvmpipe instead of 0.6 s (python -m tools.bench.blender --parts
     preview). The last step is the final bake, bounces included. Returns override dicts for
     pipeline.bake_scene / Settings fields."""
-    if getattr(lpv_settings, "transport", "lpv") == "rays":
+    if pipeline.transport_name(getattr(lpv_settings, "transport", "lpv"), getattr(lpv_settings, "backend", "auto")) == "rays":
         return _rays_refinement_steps(lpv_settings)
     rsm_auto = bool(getattr(lpv_settings, "rsm_size_auto", False))
     final = {"resolution": int(lpv_settings.resolution), "iterations": int(lpv_settings.iterations)}

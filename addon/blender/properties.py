@@ -17,7 +17,7 @@ converged (iterations is then the cap). Every such decision has a switch here th
     cascades_auto, cascades          Settings.cascades 'auto' or the int (with a cell size: nested
                                      levels of `resolution` cells when the bounds need more),
                                      centred on the active camera (Settings.cascade_centre)
-    transport 'rays' / 'lpv' / 'ordinates'  Settings.transport (new scenes: PLANNED's, else 'rays')
+    transport 'auto' / 'rays' / 'lpv' / 'ordinates'  Settings.transport (new scenes: PLANNED's, 'auto')
     ordinate_resolution              Settings.ordinate_resolution (made even)
     rays_auto, rays                  Settings.rays 'auto' or the int (transport 'rays')
     probe_budget                     Settings.probe_budget with transport 'rays' (0: None, the
@@ -62,8 +62,11 @@ FRAME_MODE_ITEMS = [
     ("CUSTOM", "Custom Range", "Bake the frames from Start to End"),
 ]
 
-# Identifiers are the engine's Settings.transport names (settings.TRANSPORTS, in its order).
+# Identifiers are the engine's Settings.transport names ('auto', then settings.TRANSPORTS in its
+# order).
 TRANSPORT_TEXT = {
+    AUTO: ("Auto", "The planner picks: Rays wherever a ray tracer runs (Embree on the CPU, or the GPU), else LPV "
+                   "Directions; the bake's report says which and why"),
     "rays": ("Rays", "Trace rays from probes (points all through the volume) to the real surfaces: bounce light that "
                      "follows the geometry and does not leak through walls"),
     "lpv": ("LPV", "The classic light propagation volume: the sunlit surfaces' light spreads from cell to cell (blurrier, "
@@ -71,8 +74,13 @@ TRANSPORT_TEXT = {
     "ordinates": ("LPV Directions", "A light propagation volume that keeps the light's direction from cell to cell (fixed "
                                     "directions per cell instead of a blurred lobe; more memory, can leak through thin walls)"),
 }
-TRANSPORT_ITEMS = [(name, *TRANSPORT_TEXT.get(name, (name.title(), f"The engine's '{name}' transport"))) for name in TRANSPORTS]
-DEFAULT_TRANSPORT = PLANNED.get("transport", "rays")  # the add-on bakes with rays unless the planner says otherwise
+# Blender stores an enum by its number: the transports keep the numbers they had before Auto
+# (their order in settings.TRANSPORTS), and Auto, listed first, takes the next, so files saved
+# with a transport read it back unchanged.
+TRANSPORT_NUMBERS = {name: k for k, name in enumerate(TRANSPORTS + (AUTO,))}
+TRANSPORT_ITEMS = [(name, *TRANSPORT_TEXT.get(name, (name.title(), f"The engine's '{name}' transport")), TRANSPORT_NUMBERS[name])
+                   for name in (AUTO,) + TRANSPORTS]
+DEFAULT_TRANSPORT = PLANNED.get("transport", AUTO)  # the planner's pick unless the artist sets one
 DEFAULT_RAYS = PLANNED.get("rays", AUTO)
 FIXED_RAYS = 256  # the Rays field's default, used when Auto Rays is switched off
 DEFAULT_PROBE_BUDGET = PLANNED.get("probe_budget") or 0
@@ -334,7 +342,7 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
             reemission=self.reemission,
             transport=self.transport,
             rays=AUTO if self.rays_auto else self.rays,
-            probe_budget=self.probe_budget if self.transport == "rays" and self.probe_budget > 0 else None,
+            probe_budget=self.probe_budget if self.transport in ("rays", AUTO) and self.probe_budget > 0 else None,
             ordinate_resolution=self.ordinate_resolution + self.ordinate_resolution % 2,  # even (ordinates.py)
             memory_budget_bytes=int(self.memory_budget_gb * 1e9) if self.memory_budget_gb > 0.0 else None,
         )

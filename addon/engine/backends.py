@@ -5,11 +5,13 @@ the same input and compare outputs stage by stage."""
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Optional
 
 import numpy as np
 
 from . import inject, lookup, occlusion, ordinates, probes, probes_gpu, propagate, rsm, settings
+from .decision import Decision
 from .gl import get_gpu
 from .grid import Grid
 from .rays import available as rays_available
@@ -222,6 +224,42 @@ def select_backend(requested: str, transport: str = "lpv") -> tuple[object, str]
         raise RuntimeError(f"the rays transport needs Embree or an OpenGL 4.3 GPU, and neither is here ({no_embree}; {failure}): "
                            "use transport 'lpv'")
     return CpuBackend(), f"fell back to numpy: {failure}"
+
+
+def transport_decision(transport: str, backend: str = "auto") -> tuple[str, str]:
+    """(transport, why) for Settings.transport: the settings' own, or for 'auto' the one the
+    machine can run most accurately. Measured against Cycles (python -m tools.accuracy.presets and
+    tools.accuracy.transports, docs/accuracy.md), the rays transport at Final was 1.5-4x closer
+    than the ordinates one at 32^3 on every sample scene (6.3-29.6% against 14.3-45.7% relative
+    RMSE) in about the same bake time, and exactly dark in the sealed room where the propagating
+    transports leak; it needs a ray tracer: Embree (embreex) on the CPU or the GPU backend's BVH
+    shader. Without one the ordinates transport (numpy and the shadow maps only) bakes instead."""
+    if transport != settings.AUTO:
+        return transport, "set in the settings"
+    embree, no_embree = rays_available()
+    if embree and backend != "gpu":
+        return "rays", ("Embree traces the rays here: the rays transport was 1.5-4x closer to Cycles than the ordinates one "
+                        "on every sample scene, and exactly dark in a sealed room")
+    if backend != "cpu":
+        gpu, failure = get_gpu()
+        if gpu is not None:
+            return "rays", (f"the GPU ({gpu.describe()}) traces the rays: the rays transport was 1.5-4x closer to Cycles than the "
+                            "ordinates one on every sample scene, and exactly dark in a sealed room")
+        if backend == "gpu":
+            return "rays", f"the GPU backend was requested (unavailable: {failure}); the rays transport is the most accurate"
+        no_gpu = f"; no GPU either: {failure}"
+    else:
+        no_gpu = " (the CPU backend was requested)"
+    return "ordinates", f"no ray tracer for the rays transport: {no_embree}{no_gpu}; the ordinates transport needs none"
+
+
+def with_transport(settings_: settings.Settings) -> tuple[settings.Settings, Decision]:
+    """The settings with their transport decided (transport_decision: 'auto' becomes the transport
+    the machine runs most accurately), and the decision, which a bake's plan records first.
+    Everything that plans from settings (bake, sequence.plan_sequence, the add-on's frames and
+    preview) decides the transport through here first."""
+    transport, why = transport_decision(settings_.transport, settings_.backend)
+    return dataclasses.replace(settings_, transport=transport), Decision("transport", transport, why, settings_.transport == settings.AUTO)
 
 
 def gpu_backend() -> Optional[GpuBackend]:

@@ -13,7 +13,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from . import bounce, inject, memory, occlusion, ordinates, planner, propagate, rsm, visibility
-from .backends import CpuBackend, select_backend
+from .backends import CpuBackend, select_backend, with_transport
 from .cache import StageCache, content_key
 from .report import BakeReport, FluxReport, LevelReport
 from .scene import SceneData, SceneError
@@ -48,9 +48,10 @@ def bake(
     settings = settings or Settings()
     if len(scene.triangles) == 0:
         raise SceneError("the scene has no triangles: there is nothing for the sun to light (add a mesh)")
+    settings, choice = with_transport(settings)
     backend, reason = select_backend(settings.backend, settings.transport)
     try:
-        return _bake_on(backend, reason, scene, settings, progress, should_cancel, cache, layout)
+        return _bake_on(backend, reason, scene, settings, progress, should_cancel, cache, layout, choice)
     except (BakeCancelled, SceneError):
         raise
     except Exception as exc:
@@ -59,7 +60,7 @@ def bake(
         reason = f"the GPU failed mid-bake ({type(exc).__name__}: {exc}); fell back to numpy"
         # The same layout: a sequence keeps its grid (memory.check_budget refuses it if numpy's
         # buffers do not fit).
-        return _bake_on(CpuBackend(), reason, scene, settings, progress, should_cancel, cache, layout)
+        return _bake_on(CpuBackend(), reason, scene, settings, progress, should_cancel, cache, layout, choice)
 
 
 def _is_gl_error(exc: Exception) -> bool:
@@ -67,7 +68,7 @@ def _is_gl_error(exc: Exception) -> bool:
     return type(exc).__module__.lstrip("_").startswith(("moderngl", "glcontext")) or "GL" in type(exc).__name__
 
 
-def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache, layout=None) -> LightVolume:
+def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache, layout=None, choice=None) -> LightVolume:
     seconds: dict[str, float] = {}
     # Progress weights: propagation (the gather) dominates; the rest share what is left.
     # Extra bounces take the share of propagation they may need only when they may run.
@@ -102,6 +103,8 @@ def _bake_on(backend, reason, scene, settings, progress, should_cancel, cache, l
 
     with stage("plan"):
         the_plan = planner.plan(scene, settings, backend.name, layout)
+        if choice is not None:
+            the_plan.decisions.insert(0, choice)
     if the_plan.levels:
         return _bake_cascades(backend, reason, scene, settings, the_plan, seconds["plan"], progress, should_cancel, cache)
     settings, grid = the_plan.settings, the_plan.grid

@@ -125,10 +125,18 @@ class VolumeLayout:
         return len(self.levels) > 1
 
 
+def require_transport(settings: Settings) -> None:
+    """The grid depends on the transport: a transport 'auto' is decided before anything is planned
+    (backends.with_transport, which bake() and sequence.plan_sequence call)."""
+    if settings.transport == AUTO:
+        raise ValueError("transport 'auto' must be decided before planning (backends.with_transport)")
+
+
 def volume_layout(scene: SceneData, settings: Settings, backend: str = "cpu", planes: Optional["PlaneGroups"] = None) -> VolumeLayout:
     """The bounds (bounds_decision), then the cascade levels or the one grid over them, with their
     decisions. `backend` is the one that will run: the cell size's memory check depends on it.
     `planes`: the scene's PlaneGroups when the caller has them (the 'lit' rule needs them)."""
+    require_transport(settings)
     if planes is None and settings.bounds is None and settings.bounds_rule == "lit":
         planes = PlaneGroups.of(scene)
     lower, upper, auto_margin, bounds = bounds_decision(scene, settings, planes)
@@ -144,6 +152,7 @@ def plan(scene: SceneData, settings: Settings, backend: str = "cpu", layout: Opt
     else volume_layout decides them here. Raises NothingToBake when no sun has any strength,
     BakeTooLarge when an explicit resolution cannot fit the memory budget (memory.check_budget, in
     bake.py)."""
+    require_transport(settings)
     require_light(scene)
     planes = PlaneGroups.of(scene) if _needs_planes(settings, layout) else None
     if layout is None:

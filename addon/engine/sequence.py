@@ -27,6 +27,7 @@ from typing import Optional
 import numpy as np
 
 from . import cascade_layout, planner
+from .backends import with_transport
 from .decision import Decision
 from .grid import Grid
 from .planner import VolumeLayout
@@ -152,7 +153,9 @@ def plan_sequence(regions: dict[int, FrameRegion], frames, settings: Settings, s
     nothing to bake have none); box: the (lower, upper) to use when no frame has a region (a
     frame with nothing to bake still gets a black volume on a grid). settings and scene: a frame's
     (the memory estimate of a cell size reads its triangles); backend: the one that runs;
-    centre: where the finest cascade level is centred."""
+    centre: where the finest cascade level is centred. A transport 'auto' is decided first, as
+    each frame's bake decides it (backends.with_transport): the grid depends on it."""
+    settings, _ = with_transport(settings)
     frames = sorted(set(int(f) for f in frames))
     if regions:
         lower = np.min([r.lower for r in regions.values()], axis=0)

@@ -19,6 +19,9 @@ DEFAULT_REEMISSION = "directional"
 # band 0+1 SH) or 'ordinates' (the same injection and propagation with the radiance kept in fixed
 # directions, which a step carries on unchanged: ordinates.py).
 TRANSPORTS = ("rays", "lpv", "ordinates")
+# The lookup each transport's volume is read with (lookup.volume_irradiance_cpu): the propagating
+# 'ordinates' one is read as the probes are.
+TRANSPORT_LOOKUPS = {"rays": "visible", "lpv": "offset", "ordinates": "visible"}
 # Directions per cube-face edge: D = 6 n^2 = 96, the knee of the measured curve (python -m
 # tools.accuracy.transports, docs/accuracy.md): 24 directions rise again at 64^3, 216 gain 0.1-1.2
 # points of the mean error for 1.3-2.1x the time and 1.2-1.8x the memory.
@@ -43,15 +46,16 @@ PRESETS = {
               "bounces": AUTO},
 }
 
-# The planner's settings (planner.py): the rays transport with Final's probe budget and rays per
-# probe left to the planner, the bounces the measured light calls for (bounces 'auto', as the
-# presets), bounds from the lit surfaces. The add-on's defaults for a
+# The planner's settings (planner.py): the transport it picks (backends.transport_decision: the
+# rays transport wherever a ray tracer runs, the ordinates one elsewhere), Final's probe budget and
+# rays per probe left to the planner, the bounces the measured light calls for (bounces 'auto', as
+# the presets), bounds from the lit surfaces. The add-on's defaults for a
 # new scene are these. `iterations` etc. are the 'lpv' transport's, for a user who switches to it:
 # there `iterations` is only the cap: propagation stops when the flux still to come is under 1% of
 # what is baked (the tail bound in propagate.converged), or when light has crossed the occupied
 # cells.
 PLANNED = {
-    "transport": "rays",
+    "transport": AUTO,
     "probe_budget": 40000,
     "rays": AUTO,
     "resolution": 16,
@@ -102,8 +106,9 @@ class Settings:
     classic scheme); see propagate.py.
     transport: 'rays' (the first bounce traced from every probe against the real triangles,
     probes.py; further bounces traced again from the probes), 'lpv' (shadow-map injection and
-    cell-to-cell propagation, the classic light propagation volume; kept to compare against) or
-    'ordinates' (the same with direction-preserving propagation, ordinates.py).
+    cell-to-cell propagation, the classic light propagation volume; kept to compare against),
+    'ordinates' (the same with direction-preserving propagation, ordinates.py) or 'auto' (the
+    planner picks: 'rays' wherever a ray tracer runs, else 'ordinates'; backends.transport_decision).
     ordinate_resolution: transport 'ordinates': directions per edge of each cube-map face, even,
     2 to 16 (D = 6 n^2 directions per cell).
     rays: rays per probe (transport 'rays'), or 'auto' (planner.rays_decision).
@@ -170,8 +175,8 @@ class Settings:
             object.__setattr__(self, "focus_planes", tuple(tuple(map(float, p)) for p in planes))
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
-        if self.transport not in TRANSPORTS:
-            raise ValueError(f"transport must be one of {TRANSPORTS}, got {self.transport!r}")
+        if self.transport not in TRANSPORTS + (AUTO,):
+            raise ValueError(f"transport must be one of {TRANSPORTS + (AUTO,)}, got {self.transport!r}")
         if self.rays != AUTO and (int(self.rays) != self.rays or not 1 <= int(self.rays) <= 1 << 16):
             raise ValueError("rays must be an integer from 1 to 65536 or 'auto'")
         if self.probe_budget is not None:

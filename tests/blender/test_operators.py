@@ -65,11 +65,14 @@ def test_bake_then_clear_through_the_operators(sample):
 def test_scripting_api_runs_the_same_bake_with_overrides(sample):
     scene = sample
     volume = api.bake(scene, resolution=8, rays=16, backend="cpu")
+    # The default transport, Auto, is the rays one where Embree runs, and the plan says so first.
     assert volume.stats["backend"] == "cpu" and volume.stats["rays_per_probe"] == 16 and volume.stats["transport"] == "rays"
+    assert scene.lpv.transport == "auto" and volume.stats["plan"][0]["decision"] == "transport"
+    assert volume.stats["plan"][0]["automatic"] and "Embree" in volume.stats["plan"][0]["reason"]
     assert scene.lpv.resolution == 16 and scene.lpv.rays_auto  # overrides apply to that bake only
     assert json.loads(scene.lpv.last_report)["rays_per_probe"] == 16
     volume = api.bake(scene, resolution=8, iterations=4, transport="lpv", backend="cpu")
-    assert volume.stats["iterations"] == 4 and scene.lpv.transport == "rays"
+    assert volume.stats["iterations"] == 4 and scene.lpv.transport == "auto"
     assert writeback.NODE_GROUP_NAME in bpy.data.node_groups
     with pytest.raises(ValueError, match="unknown bake settings"):
         api.bake(scene, resolutoin=8)
