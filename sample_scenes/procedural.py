@@ -509,6 +509,10 @@ SCENES: dict[str, Callable[[], SampleScene]] = {
 
 
 def load(name: str) -> SampleScene:
-    if name not in SCENES:
-        raise KeyError(f"no sample scene {name!r}; choose one of {', '.join(SCENES)}")
-    return SCENES[name]()
+    """A sample scene, or a held-out one (held_out.py) by name."""
+    from .held_out import HELD_OUT
+
+    scenes = {**SCENES, **HELD_OUT}
+    if name not in scenes:
+        raise KeyError(f"no sample scene {name!r}; choose one of {', '.join(scenes)}")
+    return scenes[name]()

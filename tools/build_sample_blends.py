@@ -32,6 +32,7 @@ from mathutils import Matrix, Vector
 
 from addon.blender import versions
 from sample_scenes import procedural
+from sample_scenes.held_out import HELD_OUT
 from sample_scenes.procedural import Camera, SampleScene
 
 SAMPLE_SCENES = Path(__file__).resolve().parents[1] / "sample_scenes"  # where the .blend files live
@@ -179,7 +180,8 @@ def build_blend(sample: SampleScene, path: Path) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--output-dir", type=Path, default=SAMPLE_SCENES)
-    parser.add_argument("--scene", choices=sorted(procedural.SCENES), action="append", help="default: all")
+    parser.add_argument("--scene", choices=sorted({**procedural.SCENES, **HELD_OUT}), action="append",
+                        help="default: all the sample scenes (held_out.py's only by name)")
     args = parser.parse_args(argv)
     too_large = []
     for name in args.scene or procedural.SCENES:
