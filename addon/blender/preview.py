@@ -40,8 +40,7 @@ import numpy as np
 from bpy.app.handlers import persistent
 
 from ..engine import BakeCancelled
-from ..engine.probes import DEFAULT_RAYS
-from ..engine.settings import PLANNED
+from ..engine.settings import AUTO_RAYS, PLANNED
 from . import camera, extract, frames, marks, pipeline, writeback
 
 log = logging.getLogger(__name__)
@@ -111,7 +110,7 @@ def _rays_refinement_steps(lpv_settings) -> list[dict]:
     PREVIEW_PROBES and PREVIEW_RAYS (capped at the final values) up to the final bake's. Each step
     costs about 4x the one before; the last is exactly the final bake."""
     final = {"probe_budget": int(getattr(lpv_settings, "probe_budget", 0) or PLANNED["probe_budget"]),
-             "rays": DEFAULT_RAYS if getattr(lpv_settings, "rays_auto", True) else int(lpv_settings.rays)}
+             "rays": AUTO_RAYS if getattr(lpv_settings, "rays_auto", True) else int(lpv_settings.rays)}
     steps = [{"probe_budget": min(PREVIEW_PROBES, final["probe_budget"]), "rays": min(PREVIEW_RAYS, final["rays"])}]
     if getattr(lpv_settings, "use_cell_size", False):  # the cell size decides the final grid: preview, then final
         early, last = _bounce_overrides(lpv_settings, 2)

@@ -463,17 +463,19 @@ def _bake_rays(backend, reason, scene, settings, the_plan, estimate, seconds, st
     return volume
 
 
-# A further bounce gathers with half the first bounce's rays per probe (at least 16): its light
-# comes from surfaces lit by the whole scene, smoother than the sun's patches, so its noise costs
-# less per ray. Measured at Final with bounces 'auto' against Cycles' 16-bounce GI (one run, a
-# test run beside it): window_room 6.3% -> 6.4% in 68% of the time, plane_room 9.9% -> 9.8% in
-# 85%; a quarter of the rays gave 6.5% and 10.1%, an eighth 6.8%.
+# A further bounce gathers with half the first bounce's rays per probe, at least 16 and at most
+# 128: its light comes from surfaces lit by the whole scene, smoother than the sun's patches, so
+# its noise costs less per ray. Measured at Final (then 256 rays) with bounces 'auto' against
+# Cycles' 16-bounce GI (one run, a test run beside it): further bounces with 128 rays against 256
+# took window_room 6.3% -> 6.4% in 68% of the time, plane_room 9.9% -> 9.8% in 85%; 64 rays gave
+# 6.5% and 10.1%, 32 6.8%. Final's 512 first-bounce rays (settings.AUTO_RAYS) so gather 128.
 BOUNCE_RAYS_DIVISOR = 2
+MOST_BOUNCE_RAYS = 128
 
 
 def further_bounce_rays(rays: int) -> int:
     """Rays per probe of a further bounce's gather (BOUNCE_RAYS_DIVISOR says why)."""
-    return max(16, int(rays) // BOUNCE_RAYS_DIVISOR)
+    return max(16, min(MOST_BOUNCE_RAYS, int(rays) // BOUNCE_RAYS_DIVISOR))
 
 
 def probe_level(grid, surfaces: visibility.SurfaceData, radiance_sh: np.ndarray) -> LightVolume:

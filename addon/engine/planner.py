@@ -48,7 +48,7 @@ from .grid import Grid, grid_for, make_grid
 from .occlusion import clip_polygon_to_box
 from .probe_layout import MAX_CLIPPED, align_to_surfaces, budget_cell_size
 from .scene import SceneData, SceneError
-from .settings import AUTO, Settings
+from .settings import AUTO, AUTO_RAYS, Settings
 
 # Bounce light between a sender and a receiver comes from within a few times the smaller one's size
 # s (its box's largest side) of it: for a vertical wall of height H standing on a sunlit ground
@@ -206,12 +206,10 @@ def plan(scene: SceneData, settings: Settings, backend: str = "cpu", layout: Opt
 
 
 def rays_decision(settings: Settings) -> tuple[int, str]:
-    """Rays per probe (transport 'rays') and why: the settings' count, or for 'auto'
-    probes.DEFAULT_RAYS."""
-    from .probes import DEFAULT_RAYS
-
+    """Rays per probe (transport 'rays') and why: the settings' count, or for 'auto' the Final
+    preset's (settings.AUTO_RAYS)."""
     if settings.rays == AUTO:
-        return DEFAULT_RAYS, f"{DEFAULT_RAYS} rays per probe"
+        return AUTO_RAYS, f"{AUTO_RAYS} rays per probe (the Final preset's)"
     return int(settings.rays), "set in the settings"
 
 

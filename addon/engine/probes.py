@@ -47,6 +47,7 @@ from .lookup import volume_irradiance_cpu
 from .occlusion import sample_count_bound
 from .rays import CpuRayTracer
 from .scene import SceneData
+from .settings import AUTO, AUTO_RAYS
 from .surface_light import SurfaceLight
 
 DEFAULT_RAYS = 256
@@ -261,7 +262,7 @@ def memory_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> dict[str,
 
     C = grid.cell_count
     T = int(len(scene.triangles))
-    R = int(settings.rays) if settings.rays != "auto" else DEFAULT_RAYS
+    R = int(settings.rays) if settings.rays != AUTO else AUTO_RAYS
     per_chunk = max(1, CHUNK_RAYS // R) * R
     bounces = getattr(settings, "bounces", 1)
     more = bounces == "auto" or bounces > 1

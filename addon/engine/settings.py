@@ -37,12 +37,21 @@ Bounds = tuple[tuple[float, float, float], tuple[float, float, float]]
 # (bounces 'auto', then the geometric tail: Cycles' diffuse GI is what an artist compares with,
 # and one bounce is 28-72% darker than it on the sample scenes, python -m
 # tools.accuracy.bounces); `resolution` and `iterations` are the 'lpv' transport's.
+# Final's rays per probe, what rays 'auto' bakes (planner.rays_decision). Chosen on the sample
+# scenes' front (one bounce against one-bounce Cycles, 2 cores, nothing else running; python -m
+# tools.accuracy.presets) from 256 rays at 40,000 probes: 512 rays took the bake from 3.0-5.6 s to
+# 4.7-7.8 s and the error from 6.3/8.7/6.8/11.5/29.6% to 5.1/6.4/5.5/9.5/27.1% (cornell_open,
+# window_room, courtyard, plane_room, atrium), where 80,000 probes at 256 rays took 6.1-9.9 s for
+# 5.3/9.1/6.7/10.0/24.6% and 60,000 at 384 5.8-8.8 s for 4.4/7.1/5.2/9.1/23.5%. Checked on the
+# held-out living room (python -m tools.accuracy.held_out), where 512 rays gave 15.1% -> 14.3%
+# and 60,000 x 384 15.2%.
+AUTO_RAYS = 512
 PRESETS = {
     "preview": {"transport": "rays", "probe_budget": 5000, "rays": 64, "resolution": 16, "iterations": 8, "rsm_size": 1024,
                 "bounces": AUTO},
     "balanced": {"transport": "rays", "probe_budget": 20000, "rays": 128, "resolution": 32, "iterations": 16, "rsm_size": 1024,
                  "bounces": AUTO},
-    "final": {"transport": "rays", "probe_budget": 40000, "rays": 256, "resolution": 32, "iterations": 32, "rsm_size": 1024,
+    "final": {"transport": "rays", "probe_budget": 40000, "rays": AUTO_RAYS, "resolution": 32, "iterations": 32, "rsm_size": 1024,
               "bounces": AUTO},
 }
 

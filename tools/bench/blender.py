@@ -372,7 +372,8 @@ def bench_writeback(grids, repeats: int) -> list[dict]:
 
 PREVIEW_STAGES = ("depsgraph", "signature", "extract", "bake", "write-back")
 # The engine stages the preview's step reports, by transport (bake.py's stage names).
-ENGINE_STAGES = {"lpv": ("rsm", "inject", "occlusion", "propagate"), "rays": ("surfaces", "gather")}
+ENGINE_STAGES = {"lpv": ("rsm", "inject", "occlusion", "propagate"), "ordinates": ("rsm", "inject", "occlusion", "propagate"),
+                 "rays": ("surfaces", "gather")}
 
 
 def sun_object(scene) -> bpy.types.Object:
@@ -408,7 +409,7 @@ def preview_run(scene, sun, overrides: dict, geometry_cache) -> dict:
 
 def bench_preview(scenes, backends, preview_settings: dict, repeats: int) -> tuple[list[dict], list[str]]:
     import addon
-    from addon.blender import preview
+    from addon.blender import pipeline, preview
 
     print(f"\n== preview latency: sun turned {SUN_TURN_DEGREES:g} degrees, then depsgraph + signature + extract + bake "
           f"+ write-back; one untimed run + median of {repeats} ==", flush=True)
@@ -433,7 +434,7 @@ def bench_preview(scenes, backends, preview_settings: dict, repeats: int) -> tup
                 sun = sun_object(scene)
                 sun.rotation_mode = "XYZ"  # the samples keep a quaternion
                 geometry_cache = preview._GeometryCache()
-                rays = scene.lpv.transport == "rays"
+                rays = pipeline.transport_name(scene.lpv.transport, scene.lpv.backend) == "rays"  # 'auto' as the bake decides it
                 for backend in backends:
                     for iterations in preview_settings["iterations"][:1] if rays else preview_settings["iterations"]:
                         # The first refinement step, which bakes preview.PREVIEW_BOUNCES bounce: the live
