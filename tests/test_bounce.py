@@ -194,3 +194,22 @@ def test_bounce_tail_sums_a_geometric_series_and_stays_bounded():
     np.testing.assert_allclose(capped[1], bounce_k[2][1])  # 0.5 / (1 - 0.5) = 1
     nothing, ratio = bounce_tail(np.zeros_like(shape), bounce_k[2], albedo_max=(1.0, 1.0, 1.0))
     assert not np.any(nothing) and not np.any(ratio)
+
+
+def test_bounces_auto_weighs_each_probes_own_gain_not_the_volumes_sum():
+    """light_gain: 90 bright probes over sunlit ground whose light dies (bounce 3 adds 1%) and 10
+    dim ones in a white room that still gain 30% each bounce. Summed, the bounce adds 1.3% of the
+    light, under the 2% threshold; at the mean probe 3.9%: bounces 'auto' goes on (bake.py says
+    what stopping there cost on the held-out living room). Probes with no light do not count."""
+    from addon.engine.bake import light_gain
+
+    so_far = np.zeros((3, 9, 1, 1, 110))
+    so_far[:, 0, 0, 0, :90] = 100.0
+    so_far[:, 0, 0, 0, 90:100] = 10.0  # the last 10 stay dark: a sealed room's inside
+    added = np.zeros_like(so_far)
+    added[:, 0, 0, 0, :90] = 1.0
+    added[:, 0, 0, 0, 90:100] = 3.0
+    summed = added[:, 0].sum() / so_far[:, 0].sum()
+    assert summed == pytest.approx(120 / 9100) and summed < 0.02
+    assert light_gain(added, so_far) == pytest.approx((90 * 0.01 + 10 * 0.3) / 100)
+    assert light_gain(added, np.zeros_like(so_far)) == 0.0
