@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import platform
 import time
@@ -33,6 +32,7 @@ from sample_scenes import procedural
 
 from . import eevee_peer, metrics
 from .__main__ import SCENES
+from .metrics import percent
 from .reference import MULTI_BOUNCE, add_reference_arguments, cached_reference
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -105,12 +105,6 @@ def main(argv=None) -> int:
     return 0
 
 
-def _pct(value: float, signed: bool = False) -> str:
-    if not math.isfinite(value):
-        return "n/a"
-    return f"{100 * value:+.1f}%" if signed else f"{100 * value:.1f}%"
-
-
 def table(rows: list[dict], run: dict) -> str:
     multi = f"{run['multi_bounce']} bounces"
     lines = ["# Several bounces against Cycles' diffuse GI", "",
@@ -132,8 +126,8 @@ def table(rows: list[dict], run: dict) -> str:
                          f"mean {r['mean_estimate']:.2g} W/m² (Cycles' noise: {r['mean_reference']:.2g}) | | | | |")
             continue
         lines.append(f"| {r['scene']} | {r['setting']} | {r.get('bounces_baked', '')} | {r['versus']} | {r['seconds']:.1f} | "
-                     f"{_pct(r['rrmse'])} | {_pct(r['rrmse_noise_corrected'])} | {_pct(r['bias'], True)} | {_pct(r['image_rrmse'])} | "
-                     f"{_pct(r['image_rrmse_no_indirect'])} |")
+                     f"{percent(r['rrmse'])} | {percent(r['rrmse_noise_corrected'])} | {percent(r['bias'], True)} | {percent(r['image_rrmse'])} | "
+                     f"{percent(r['image_rrmse_no_indirect'])} |")
     lines += ["", "The references: mean indirect irradiance over the surface pixels (W/m²), and Cycles' render seconds "
               "(both seeds).", "", f"| scene | 1 bounce | {multi} | ratio | render s, 1 bounce | render s, {multi} |",
               "|---|---|---|---|---|---|"]

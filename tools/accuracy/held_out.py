@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import platform
 import subprocess
@@ -35,6 +34,7 @@ from sample_scenes import procedural
 from sample_scenes.held_out import HELD_OUT
 
 from . import report
+from .metrics import percent
 from .reference import MULTI_BOUNCE, cached_reference
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -98,12 +98,6 @@ def main(argv=None) -> int:
     return 0
 
 
-def _pct(value: float, signed: bool = False) -> str:
-    if not math.isfinite(value):
-        return "n/a"
-    return f"{100 * value:+.1f}%" if signed else f"{100 * value:.1f}%"
-
-
 def table(rows: list[dict], run: dict) -> str:
     override = f", with {json.dumps(run['override'])} over every preset" if run["override"] else ""
     lines = ["# The presets on held-out scenes", "",
@@ -116,9 +110,9 @@ def table(rows: list[dict], run: dict) -> str:
              "| scene | preset | bounces baked | against | bake s | rel. RMSE | noise out | bias | image error | no indirect |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['scene']} | {r['setting']} | {r['bounces_baked']} | {r['versus']} | {r['seconds']:.1f} | {_pct(r['rrmse'])} | "
-                     f"{_pct(r['rrmse_noise_corrected'])} | {_pct(r['bias'], True)} | {_pct(r['image_rrmse'])} | "
-                     f"{_pct(r['image_rrmse_no_indirect'])} |")
+        lines.append(f"| {r['scene']} | {r['setting']} | {r['bounces_baked']} | {r['versus']} | {r['seconds']:.1f} | {percent(r['rrmse'])} | "
+                     f"{percent(r['rrmse_noise_corrected'])} | {percent(r['bias'], True)} | {percent(r['image_rrmse'])} | "
+                     f"{percent(r['image_rrmse_no_indirect'])} |")
     return "\n".join(lines) + "\n"
 
 

@@ -54,6 +54,14 @@ class Metrics:
                 f"image {100 * self.image_rrmse:4.1f}% (no indirect {100 * self.image_rrmse_no_indirect:4.1f}%)")
 
 
+def percent(value: float, signed: bool = False) -> str:
+    """A fraction as the tables print it: one decimal, a sign when `signed`, "n/a" when infinite
+    (a relative figure of a reference with no light)."""
+    if not math.isfinite(value):
+        return "n/a"
+    return f"{100 * value:+.1f}%" if signed else f"{100 * value:.1f}%"
+
+
 def relative_rmse(estimate: np.ndarray, reference: np.ndarray) -> float:
     scale = math.sqrt(float(np.mean(np.square(reference, dtype=np.float64))))
     if scale == 0.0:
