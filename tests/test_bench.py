@@ -73,3 +73,16 @@ def test_kernel_bench_reports_every_kernel(tmp_path, gpu):
         assert r["gpu_step_ms"] is None or r["gpu_step_ms"] > 0
         bound = 1e-2 if kernel.endswith("-half") else 1e-6
         assert 0.0 <= r["max_relative_difference_to_buffer"] < bound, (n, kernel, r["max_relative_difference_to_buffer"])
+
+
+def test_preview_steps_smoke():
+    # The propagating transports' live preview: every refinement step, then the first again after
+    # the sun turns, which reuses the occlusion and the lookup's surface pieces from the cache.
+    cmd = [sys.executable, "-m", "tools.bench.preview_steps", "--quick"]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    assert [line.split(": ")[0].split(", ")[-1] for line in lines] == [
+        "step 1/3 16^3 it 8 rsm 256 bounces 1", "step 2/3 16^3 it 16 rsm 512 bounces 1", "step 3/3 16^3 it 32 rsm 1024 bounces auto",
+        "step 1/3 16^3 it 8 rsm 256 bounces 1", "step 1/3 16^3 it 8 rsm 256 bounces 1"], done.stdout
+    assert "reused nothing" in lines[0] and all("reused occlusion, surfaces" in line for line in lines[-2:]), done.stdout
