@@ -428,8 +428,8 @@ class BakeRun:
     def _write_empty(self, job, key: str, message: str, started: float, grid: Optional[Grid] = None) -> None:
         levels = [grid] if grid is not None else self._levels(job)
         log.warning("LPV: frame %d has nothing to bake (%s); its light volume is black", job.frame, message)
-        transport = pipeline.transport_name(job.settings.transport, job.settings.backend) if job.settings is not None else \
-            pipeline.transport_name(self.scene.lpv.transport, self.scene.lpv.backend)
+        source = job.settings if job.settings is not None else self.scene.lpv
+        transport = pipeline.transport_name(source.transport, source.backend)
         self._write(job, key, empty_volume(levels, message, transport), {"action": "empty", "reason": message}, started)
 
     def _levels(self, job) -> list[Grid]:

@@ -13,6 +13,7 @@ import textwrap
 import bpy
 
 from ..engine.bake import RAYS_STAGES, STAGES
+from .properties import RAYS_TRANSPORTS
 
 PRESET_BUTTONS = (("auto", "Auto"), ("preview", "Preview"), ("balanced", "Balanced"), ("final", "Final"))
 
@@ -63,7 +64,7 @@ def draw_volume(layout, context) -> None:
             col.prop(settings, "cascades")
         col.prop(settings, "resolution", text="Cells per Level")
     else:
-        rays = settings.transport in ("rays", "auto")  # Auto bakes rays wherever a ray tracer runs
+        rays = settings.transport in RAYS_TRANSPORTS
         if rays:
             col.prop(settings, "probe_budget")
         sub = col.column()
@@ -77,7 +78,7 @@ def draw_simulation(layout, context) -> None:
     settings = context.scene.lpv
     col = _column(layout)
     col.prop(settings, "transport")
-    rays = settings.transport in ("rays", "auto")  # Auto bakes rays wherever a ray tracer runs (backends.transport_decision)
+    rays = settings.transport in RAYS_TRANSPORTS
     if rays:
         row = col.row(heading="Rays")
         row.prop(settings, "rays_auto", text="Auto")

@@ -81,6 +81,9 @@ TRANSPORT_NUMBERS = {name: k for k, name in enumerate(TRANSPORTS + (AUTO,))}
 TRANSPORT_ITEMS = [(name, *TRANSPORT_TEXT.get(name, (name.title(), f"The engine's '{name}' transport")), TRANSPORT_NUMBERS[name])
                    for name in (AUTO,) + TRANSPORTS]
 DEFAULT_TRANSPORT = PLANNED.get("transport", AUTO)  # the planner's pick unless the artist sets one
+# The transports that take the Rays settings (probe budget, rays per probe): Auto bakes rays
+# wherever a ray tracer runs (backends.transport_decision).
+RAYS_TRANSPORTS = ("rays", AUTO)
 DEFAULT_RAYS = PLANNED.get("rays", AUTO)
 FIXED_RAYS = 256  # the Rays field's default, used when Auto Rays is switched off
 DEFAULT_PROBE_BUDGET = PLANNED.get("probe_budget") or 0
@@ -342,7 +345,7 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
             reemission=self.reemission,
             transport=self.transport,
             rays=AUTO if self.rays_auto else self.rays,
-            probe_budget=self.probe_budget if self.transport in ("rays", AUTO) and self.probe_budget > 0 else None,
+            probe_budget=self.probe_budget if self.transport in RAYS_TRANSPORTS and self.probe_budget > 0 else None,
             ordinate_resolution=self.ordinate_resolution + self.ordinate_resolution % 2,  # even (ordinates.py)
             memory_budget_bytes=int(self.memory_budget_gb * 1e9) if self.memory_budget_gb > 0.0 else None,
         )

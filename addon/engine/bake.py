@@ -508,9 +508,9 @@ def light_gain(added: np.ndarray, so_far: np.ndarray) -> float:
     brightest's light (a sealed room's inside) do not count."""
     gained = np.asarray(added, dtype=np.float64)[:, 0].sum(axis=0).reshape(-1)
     before = np.asarray(so_far, dtype=np.float64)[:, 0].sum(axis=0).reshape(-1)
-    lit = before > 1e-6 * before.max() if before.size and before.max() > 0.0 else np.zeros(before.shape, dtype=bool)
-    if not lit.any():
+    if before.size == 0 or before.max() <= 0.0:
         return 0.0
+    lit = before > 1e-6 * before.max()
     return float(np.mean(np.clip(gained[lit] / before[lit], 0.0, 1.0)))
 
 

@@ -30,13 +30,6 @@ DEFAULT_TRANSPORT = "lpv"  # the engine API default for now; the add-on bakes wi
 
 Bounds = tuple[tuple[float, float, float], tuple[float, float, float]]
 
-# The quality presets a user picks from (panel buttons, docs/manual.md): points of the accuracy
-# sweep (python -m tools.accuracy, docs/accuracy.md) on the rays transport's measured front against
-# Cycles. They fix the probe budget (the cell size follows from the surfaces in the bounds:
-# probe_layout.budget_cell_size) and the rays per probe; they bake every bounce that carries light
-# (bounces 'auto', then the geometric tail: Cycles' diffuse GI is what an artist compares with,
-# and one bounce is 28-72% darker than it on the sample scenes, python -m
-# tools.accuracy.bounces); `resolution` and `iterations` are the 'lpv' transport's.
 # Final's rays per probe, what rays 'auto' bakes (planner.rays_decision). Chosen on the sample
 # scenes' front (one bounce against one-bounce Cycles, 2 cores, nothing else running; python -m
 # tools.accuracy.presets) from 256 rays at 40,000 probes: 512 rays took the bake from 3.0-5.6 s to
@@ -46,6 +39,14 @@ Bounds = tuple[tuple[float, float, float], tuple[float, float, float]]
 # held-out living room (python -m tools.accuracy.held_out), where 512 rays gave 15.1% -> 14.3%
 # and 60,000 x 384 15.2%.
 AUTO_RAYS = 512
+
+# The quality presets a user picks from (panel buttons, docs/manual.md): points of the accuracy
+# sweep (python -m tools.accuracy, docs/accuracy.md) on the rays transport's measured front against
+# Cycles. They fix the probe budget (the cell size follows from the surfaces in the bounds:
+# probe_layout.budget_cell_size) and the rays per probe; they bake every bounce that carries light
+# (bounces 'auto', then the geometric tail: Cycles' diffuse GI is what an artist compares with,
+# and one bounce is 28-72% darker than it on the sample scenes, python -m
+# tools.accuracy.bounces); `resolution` and `iterations` are the 'lpv' transport's.
 PRESETS = {
     "preview": {"transport": "rays", "probe_budget": 5000, "rays": 64, "resolution": 16, "iterations": 8, "rsm_size": 1024,
                 "bounces": AUTO},
