@@ -204,12 +204,21 @@ vec3 lookup_visible(lvec3 p, lvec3 n) {
 }
 #endif
 
-// The level's own lookup; a zero normal reads nothing (lookup._check_points).
+// lookup.bounds_fade: 1 inside the level's box, 0 from OUTSIDE_FADE_CELLS cells beyond it.
+uniform lreal lookup_outside_fade;  // lookup.OUTSIDE_FADE_CELLS
+lreal lookup_bounds_fade(lvec3 p) {
+    lvec3 upper = lookup_origin + lvec3(lookup_dims) * lookup_cell;
+    lvec3 beyond = max(lookup_origin - p, p - upper);
+    lreal outside = max(max(beyond.x, beyond.y), max(beyond.z, lreal(0.0)));
+    return clamp(lreal(1.0) - outside / (lookup_outside_fade * lookup_cell), lreal(0.0), lreal(1.0));
+}
+
+// The level's own lookup, faded beyond its box; a zero normal reads nothing (lookup._check_points).
 vec3 lookup_irradiance(lvec3 p, lvec3 n) {
     if (all(equal(n, lvec3(0.0)))) return vec3(0.0);
 #ifdef LOOKUP_VISIBLE
-    return lookup_visible(p, n);
+    return lookup_visible(p, n) * float(lookup_bounds_fade(p));
 #else
-    return lookup_offset(p, n);
+    return lookup_offset(p, n) * float(lookup_bounds_fade(p));
 #endif
 }

@@ -213,3 +213,30 @@ def test_bounces_auto_weighs_each_probes_own_gain_not_the_volumes_sum():
     assert summed == pytest.approx(120 / 9100) and summed < 0.02
     assert light_gain(added, so_far) == pytest.approx((90 * 0.01 + 10 * 0.3) / 100)
     assert light_gain(added, np.zeros_like(so_far)) == 0.0
+
+
+def test_the_tail_settles_once_the_bounce_ratio_stops_changing():
+    """tail_unsettled: gain |f(r_K) - f(r_K-1)|, f(r) = r / (1 - r). Bounces of one ratio have a
+    settled tail; a room (ratio 0.7) in sunlit ground (0.2) whose light dominates the sum at first
+    moves its tail by more than 1% of the light until the room's ratio has taken over."""
+    from addon.engine.bounce import TAIL_SETTLED_FRACTION, tail_unsettled
+
+    shape = np.random.default_rng(5).uniform(0.5, 1.5, (3, 9, 2, 3, 4))
+    one = [shape * 0.6**k for k in range(4)]
+    assert tail_unsettled(one[1], one[2], one[3], 0.3, (0.9, 0.9, 0.9)) == pytest.approx(0.0, abs=1e-12)
+
+    def two(k):
+        b = np.zeros((3, 9, 1, 1, 20))
+        b[:, 0, 0, 0, :18] = 100.0 * 0.2**k  # the ground
+        b[:, 0, 0, 0, 18:] = 10.0 * 0.7**k  # the room
+        return b
+
+    def f(r):
+        return r / (1.0 - r)
+
+    moved = [tail_unsettled(two(k - 2), two(k - 1), two(k), 0.2, (0.9, 0.9, 0.9)) for k in range(2, 13)]
+    ratios = [two(k)[0, 0].sum() / two(k - 1)[0, 0].sum() for k in range(1, 13)]
+    np.testing.assert_allclose(moved, [0.2 * abs(f(ratios[k]) - f(ratios[k - 1])) for k in range(1, 12)], rtol=1e-9)
+    assert max(moved) > TAIL_SETTLED_FRACTION and moved[-1] < TAIL_SETTLED_FRACTION
+    # A ratio above the brightest albedo is bounded to it, as bounce_tail bounds it.
+    assert tail_unsettled(one[1], one[2], one[3] * 3.0, 1.0, (0.65, 0.65, 0.65)) == pytest.approx(f(0.65) - f(0.6))

@@ -7,7 +7,7 @@ from test_sh_constants import DIRS, WEIGHTS
 
 from addon.engine import LightVolume, sh
 from addon.engine.grid import make_grid
-from addon.engine.lookup import irradiance_cpu
+from addon.engine.lookup import bounds_fade, irradiance_cpu
 
 
 def uniform_volume(grid, coefficients) -> np.ndarray:
@@ -68,6 +68,30 @@ def test_gpu_lookup_matches_cpu(cpu, gpu):
     expected = cpu.irradiance(vol, grid, points, normals)
     got = gpu.irradiance(vol, grid, points, normals)
     np.testing.assert_allclose(got, expected, rtol=1e-4, atol=1e-5 * expected.max())
-    # The public entry point takes the same path.
+    # The public entry point takes the same path, and fades beyond the box (lookup.bounds_fade).
     lv = LightVolume.from_intensity(grid, vol)
-    np.testing.assert_allclose(lv.irradiance(points, normals, backend="gpu"), got)
+    np.testing.assert_allclose(lv.irradiance(points, normals, backend="gpu"), got * bounds_fade(grid, points)[:, None], rtol=1e-6)
+
+
+def test_a_level_fades_to_zero_within_a_cell_beyond_its_box():
+    # Inside the box the level reads its light as before; past a face it fades linearly to 0 over
+    # one cell (lookup.bounds_fade), by the largest distance over the axes; both lookups, and the
+    # volume's irradiance, which blends cascades from the coarsest level.
+    from addon.engine.lookup import OUTSIDE_FADE_CELLS, volume_irradiance_cpu
+
+    grid = make_grid((0, 0, 0), (2, 2, 2), 4)  # h = 0.5
+    h = grid.cell_size
+    assert OUTSIDE_FADE_CELLS == 1.0
+    a0 = sh.Y00 * 2.0 * h * h * 1.5 * 4 * math.pi  # isotropic L = 2: E = 2 pi (test_isotropic_field)
+    offset = LightVolume.from_intensity(grid, uniform_volume(grid, [a0, 0, 0, 0]))
+    sh9 = np.zeros((3, 9) + grid.shape_zyx, np.float32)
+    sh9[:, 0] = 2.0 * math.sqrt(4.0 * math.pi)
+    visible = LightVolume(grid, sh9, probe_mask=np.ones(grid.shape_zyx, bool), lookup="visible")
+    points = np.array([[1.0, 1.0, 1.0], [2.0, 1.0, 1.0], [2.0 + 0.25 * h, 1.0, 1.0], [1.0, -0.5 * h, 1.0],
+                       [2.0 + 0.5 * h, 2.0 + 0.25 * h, 1.0], [1.0, 1.0, 2.0 + h], [-3.0, 1.0, 1.0]])
+    fade = np.array([1.0, 1.0, 0.75, 0.5, 0.5, 0.0, 0.0])
+    normals = np.tile([[0.0, 0.0, 1.0]], (len(points), 1))
+    for volume in (offset, visible):
+        for e in (volume_irradiance_cpu(volume, points, normals), volume.irradiance(points, normals)):
+            np.testing.assert_allclose(e[0], 2.0 * math.pi, rtol=0.02)  # <1/P> 1.5 is 1 to 1.1% (test_isotropic_field)
+            np.testing.assert_allclose(e, e[0] * fade[:, None], rtol=1e-5, atol=1e-6)

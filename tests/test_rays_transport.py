@@ -206,12 +206,7 @@ def test_closed_box_bounces_sum_to_the_geometric_series():
     the box reflects rho of what it receives, so bounce k carries rho^(k-1) of the first bounce's
     flux (to the extent the box is closed and uniform): the bounces' light sums to the series."""
     rho = 0.5
-    walls = box((-1, -1, 0), (1, 1, 2))
-    walls = walls[~np.isclose(walls[:, :, 2], 2.0).all(axis=1)]  # no lid
-    lid = [quad((-1, -1, 2), (2, 0, 0), (0, 0.9, 0)), quad((-1, 0.1, 2), (2, 0, 0), (0, 0.9, 0)),
-           quad((-1, -0.1, 2), (0.9, 0, 0), (0, 0.2, 0)), quad((0.1, -0.1, 2), (0.9, 0, 0), (0, 0.2, 0))]
-    tris = np.concatenate([walls] + lid)
-    scene = SceneData(tris, np.full((len(tris), 3), rho, np.float32), ZENITH)
+    scene = _skylit_box(rho)
     settings = Settings(transport="rays", resolution=16, bounds=((-1, -1, 0), (1, 1, 2)), rays=128, backend="cpu", bounces=4)
     vol = bake(scene, settings)
     flux = [sum(b) for b in vol.stats["bounce_flux"]]
@@ -219,6 +214,42 @@ def test_closed_box_bounces_sum_to_the_geometric_series():
     # Later bounces lose what escapes through the 0.2 x 0.2 m hole (1% of the box's surface).
     for r in ratios[1:]:
         assert r == pytest.approx(rho, rel=0.1), ratios
+
+
+def _skylit_box(rho: float) -> SceneData:
+    """test_closed_box_bounces_sum_to_the_geometric_series's box with its 0.2 m hole in the lid."""
+    walls = box((-1, -1, 0), (1, 1, 2))
+    walls = walls[~np.isclose(walls[:, :, 2], 2.0).all(axis=1)]
+    lid = [quad((-1, -1, 2), (2, 0, 0), (0, 0.9, 0)), quad((-1, 0.1, 2), (2, 0, 0), (0, 0.9, 0)),
+           quad((-1, -0.1, 2), (0.9, 0, 0), (0, 0.2, 0)), quad((0.1, -0.1, 2), (0.9, 0, 0), (0, 0.2, 0))]
+    tris = np.concatenate([walls] + lid)
+    return SceneData(tris, np.full((len(tris), 3), rho, np.float32), ZENITH)
+
+
+@pytest.mark.parametrize("moved, expected", [(0.0, 4), (0.5, 6)])
+def test_bounces_auto_goes_past_four_only_while_the_tail_moves(monkeypatch, moved, expected):
+    """Bounces 'auto' (rays): from bounce 4 on it stops once the geometric tail has settled
+    (bounce.tail_unsettled under 1% of the light), else it gathers on, to at most 6
+    (planner.MOST_AUTO_BOUNCES); the white box keeps gaining more than the 2% threshold, so only
+    the tail's rule stops it. The plan says why."""
+    import sys
+
+    from addon.engine import bounce, planner
+
+    calls = []
+
+    def unsettled(*args):
+        calls.append(len(args))
+        return moved
+
+    monkeypatch.setattr(bounce, "tail_unsettled", unsettled)
+    settings = Settings(transport="rays", resolution=8, bounds=((-1, -1, 0), (1, 1, 2)), rays=32, backend="cpu", bounces="auto")
+    vol = bake(_skylit_box(0.8), settings)
+    assert planner.MAX_AUTO_BOUNCES == 4 and planner.MOST_AUTO_BOUNCES == 6
+    assert vol.stats["bounces"] == expected and len(calls) == expected - 3
+    why = next(d for d in vol.stats["plan"] if d["decision"] == "bounces")["reason"]
+    assert ("settled, the last one gathered" in why) == (expected == 4) and ("MOST_AUTO_BOUNCES" in why) == (expected == 6), why
+    assert sys.modules["addon.engine.bake"].bounce is bounce
 
 
 @pytest.mark.parametrize("rho", [0.5, 0.8])

@@ -1,6 +1,8 @@
 """The previous bounce's light on a lattice (surface_light.py): the lattice interpolates
 linearly, and a bounce gathered from it matches the one looked up ray by ray."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -119,3 +121,60 @@ def test_the_backends_bake_the_same_further_bounces(gpu):
     band0 = cpu_volume.radiance_sh[:, 0]
     lit = band0 > 1e-3 * band0.max()
     assert np.percentile(np.abs(gpu_volume.radiance_sh[:, 0][lit] - band0[lit]) / band0[lit], 99) < 1e-2
+
+
+# --- beyond the volume's bounds ---------------------------------------------------------------------
+
+FADE_GRID = ((-1.0, -1.0, 0.0), (1.0, 1.0, 1.0))  # 8 x 8 x 4 cells of 0.25 m
+FADE_PROBE = (4, 4, 3)  # the cell (x, y, z) whose probe gathers: centre (0.125, 0.125, 0.875)
+
+
+def _uniform_level(grid, radiance: float):
+    """A level of isotropic radiance L everywhere (E = pi L on any surface inside), every probe traced."""
+    from addon.engine import LightVolume
+
+    sh9 = np.zeros((3, 9) + grid.shape_zyx, dtype=np.float32)
+    sh9[:, 0] = radiance * math.sqrt(4.0 * math.pi)  # L = c00 Y00, Y00 = 1 / sqrt(4 pi)
+    return LightVolume(grid, sh9, probe_mask=np.ones(grid.shape_zyx, dtype=bool), lookup="visible")
+
+
+def _faded_ground_irradiance(grid, probe, rho: float, radiance: float) -> float:
+    """What a downward receiver at `probe` gets from a ground at z = 0 that reflects rho E / pi with
+    E = pi L bounds_fade: the integral of rho L fade z^2 / r^4 over the ground (midpoint rule)."""
+    from addon.engine.lookup import bounds_fade
+
+    reach = 1.0 + 1.25 * grid.cell_size  # the fade is 0 from one cell beyond the box
+    s = (np.arange(2400) + 0.5) / 2400 * 2.0 * reach - reach
+    x, y = np.meshgrid(s, s, indexing="ij")
+    points = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    z = probe[2]
+    r2 = (x.ravel() - probe[0]) ** 2 + (y.ravel() - probe[1]) ** 2 + z * z
+    return float(np.sum(rho * radiance * bounds_fade(grid, points) * z * z / r2**2) * (s[1] - s[0]) ** 2)
+
+
+@pytest.mark.parametrize("backend_name", ["cpu", "gpu"])
+@pytest.mark.parametrize("ground_size", [40.0, 400.0])  # a lattice, and per-ray lookups (MAX_SUBDIVISIONS)
+def test_a_further_bounce_reads_no_light_beyond_the_volume(request, backend_name, ground_size):
+    """The ground reaches far beyond the volume; the previous bounce's light fades to 0 within a
+    cell outside the box (lookup.bounds_fade), so the probe above it gets the light of the ground
+    inside the bounds only. Reading the edge probes there instead would light all of the ground:
+    rho pi L over the whole lower hemisphere, 1.5x the faded value here."""
+    from addon.engine import sh
+
+    backend = request.getfixturevalue(backend_name)
+    rho, radiance = 0.5, 2.0
+    half = ground_size / 2.0
+    tris = quad((-half, -half, 0.0), (ground_size, 0.0, 0.0), (0.0, ground_size, 0.0)).astype(np.float32)
+    scene = SceneData(tris, np.full((2, 3), rho, dtype=np.float32), [Sun((0.0, 0.0, -1.0), (1.0, 1.0, 1.0))])
+    grid = grid_for((tris.min(axis=(0, 1)), tris.max(axis=(0, 1))), FADE_GRID, 8)
+    assert grid.dims == (8, 8, 4) and np.allclose(grid.origin, FADE_GRID[0])
+    assert (subdivisions(tris, grid)[0] > MAX_SUBDIVISIONS) == (ground_size > 100.0)
+    mask = np.zeros(grid.shape_zyx, dtype=bool)
+    mask[FADE_PROBE[2], FADE_PROBE[1], FADE_PROBE[0]] = True
+    result = backend.gather(scene, grid, mask, 4096, previous=_uniform_level(grid, radiance))
+    centre = np.asarray(grid.origin) + (np.asarray(FADE_PROBE) + 0.5) * grid.cell_size
+    coefficients = result.radiance_sh[:, :, FADE_PROBE[2], FADE_PROBE[1], FADE_PROBE[0]].astype(np.float64)  # (3, 9)
+    downward = coefficients @ sh.irradiance_basis(np.array([[0.0, 0.0, -1.0]]))[0]
+    expected = _faded_ground_irradiance(grid, centre, rho, radiance)
+    assert expected < 0.7 * rho * math.pi * radiance  # the test tells the fade from the edge's light
+    np.testing.assert_allclose(downward, expected, rtol=0.03)

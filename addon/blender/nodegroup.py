@@ -22,7 +22,9 @@ them; a colour Mix tree, whose factors for 'visible' carry the weights), then
 with the normal's basis values A_j Y_j(n) built once for the whole group (_Shared.basis), each
 page added to E as soon as it is read (_irradiance). A level reads the pages of the SH bands that
 hold light in its sequence (GroupLevel.bands: 'lpv' volumes have no band 2) and nothing else. The
-result is times scene.lpv.intensity.
+Beyond a level's box its E fades to 0 over
+OUTSIDE_FADE_CELLS cells (nodelookup._bounds_fade, lookup.bounds_fade). The result is times
+scene.lpv.intensity.
 
 Cycles. Its SVM compiler keeps every value on a stack of 255 floats and compiles the nodes in
 passes over the graph in the order they were made (each pass the nodes whose inputs are done);

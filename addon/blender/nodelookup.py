@@ -551,13 +551,27 @@ def _visible_level(build: NodeBuilder, tag: str, source: GroupLevel, shared: Sha
     return build.vector_math("MAXIMUM", irradiance, (0.0, 0.0, 0.0), label=f"{tag}Clamp")
 
 
+def _bounds_fade(build: NodeBuilder, tag: str, grid: Grid, position):
+    """lookup.bounds_fade: 1 - d / (OUTSIDE_FADE_CELLS h) clamped to [0, 1], d the largest over the
+    axes of how far `position` lies past a face of the level's box (0 inside)."""
+    below = build.vector_math("SUBTRACT", tuple(grid.origin), position, label=f"{tag}Below Bounds")
+    above = build.vector_math("SUBTRACT", position, tuple(grid.upper), label=f"{tag}Above Bounds")
+    x, y, z = build.separate(build.vector_math("MAXIMUM", below, above, label=f"{tag}Beyond Bounds"), f"{tag}Beyond Bounds XYZ")[:3]
+    outside = build.math("MAXIMUM", build.math("MAXIMUM", x, y, label=f"{tag}Beyond XY"),
+                         build.math("MAXIMUM", z, 0.0, label=f"{tag}Beyond Z"), label=f"{tag}Outside Bounds")
+    return build.math("MULTIPLY_ADD", outside, -1.0 / (lookup.OUTSIDE_FADE_CELLS * grid.cell_size), 1.0,
+                      label=f"{tag}Bounds Fade", clamp=True)
+
+
 def level_irradiance(build: NodeBuilder, level: int, source: GroupLevel, shared: Shared, frames: SequenceFrames):
     """The irradiance sub-tree of one level: lookup.volume_irradiance_cpu for its lookup, as a
-    nested group ("Level k"; its pages and visibility nested in it) whose output is returned."""
+    nested group ("Level k"; its pages and visibility nested in it) whose output is returned,
+    faded beyond the level's box (lookup.bounds_fade)."""
     if source.lookup not in LOOKUPS:
         raise ValueError(f"unknown lookup {source.lookup!r}")
     make = _visible_level if source.lookup == "visible" else _offset_level
     tag = level_tag(level)
     part = build.subgroup(f"Level {level}")
-    return part.finish({"Irradiance": make(part, tag, source, shared, frames)})["Irradiance"]
+    irradiance = part.finish({"Irradiance": make(part, tag, source, shared, frames)})["Irradiance"]
+    return build.scale(irradiance, _bounds_fade(build, tag, source.grid, shared.position), f"{tag}Faded Beyond Bounds")
 

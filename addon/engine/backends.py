@@ -134,7 +134,8 @@ class GpuBackend:
         radiance SH9 ('visible' or 'offset') through lookup_probes.comp (probes_gpu.py). A level
         too large for this GPU's storage buffers is read on the CPU."""
         if level.lookup == "offset" and level.intensity_sh is not None:
-            return self.irradiance(level.intensity_sh, level.grid, points, normals)
+            e = self.irradiance(level.intensity_sh, level.grid, points, normals)
+            return (e * lookup.bounds_fade(level.grid, points)[:, None]).astype(np.float32)
         try:
             return probes_gpu.volume_irradiance_gpu(self.gpu, level, points, normals)
         except probes_gpu.GpuLimitExceeded:

@@ -429,7 +429,7 @@ def _bake_rays(backend, reason, scene, settings, the_plan, estimate, seconds, st
     results = [first]
     total = first.radiance_sh.astype(np.float64)
     wanted = settings.bounces
-    limit = planner.MAX_AUTO_BOUNCES if wanted == AUTO else wanted
+    limit = planner.MOST_AUTO_BOUNCES if wanted == AUTO else wanted
     why = "set in the settings"
     tail_rgb = [0.0, 0.0, 0.0]
     if limit > 1:
@@ -442,8 +442,10 @@ def _bake_rays(backend, reason, scene, settings, the_plan, estimate, seconds, st
                 results.append(result)
                 total += result.radiance_sh
                 if wanted == AUTO:
-                    why, stop = _auto_bounce(len(results), fraction, settings.bounce_threshold, limit, "gathered",
+                    why, stop = _auto_bounce(len(results), fraction, settings.bounce_threshold, None, "gathered",
                                              "of the light before it at the mean probe (light_gain)")
+                    if not stop and len(results) >= planner.MAX_AUTO_BOUNCES:
+                        why, stop = _tail_settles(why, results, fraction, scene, limit)
                     if stop:
                         break
             if wanted == AUTO and len(results) >= 2:
@@ -483,17 +485,33 @@ def probe_level(grid, surfaces: visibility.SurfaceData, radiance_sh: np.ndarray)
                        plane_visibility=surfaces.plane_visibility, anchors=surfaces.anchors if traced else None)
 
 
-def _auto_bounce(count: int, fraction: float, threshold: float, limit: int, done: str,
+def _auto_bounce(count: int, fraction: float, threshold: float, limit: Optional[int], done: str,
                  measure: str = "of the light before it") -> tuple[str, bool]:
     """Bounces 'auto', after bounce `count` (gathered or propagated: `done`) added `fraction` of
     the light before it (`measure` says how it was weighed): the decision's reason, and whether it
-    is the last."""
+    is the last. `limit`: the most bounces, named in the reason when reached (None: the caller
+    decides that, as the rays transport does in _tail_settles)."""
     why = f"bounce {count} adds {fraction:.1%} {measure}"
     if fraction < threshold:
         return why + f", under the {threshold:.0%} threshold: the last one {done}", True
-    if count == limit:
+    if limit is not None and count == limit:
         why += f"; {limit} is the most the planner bakes (planner.MAX_AUTO_BOUNCES)"
     return why, False
+
+
+def _tail_settles(why: str, results: list, gain: float, scene, limit: int) -> tuple[str, bool]:
+    """Transport 'rays', bounces 'auto', from planner.MAX_AUTO_BOUNCES on: the last bounce when the
+    geometric tail has settled (bounce.tail_unsettled under bounce.TAIL_SETTLED_FRACTION of the
+    light at the mean probe; `gain` the last bounce's light_gain) or `limit`
+    (planner.MOST_AUTO_BOUNCES) is reached."""
+    moved = bounce.tail_unsettled(results[-3].radiance_sh, results[-2].radiance_sh, results[-1].radiance_sh, gain,
+                                  scene.albedo.max(axis=0))
+    why += f"; its tail moves {moved:.1%} of the mean probe's light between the last two ratios (bounce.tail_unsettled)"
+    if moved <= bounce.TAIL_SETTLED_FRACTION:
+        return why + f", under {bounce.TAIL_SETTLED_FRACTION:.0%}: settled, the last one gathered", True
+    if len(results) >= limit:
+        return why + f"; {limit} is the most the planner bakes (planner.MOST_AUTO_BOUNCES)", True
+    return why + ": one more bounce", False
 
 
 def light_gain(added: np.ndarray, so_far: np.ndarray) -> float:

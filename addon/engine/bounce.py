@@ -173,6 +173,32 @@ def bounce_tail(before_last: np.ndarray, last: np.ndarray, albedo_max) -> tuple[
     return np.asarray(last, dtype=np.float64) * factor.reshape((3,) + (1,) * (np.ndim(last) - 1)), ratio
 
 
+# The tail is settled when the last two bounce ratios give tails within this fraction of the light
+# at the mean probe (tail_unsettled): a third of the 3% bias the accuracy targets allow.
+TAIL_SETTLED_FRACTION = 0.01
+
+
+def tail_unsettled(before_before: np.ndarray, before_last: np.ndarray, last: np.ndarray, gain: float, albedo_max) -> float:
+    """How far the geometric tail (bounce_tail) still moves, as a fraction of the light at the mean
+    probe: gain |f(r_K) - f(r_{K-1})|, f(r) = r / (1 - r), r_K the ratio of the last two bounces
+    and r_{K-1} of the two before (band 0 summed per colour, bounded as bounce_tail bounds it; the
+    largest change over the colours), `gain` what the last bounce added to the light before it at
+    the mean probe (bake.light_gain; the tail of a probe is f(r) times its last bounce). Why: the
+    tail is exact once successive bounces shrink by one ratio (bounce_tail: the transport's
+    dominant eigenvector has taken over); while the ratio still changes, bounces are missing.
+    Measured on plane_room (a white room in sunlit ground, python -m tools.accuracy.bounces): the
+    ratios of bounces 2-7 were 0.17, 0.18, 0.51, 0.58, 0.62, 0.63 (the ground's fast decay first,
+    then the room's), and the tail after 4 bounces left its GI 7.1% too dark, after 6 1.8%."""
+    def band0(x):
+        return np.asarray(x, dtype=np.float64)[:, 0].reshape(3, -1).sum(axis=1)
+
+    cap = np.minimum(np.asarray(albedo_max, dtype=np.float64), 1.0 - 1e-6)
+    a, b, c = band0(before_before), band0(before_last), band0(last)
+    ratio_now = np.clip(np.divide(c, b, out=np.zeros(3), where=b > 0.0), 0.0, cap)
+    ratio_before = np.clip(np.divide(b, a, out=np.zeros(3), where=a > 0.0), 0.0, cap)
+    return float(gain) * float(np.max(np.abs(ratio_now / (1.0 - ratio_now) - ratio_before / (1.0 - ratio_before))))
+
+
 # --- memory ---------------------------------------------------------------------------------------
 
 

@@ -6,8 +6,9 @@ cell its own light was injected into), turned into radiance SH by the cube's pro
 normalisation L = <1/P> A / h^2 (sh.MEAN_INVERSE_PROJECTED_AREA), and integrated against the
 receiver's clamped cosine:
     E(n) = <1/P> / h^2 * (0.886227 A00 - 1.023327 (A1 . n))      [W/m^2]
-Negative values (SH ringing behind a lobe) are clamped to 0. Points outside the grid read the
-nearest cell (clamp to edge), as a texture lookup would.
+Negative values (SH ringing behind a lobe) are clamped to 0. The interpolation clamps to the edge
+cells, as a texture lookup would; a level's own lookup (volume_irradiance_cpu) then fades to 0
+over the first cell outside its box (bounds_fade): the volume holds no light beyond its bounds.
 """
 
 from __future__ import annotations
@@ -81,6 +82,26 @@ def cascade_weight(grid: Grid, outer: Grid, points: np.ndarray) -> np.ndarray:
         face = grid.upper[axis] if side > 0 else grid.origin[axis]
         d = np.minimum(d, side * (face - p[:, axis]))
     return np.clip(d / grid.cell_size - 1.0, 0.0, 1.0)
+
+
+# How far beyond a level's box its light fades to 0, in its cells (bounds_fade).
+OUTSIDE_FADE_CELLS = 1.0
+
+
+def bounds_fade(grid: Grid, points: np.ndarray) -> np.ndarray:
+    """How much of a level's light a point (N, 3) keeps, in [0, 1]: 1 inside the level's box, 0
+    from OUTSIDE_FADE_CELLS cells beyond it, linear between in the distance d outside (the largest
+    over the axes of how far the point lies past a face). Why: the volume holds no light beyond
+    its bounds, and clamping to the edge cells would spread the edge's light over everything out
+    there. Measured on plane_room (a room in 30 m of sunlit ground, bounds 0.5 m around it): the
+    second bounce's rays meet the ground outside the grid, and reading the edge probes there made
+    that bounce 6.7% brighter than Cycles' (the 2-bounce minus the 1-bounce render), the third
+    11.0%; reading 0 outside took the second to -0.2%. The ramp over a cell keeps the light
+    continuous at the bounds, as the cascade blend does between levels (cascade_weight). The node
+    group and probe_lookup.glsl compute the same."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    outside = np.maximum(np.asarray(grid.origin) - p, p - np.asarray(grid.upper)).max(axis=1)
+    return np.clip(1.0 - np.maximum(outside, 0.0) / (OUTSIDE_FADE_CELLS * grid.cell_size), 0.0, 1.0)
 
 
 def irradiance_cpu(volume: np.ndarray, grid: Grid, points, normals) -> np.ndarray:
@@ -268,7 +289,13 @@ def offset_irradiance_cpu(radiance_sh: np.ndarray, grid: Grid, points, normals) 
 def volume_irradiance_cpu(volume, points, normals) -> np.ndarray:
     """Irradiance (N, 3) float32 from one level of a LightVolume, with its own lookup: 'visible'
     (probe_irradiance_cpu) or 'offset' (irradiance_cpu of its intensity where it has it, which is
-    what offset_irradiance_cpu of its radiance gives)."""
+    what offset_irradiance_cpu of its radiance gives), faded to 0 beyond the level's box
+    (bounds_fade)."""
+    e = _level_irradiance_cpu(volume, points, normals)
+    return (e * bounds_fade(volume.grid, points)[:, None]).astype(np.float32)
+
+
+def _level_irradiance_cpu(volume, points, normals) -> np.ndarray:
     if volume.lookup == "visible":
         mask = volume.probe_mask if volume.probe_mask is not None else np.ones(volume.grid.shape_zyx, dtype=bool)
         planes = volume.planes

@@ -74,6 +74,10 @@ PLANNING_RSM_SIZE = 256
 # covers every triangle and occlusion is built (both conservative, stated in the plan).
 MAX_PLANES = 4096
 MAX_AUTO_BOUNCES = 4
+# Transport 'rays': past MAX_AUTO_BOUNCES, bounces 'auto' goes on while the geometric tail has not
+# settled (bounce.tail_unsettled), up to this many. plane_room needs 6 (its tail of 4 left it 7.1%
+# too dark; python -m tools.accuracy.bounces); each costs a further bounce's gather (~3-5 s at Final).
+MOST_AUTO_BOUNCES = 6
 # Planes are told apart to 1e-4 in the normal and 1e-5 of the scene's size in offset; "in front of"
 # needs more than 1e-5 of the scene's size (float32 vertices hold ~6e-8 relative).
 NORMAL_QUANTUM = 1e-4

@@ -183,6 +183,7 @@ class _LevelBuffers:
         _set(prog, "lookup_visibility_offset", int(self.visibility_offset))
         _set(prog, "lookup_tolerance", float(lookup.TOLERANCE))
         _set(prog, "lookup_fallback", float(lookup.FALLBACK))
+        _set(prog, "lookup_outside_fade", float(lookup.OUTSIDE_FADE_CELLS))
         _set(prog, "lookup_alignment", float(lookup.ON_PIECE_ALIGNMENT))
         _set(prog, "lookup_anchor_offset", int(self.anchor_offset))
         _set(prog, "lookup_anchor_ramp", float(lookup.ANCHOR_RAMP))

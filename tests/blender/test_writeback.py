@@ -277,8 +277,8 @@ def test_image_sequence_follows_frames(scene):
 # --- the node group against the engine ----------------------------------------------------------
 
 # Planes seen from above, each over its own x strip: (x range, y range, a point, normal). The
-# first leaves the grid in x and y and the third lies above it (clamp to edge); the second is
-# tilted across three z slices.
+# first leaves the grid in x and y and the third lies above it (the light fades beyond the box,
+# lookup.bounds_fade); the second is tilted across three z slices.
 PLANES = (
     ((-1.25, -0.35), (-1.05, 1.05), (-0.8, 0.0, 0.35), (0.0, 0.0, 1.0)),
     ((-0.25, 0.65), (-1.05, 1.05), (0.2, 0.0, 0.55), (0.55, -0.3, 0.78)),
