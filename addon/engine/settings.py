@@ -100,7 +100,8 @@ class Settings:
     can lie between a lit surface and a receiver (planner.py).
     bounces: light bounces to simulate (1: sun -> surface -> receiver); 'auto': add bounces while
     the next one's flux, measured before it is propagated, is at least bounce_threshold of the flux
-    baked so far (at most planner.MAX_AUTO_BOUNCES).
+    baked so far (at most planner.MAX_AUTO_BOUNCES; transport 'rays' goes on to at most
+    planner.MOST_AUTO_BOUNCES while the geometric tail has not settled, bounce.tail_unsettled).
     bounce_threshold: see bounces.
     cascades: nested grids (Kaplanyan & Dachsbacher 2010): level 0 has `resolution` cells along
     each axis around the centre of the focus (or of the bounds), each further level twice the cell
