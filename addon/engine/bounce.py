@@ -152,6 +152,16 @@ def estimated_extra_fraction(reinjected_flux, flux_so_far) -> float:
     return extra / so_far
 
 
+def bounce_ratio(before_last: np.ndarray, last: np.ndarray, albedo_max) -> np.ndarray:
+    """r (3,): the last bounce's light over the one before it, band 0 summed over the cells per
+    colour, bounded to [0, the brightest albedo] (and below 1); 0 where nothing came before
+    (bounce_tail says why)."""
+    before = np.asarray(before_last, dtype=np.float64)[:, 0].reshape(3, -1).sum(axis=1)
+    after = np.asarray(last, dtype=np.float64)[:, 0].reshape(3, -1).sum(axis=1)
+    ratio = np.divide(after, before, out=np.zeros(3), where=before > 0.0)
+    return np.clip(ratio, 0.0, np.minimum(np.asarray(albedo_max, dtype=np.float64), 1.0 - 1e-6))
+
+
 def bounce_tail(before_last: np.ndarray, last: np.ndarray, albedo_max) -> tuple[np.ndarray, np.ndarray]:
     """The bounces after the last one baked, summed: last * r / (1 - r) per colour, with r the
     measured ratio of the last bounce's light to the one before it (band 0 summed over the cells).
@@ -165,10 +175,7 @@ def bounce_tail(before_last: np.ndarray, last: np.ndarray, albedo_max) -> tuple[
     box of uniform albedo rho, T of uniform light is rho times it: r = rho, and the tail is exact.
     r is bounded by the brightest albedo of the scene, per colour (light cannot come back brighter
     than the brightest surface reflects it), and at 0 (nothing left)."""
-    before = np.asarray(before_last, dtype=np.float64)[:, 0].reshape(3, -1).sum(axis=1)
-    after = np.asarray(last, dtype=np.float64)[:, 0].reshape(3, -1).sum(axis=1)
-    ratio = np.divide(after, before, out=np.zeros(3), where=before > 0.0)
-    ratio = np.clip(ratio, 0.0, np.minimum(np.asarray(albedo_max, dtype=np.float64), 1.0 - 1e-6))
+    ratio = bounce_ratio(before_last, last, albedo_max)
     factor = ratio / (1.0 - ratio)
     return np.asarray(last, dtype=np.float64) * factor.reshape((3,) + (1,) * (np.ndim(last) - 1)), ratio
 
@@ -189,13 +196,8 @@ def tail_unsettled(before_before: np.ndarray, before_last: np.ndarray, last: np.
     Measured on plane_room (a white room in sunlit ground, python -m tools.accuracy.bounces): the
     ratios of bounces 2-7 were 0.17, 0.18, 0.51, 0.58, 0.62, 0.63 (the ground's fast decay first,
     then the room's), and the tail after 4 bounces left its GI 7.1% too dark, after 6 1.8%."""
-    def band0(x):
-        return np.asarray(x, dtype=np.float64)[:, 0].reshape(3, -1).sum(axis=1)
-
-    cap = np.minimum(np.asarray(albedo_max, dtype=np.float64), 1.0 - 1e-6)
-    a, b, c = band0(before_before), band0(before_last), band0(last)
-    ratio_now = np.clip(np.divide(c, b, out=np.zeros(3), where=b > 0.0), 0.0, cap)
-    ratio_before = np.clip(np.divide(b, a, out=np.zeros(3), where=a > 0.0), 0.0, cap)
+    ratio_now = bounce_ratio(before_last, last, albedo_max)
+    ratio_before = bounce_ratio(before_before, before_last, albedo_max)
     return float(gain) * float(np.max(np.abs(ratio_now / (1.0 - ratio_now) - ratio_before / (1.0 - ratio_before))))
 
 
