@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from pathlib import Path
 
@@ -33,7 +31,7 @@ from sample_scenes import procedural
 from . import eevee_peer, metrics
 from .__main__ import SCENES
 from .metrics import percent
-from .reference import MULTI_BOUNCE, add_reference_arguments, cached_reference
+from .reference import MULTI_BOUNCE, add_reference_arguments, cached_reference, machine
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 BOUNCE_COUNTS = (1, 2, 4, "auto")
@@ -98,7 +96,7 @@ def main(argv=None) -> int:
         args.output.parent.mkdir(parents=True, exist_ok=True)
         args.output.with_suffix(".partial.json").write_text(json.dumps(rows, indent=1))
     run = {"width": args.width, "height": args.height, "samples": args.samples, "multi_bounce": MULTI_BOUNCE,
-           "seconds": round(time.perf_counter() - started), "machine": f"{platform.machine()}, {os.cpu_count()} cores"}
+           "seconds": round(time.perf_counter() - started), "machine": machine()}
     args.output.write_text(json.dumps({"run": run, "rows": rows}, indent=1))
     args.output.with_suffix(".partial.json").unlink(missing_ok=True)
     args.output.with_suffix(".md").write_text(table(rows, run))

@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from pathlib import Path
 
@@ -26,7 +24,7 @@ from sample_scenes import procedural
 
 from .__main__ import SCENES
 from .metrics import percent
-from .reference import MULTI_BOUNCE, add_reference_arguments, cached_reference
+from .reference import MULTI_BOUNCE, add_reference_arguments, cached_reference, machine
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 RESOLUTIONS = (16, 32, 64)
@@ -56,7 +54,7 @@ def main(argv=None) -> int:
                 rows.append({"scene": name, "resolution": resolution, "bounces": bounces, "bounces_baked": volume.stats["bounces"],
                              "versus": versus, "seconds": seconds, "dims": volume.stats["grid"]["dims"], **result.as_dict()})
     run = {"width": args.width, "height": args.height, "samples": args.samples, "rays": AUTO_RAYS,
-           "seconds": round(time.perf_counter() - started), "machine": f"{platform.machine()}, {os.cpu_count()} cores"}
+           "seconds": round(time.perf_counter() - started), "machine": machine()}
     args.output.parent.mkdir(parents=True, exist_ok=True)
     args.output.write_text(json.dumps({"run": run, "rows": rows}, indent=1))
     args.output.with_suffix(".md").write_text(table(rows, run))

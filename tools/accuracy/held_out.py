@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import subprocess
 import sys
 import time
@@ -35,7 +33,7 @@ from sample_scenes.held_out import HELD_OUT
 
 from . import report
 from .metrics import percent
-from .reference import MULTI_BOUNCE, cached_reference
+from .reference import MULTI_BOUNCE, cached_reference, machine
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 BLENDS = REPO_ROOT / "out" / "held_out"
@@ -91,7 +89,7 @@ def main(argv=None) -> int:
             volume = bake(sample.scene, Settings(**values))
             rows.append(_row(name, preset, f"{MULTI_BOUNCE} bounces", volume, several.compare(volume)))
     run = {"seconds": round(time.perf_counter() - started), "override": args.override,
-           "machine": f"{platform.machine()}, {os.cpu_count()} cores", "width": args.width, "height": args.height,
+           "machine": machine(), "width": args.width, "height": args.height,
            "samples": args.samples}
     args.output.write_text(json.dumps({"run": run, "rows": rows}, indent=1))
     args.output.with_suffix(".md").write_text(table(rows, run))

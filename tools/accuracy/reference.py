@@ -28,6 +28,7 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import platform
 import tempfile
 import time
 from dataclasses import dataclass, fields
@@ -110,6 +111,11 @@ class Reference:
         values["render_seconds"] = float(values["render_seconds"])
         values["key"] = str(values["key"])
         return cls(**values)
+
+
+def machine() -> str:
+    """What a tool's run records as the machine its seconds were measured on: "x86_64, 2 cores"."""
+    return f"{platform.machine()}, {os.cpu_count()} cores"
 
 
 def add_reference_arguments(parser, scenes) -> None:

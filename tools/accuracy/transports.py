@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from pathlib import Path
 
@@ -27,7 +25,7 @@ from addon.engine.grid import grid_for
 from sample_scenes import procedural
 
 from .__main__ import SCENES
-from .reference import add_reference_arguments, cached_reference
+from .reference import add_reference_arguments, cached_reference, machine
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 VARIANTS = (("classic", {"transport": "lpv"}), *((f"ordinates n={n}", {"transport": "ordinates", "ordinate_resolution": n}) for n in (2, 4, 6)))
@@ -75,7 +73,7 @@ def main(argv=None) -> int:
         args.output.parent.mkdir(parents=True, exist_ok=True)
         args.output.with_suffix(".partial.json").write_text(json.dumps(rows, indent=1))
     run = {"width": args.width, "height": args.height, "samples": args.samples, "seconds": round(time.perf_counter() - started),
-           "machine": f"{platform.machine()}, {os.cpu_count()} cores"}
+           "machine": machine()}
     args.output.write_text(json.dumps({"run": run, "rows": rows}, indent=1))
     args.output.with_suffix(".partial.json").unlink(missing_ok=True)
     args.output.with_suffix(".md").write_text(table(rows, run))
