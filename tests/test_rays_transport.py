@@ -154,6 +154,7 @@ def test_floor_wall_corner_matches_the_form_factor(resolution):
     np.testing.assert_allclose(got, exact, rtol=0.05)
 
 
+
 def sealed_box(thickness: float):
     """A closed 2 m box standing on a sunlit 40 m ground, lit by a low sun from the side: single
     planes (thickness 0) or slabs `thickness` thick. Returns the scene and receivers inside on
@@ -214,6 +215,29 @@ def test_closed_box_bounces_sum_to_the_geometric_series():
     # Later bounces lose what escapes through the 0.2 x 0.2 m hole (1% of the box's surface).
     for r in ratios[1:]:
         assert r == pytest.approx(rho, rel=0.1), ratios
+
+
+def test_traced_corner_visibility_reads_as_the_baked_pieces_on_a_plain_wall():
+    """tools.accuracy.limits reads the probes with segments traced from each point to its corner
+    probes (probe_irradiance_cpu's `seen`) to measure what the baked visibility loses. On the lit
+    outer wall of the sealed box (single planes) the baked pieces are exact, so both read the same
+    light; with every segment blocked a point reads 0 (shut off from its probes, as on a piece)."""
+    from addon.engine import lookup
+    from tools.accuracy.limits import traced_corner_visibility
+
+    scene, _, _, points, normals = sealed_box(0.0)
+    vol = bake(scene, Settings(transport="rays", resolution=16, bounds=((-1.5, -1.5, 0.0), (1.5, 1.5, 2.5)), rays=64, backend="cpu"))
+    seen = traced_corner_visibility(scene, vol.grid, points, normals)
+    assert seen.min() == 0.0 and seen.max() == 1.0  # the probes inside the box are cut off, those outside are not
+
+    def read(visibility):
+        return lookup.probe_irradiance_cpu(vol.radiance_sh, vol.probe_mask, vol.planes, vol.grid, points, normals,
+                                           vol.plane_visibility, vol.anchors, seen=visibility)[:, 0]
+
+    baked = vol.irradiance(points, normals)[:, 0]
+    assert baked.min() > 0.0
+    np.testing.assert_allclose(read(seen), baked, rtol=0.01)
+    assert np.all(read(np.zeros_like(seen)) == 0.0)
 
 
 def _skylit_box(rho: float) -> SceneData:

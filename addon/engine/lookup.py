@@ -195,11 +195,16 @@ ANCHOR_RAMP = 0.1  # x's distance to a plane (in TOLERANCEs) from which its side
 
 
 def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes: np.ndarray, grid: Grid, points, normals,
-                         plane_visibility: np.ndarray | None = None, anchors: np.ndarray | None = None) -> np.ndarray:
+                         plane_visibility: np.ndarray | None = None, anchors: np.ndarray | None = None,
+                         seen: np.ndarray | None = None) -> np.ndarray:
     """Indirect irradiance (N, 3) float32 from probes: radiance_sh (3, 9, nz, ny, nx) incident
     radiance SH (sh.SH9_ORDER), probe_mask (nz, ny, nx), planes (K, 4, dz, dy, dx), and
     plane_visibility (K, 8, dz, dy, dx) with anchors (K, 3, dz, dy, dx), or None, of
-    visibility.analyse; the weights above."""
+    visibility.analyse; the weights above. `seen` (N, 8), in [0, 1], replaces each corner's
+    visibility v'_i (corner c picks the upper probe along axis k where bit k of c is set) and so
+    counts the point as on a piece (kappa = (1 - alpha) (1 - o) with o = 1):
+    the accuracy tool passes the segments it traced from each point to its corner probes, to
+    measure what the baked visibility loses against exact visibility (tools.accuracy.limits)."""
     from .visibility import dual_cell, dual_centre
 
     p, n = _check_points(points, normals)
@@ -244,11 +249,16 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
         tests = np.prod(1.0 - a * (1.0 - np.clip(sign_x * side_c / tolerance, 0.0, 1.0)), axis=0)
         if plane_visibility is not None:
             tests = on_share * piece[corner] + (1.0 - on_share) * tests
+        if seen is not None:
+            tests = np.asarray(seen, dtype=np.float64)[:, corner]
         corners.append((w * flat_mask[flat], v, v * tests, flat))
     visible = sum(wm * seen for wm, _, seen, _ in corners)
     traced = sum(wm for wm, _, _, _ in corners)
     alpha = np.minimum(np.divide(visible, FALLBACK * traced, out=np.zeros_like(visible), where=traced > 0.0), 1.0)
-    kappa = (1.0 - alpha) * (1.0 - on_share if plane_visibility is not None else 1.0)
+    # How much x counts as on a piece for the fallback: traced visibility (`seen`) is exact, so a
+    # point it shuts off from every probe reads 0, as one on a piece does.
+    on_piece = 1.0 if seen is not None else on_share if plane_visibility is not None else 0.0
+    kappa = (1.0 - alpha) * (1.0 - on_piece)
     total = np.zeros((len(p), 3))
     weight = np.zeros(len(p))
     for wm, back, seen, flat in corners:
