@@ -33,7 +33,7 @@ from sample_scenes.held_out import HELD_OUT
 
 from . import held_out
 from .metrics import percent
-from .reference import cached_reference, machine
+from .reference import add_reference_arguments, cached_reference, machine
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 EXACT_RAYS = 1024  # per pixel: as many as the reference's samples per render
@@ -132,11 +132,7 @@ def table(rows: list[dict], run: dict) -> str:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scenes", default="atrium,living_room")
-    parser.add_argument("--width", type=int, default=240)
-    parser.add_argument("--height", type=int, default=180)
-    parser.add_argument("--samples", type=int, default=1024)
-    parser.add_argument("--cache", type=Path, default=REPO_ROOT / "out" / "accuracy_cache")
+    add_reference_arguments(parser, ("atrium", "living_room"))
     parser.add_argument("--output", type=Path, default=REPO_ROOT / "docs" / "accuracy" / "limits.json")
     args = parser.parse_args(argv)
     started = time.perf_counter()
