@@ -154,7 +154,6 @@ def test_floor_wall_corner_matches_the_form_factor(resolution):
     np.testing.assert_allclose(got, exact, rtol=0.05)
 
 
-
 def sealed_box(thickness: float):
     """A closed 2 m box standing on a sunlit 40 m ground, lit by a low sun from the side: single
     planes (thickness 0) or slabs `thickness` thick. Returns the scene and receivers inside on
@@ -219,7 +218,7 @@ def test_closed_box_bounces_sum_to_the_geometric_series():
 
 def test_traced_corner_visibility_reads_as_the_baked_pieces_on_a_plain_wall():
     """tools.accuracy.limits reads the probes with segments traced from each point to its corner
-    probes (probe_irradiance_cpu's `seen`) to measure what the baked visibility loses. On the lit
+    probes (the lookup's corner_visibility) to measure what the baked visibility loses. On the lit
     outer wall of the sealed box (single planes) the baked pieces are exact, so both read the same
     light; with every segment blocked a point reads 0 (shut off from its probes, as on a piece)."""
     from addon.engine import lookup
@@ -231,8 +230,7 @@ def test_traced_corner_visibility_reads_as_the_baked_pieces_on_a_plain_wall():
     assert seen.min() == 0.0 and seen.max() == 1.0  # the probes inside the box are cut off, those outside are not
 
     def read(visibility):
-        return lookup.probe_irradiance_cpu(vol.radiance_sh, vol.probe_mask, vol.planes, vol.grid, points, normals,
-                                           vol.plane_visibility, vol.anchors, seen=visibility)[:, 0]
+        return lookup.volume_irradiance_cpu(vol, points, normals, corner_visibility=visibility)[:, 0]
 
     baked = vol.irradiance(points, normals)[:, 0]
     assert baked.min() > 0.0

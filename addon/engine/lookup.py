@@ -196,11 +196,11 @@ ANCHOR_RAMP = 0.1  # x's distance to a plane (in TOLERANCEs) from which its side
 
 def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes: np.ndarray, grid: Grid, points, normals,
                          plane_visibility: np.ndarray | None = None, anchors: np.ndarray | None = None,
-                         seen: np.ndarray | None = None) -> np.ndarray:
+                         corner_visibility: np.ndarray | None = None) -> np.ndarray:
     """Indirect irradiance (N, 3) float32 from probes: radiance_sh (3, 9, nz, ny, nx) incident
     radiance SH (sh.SH9_ORDER), probe_mask (nz, ny, nx), planes (K, 4, dz, dy, dx), and
     plane_visibility (K, 8, dz, dy, dx) with anchors (K, 3, dz, dy, dx), or None, of
-    visibility.analyse; the weights above. `seen` (N, 8), in [0, 1], replaces each corner's
+    visibility.analyse; the weights above. `corner_visibility` (N, 8), in [0, 1], replaces each corner's
     visibility v'_i (corner c picks the upper probe along axis k where bit k of c is set) and so
     counts the point as on a piece (kappa = (1 - alpha) (1 - o) with o = 1):
     the accuracy tool passes the segments it traced from each point to its corner probes, to
@@ -249,15 +249,15 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
         tests = np.prod(1.0 - a * (1.0 - np.clip(sign_x * side_c / tolerance, 0.0, 1.0)), axis=0)
         if plane_visibility is not None:
             tests = on_share * piece[corner] + (1.0 - on_share) * tests
-        if seen is not None:
-            tests = np.asarray(seen, dtype=np.float64)[:, corner]
+        if corner_visibility is not None:
+            tests = np.asarray(corner_visibility, dtype=np.float64)[:, corner]
         corners.append((w * flat_mask[flat], v, v * tests, flat))
     visible = sum(wm * seen for wm, _, seen, _ in corners)
     traced = sum(wm for wm, _, _, _ in corners)
     alpha = np.minimum(np.divide(visible, FALLBACK * traced, out=np.zeros_like(visible), where=traced > 0.0), 1.0)
-    # How much x counts as on a piece for the fallback: traced visibility (`seen`) is exact, so a
-    # point it shuts off from every probe reads 0, as one on a piece does.
-    on_piece = 1.0 if seen is not None else on_share if plane_visibility is not None else 0.0
+    # How much x counts as on a piece for the fallback: traced visibility (corner_visibility) is
+    # exact, so a point it shuts off from every probe reads 0, as one on a piece does.
+    on_piece = 1.0 if corner_visibility is not None else on_share if plane_visibility is not None else 0.0
     kappa = (1.0 - alpha) * (1.0 - on_piece)
     total = np.zeros((len(p), 3))
     weight = np.zeros(len(p))
@@ -296,16 +296,18 @@ def offset_irradiance_cpu(radiance_sh: np.ndarray, grid: Grid, points, normals) 
     return np.maximum(e, 0.0).astype(np.float32)
 
 
-def volume_irradiance_cpu(volume, points, normals) -> np.ndarray:
+def volume_irradiance_cpu(volume, points, normals, corner_visibility: np.ndarray | None = None) -> np.ndarray:
     """Irradiance (N, 3) float32 from one level of a LightVolume, with its own lookup: 'visible'
-    (probe_irradiance_cpu) or 'offset' (irradiance_cpu of its intensity where it has it, which is
-    what offset_irradiance_cpu of its radiance gives), faded to 0 beyond the level's box
-    (bounds_fade)."""
-    e = _level_irradiance_cpu(volume, points, normals)
+    (probe_irradiance_cpu, with its corner_visibility when given) or 'offset' (irradiance_cpu of
+    its intensity where it has it, which is what offset_irradiance_cpu of its radiance gives),
+    faded to 0 beyond the level's box (bounds_fade)."""
+    e = _level_irradiance_cpu(volume, points, normals, corner_visibility)
     return (e * bounds_fade(volume.grid, points)[:, None]).astype(np.float32)
 
 
-def _level_irradiance_cpu(volume, points, normals) -> np.ndarray:
+def _level_irradiance_cpu(volume, points, normals, corner_visibility) -> np.ndarray:
+    if corner_visibility is not None and volume.lookup != "visible":
+        raise ValueError(f"corner_visibility is for the 'visible' lookup, not {volume.lookup!r}")
     if volume.lookup == "visible":
         mask = volume.probe_mask if volume.probe_mask is not None else np.ones(volume.grid.shape_zyx, dtype=bool)
         planes = volume.planes
@@ -313,7 +315,7 @@ def _level_irradiance_cpu(volume, points, normals) -> np.ndarray:
             dual = tuple(int(n) for n in np.maximum(np.asarray(volume.grid.shape_zyx) - 1, 1))
             planes = np.zeros((1, 4) + dual, dtype=np.float32)
         return probe_irradiance_cpu(volume.radiance_sh, mask, planes, volume.grid, points, normals, volume.plane_visibility,
-                                    volume.anchors)
+                                    volume.anchors, corner_visibility)
     if volume.intensity_sh is not None:
         return irradiance_cpu(volume.intensity_sh, volume.grid, points, normals)
     return offset_irradiance_cpu(volume.radiance_sh, volume.grid, points, normals)

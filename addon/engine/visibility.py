@@ -95,7 +95,7 @@ def _unflat(grid: Grid, flat: np.ndarray) -> np.ndarray:
 
 
 # The 8 corners of a dual cell as (x, y, z) offsets of 0 or 1, x fastest (the lookup's order).
-_CORNER_BITS = np.array([[(corner >> a) & 1 for a in range(3)] for corner in range(8)], dtype=np.int64)
+CORNER_BITS = np.array([[(corner >> a) & 1 for a in range(3)] for corner in range(8)], dtype=np.int64)
 
 
 def _placements(grid: Grid, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -114,7 +114,7 @@ def _placements(grid: Grid, points: np.ndarray) -> tuple[np.ndarray, np.ndarray,
     step = dual_cell(grid, points + shift) - lower  # (S, 3), 0 or 1
     ddims = dual_dims(grid)
     stride = np.array([1, ddims[0], ddims[0] * ddims[1]], dtype=np.int64)
-    up = _CORNER_BITS  # (8, 3), x fastest: increasing flat index within each sample
+    up = CORNER_BITS  # (8, 3), x fastest: increasing flat index within each sample
     flats = (lower @ stride)[:, None] + (step * stride) @ up.T  # (S, 8); small matrices, int64
     has_step = step.astype(bool)
     distinct = ((up[None, :, 0] == 0) | has_step[:, None, 0]) & ((up[None, :, 1] == 0) | has_step[:, None, 1]) \
@@ -374,7 +374,7 @@ def _piece_visibility(triangles: np.ndarray, grid: Grid, pieces: _Pieces) -> np.
     offset_length = np.float32(scale * 2.0**-16)
     p = pieces.chosen_point.astype(np.float32)
     normal = pieces.chosen_normal.astype(np.float32)
-    corners = (np.asarray(grid.origin) + (np.minimum(cell[:, None, :] + _CORNER_BITS[None], dims - 1) + 0.5) * h).astype(np.float32)
+    corners = (np.asarray(grid.origin) + (np.minimum(cell[:, None, :] + CORNER_BITS[None], dims - 1) + 0.5) * h).astype(np.float32)
     side = np.where(np.einsum("sci,si->sc", corners - p[:, None, :], normal) >= 0.0, offset_length, -offset_length)
     origin = p[:, None, :] + side[..., None] * normal[:, None, :]
     ray = corners - origin

@@ -27,7 +27,7 @@ from addon.engine import Settings, bake, lookup
 from addon.engine.probes import point_irradiance_cpu
 from addon.engine.rays import CpuRayTracer
 from addon.engine.settings import PRESETS
-from addon.engine.visibility import dual_cell
+from addon.engine.visibility import CORNER_BITS, dual_cell
 from sample_scenes import procedural
 from sample_scenes.held_out import HELD_OUT
 
@@ -42,25 +42,19 @@ ORACLE_SHARE = 0.10  # of the pixels
 
 def traced_corner_visibility(scene, grid, points, normals) -> np.ndarray:
     """float (N, 8): 1 where the segment from each point (moved off its surface by 1e-4 cell) to
-    the centre of each corner probe of its dual cell is free of triangles (Embree), in the
-    lookup's corner order."""
+    the centre of each corner probe of its dual cell (clamped to the grid as the lookup clamps
+    them) is free of triangles (Embree), corners in the lookup's order (visibility.CORNER_BITS)."""
     p = np.asarray(points, dtype=np.float64)
-    n = np.asarray(normals, dtype=np.float64)
     h = grid.cell_size
-    dims = np.asarray(grid.dims)
-    i0 = dual_cell(grid, p)
-    start = p + n * (1e-4 * h)
-    seen = np.zeros((len(p), 8))
+    start = p + np.asarray(normals, dtype=np.float64) * (1e-4 * h)
+    cells = np.minimum(dual_cell(grid, p)[:, None, :] + CORNER_BITS[None], np.asarray(grid.dims) - 1)
+    segment = (np.asarray(grid.origin) + (cells + 0.5) * h - start[:, None, :]).reshape(-1, 3)
+    length = np.linalg.norm(segment, axis=1)
+    direction = segment / np.maximum(length, 1e-30)[:, None]
+    origins = np.repeat(start, 8, axis=0)
     with CpuRayTracer.shared(scene.triangles) as tracer:
-        for corner in range(8):
-            pick = np.array([(corner >> k) & 1 for k in range(3)])
-            centre = np.asarray(grid.origin) + (np.minimum(i0 + pick, dims - 1) + 0.5) * h
-            segment = centre - start
-            length = np.linalg.norm(segment, axis=1)
-            direction = segment / np.maximum(length, 1e-30)[:, None]
-            blocked = tracer.occluded(start.astype(np.float32), direction.astype(np.float32), length.astype(np.float32))
-            seen[:, corner] = ~blocked
-    return seen
+        blocked = tracer.occluded(origins.astype(np.float32), direction.astype(np.float32), length.astype(np.float32))
+    return (~blocked).reshape(-1, 8).astype(np.float64)
 
 
 def _settings(name: str, **override) -> Settings:
@@ -83,13 +77,13 @@ def rows_for(name: str, width: int, height: int, samples: int, cache: Path) -> l
         print(f"{name:12s} {label:34s} {seconds:6.1f} s  {result.summary()}", flush=True)
 
     final = bake(scene, _settings(name))
+    if final.cascades:
+        raise ValueError(f"{name}: Final baked {len(final.levels)} levels; the traced-visibility row reads one")
     final_light = final.irradiance(points, normals)
     row("final", final_light, final.stats["seconds"]["total"], "the Final preset")
     started = time.perf_counter()
     seen = traced_corner_visibility(scene, final.grid, points, normals)
-    traced = lookup.probe_irradiance_cpu(final.radiance_sh, final.probe_mask, final.planes, final.grid, points, normals,
-                                         final.plane_visibility, final.anchors, seen=seen)
-    traced = traced * lookup.bounds_fade(final.grid, points)[:, None]
+    traced = lookup.volume_irradiance_cpu(final, points, normals, corner_visibility=seen)
     row("final, traced visibility", traced, final.stats["seconds"]["total"] + time.perf_counter() - started,
         "Final's probes, each pixel's corner probes weighed by traced segments")
     rays = 8 * final.stats["rays_per_probe"]
