@@ -238,6 +238,39 @@ def test_traced_corner_visibility_reads_as_the_baked_pieces_on_a_plain_wall():
     assert np.all(read(np.zeros_like(seen)) == 0.0)
 
 
+def test_emulated_sparse_level_reads_and_counts_only_the_flagged_cells():
+    """tools.accuracy.limits emulates a sparse finer level with a whole finer bake: points in a
+    flagged dual cell of the coarse level read the finer one, and the probes counted are the
+    finer bake's at the corners of its dual cells inside the flagged cells; refinement_flags takes
+    its share of the cells holding surfaces, those where pieces meet first. All flagged: every
+    point, and every traced probe; none: nothing; the box's wall-ceiling edge (two pieces meet
+    there): the cells where the count of pieces says so, and only probes near them."""
+    from addon.engine.visibility import dual_cell
+    from tools.accuracy.limits import emulated_sparse_level, pieces_per_dual_cell, refinement_flags
+
+    scene, _, _, points, normals = sealed_box(0.0)
+    bounds = ((-1.5, -1.5, 0.0), (1.5, 1.5, 2.5))
+    coarse = bake(scene, Settings(transport="rays", resolution=16, bounds=bounds, rays=16, backend="cpu"))
+    fine = bake(scene, Settings(transport="rays", resolution=32, bounds=bounds, rays=16, backend="cpu"))
+    pieces = pieces_per_dual_cell(coarse)
+    every = np.ones(pieces.shape, dtype=bool)
+    reads_fine, probes = emulated_sparse_level(coarse, fine, points, every)
+    assert reads_fine.all() and probes == np.count_nonzero(fine.probe_mask)
+    reads_fine, probes = emulated_sparse_level(coarse, fine, points, ~every)
+    assert not reads_fine.any() and probes == 0
+    edges = pieces >= 2
+    assert 0 < np.count_nonzero(edges) < np.count_nonzero(pieces)  # where walls meet, not along a plain wall
+    reads_fine, probes = emulated_sparse_level(coarse, fine, points, edges)
+    cells = dual_cell(coarse.grid, points)
+    np.testing.assert_array_equal(reads_fine, edges[cells[:, 2], cells[:, 1], cells[:, 0]])
+    # A coarse dual cell spans about 2 fine cells per axis: at most 4^3 probes of the finer grid each.
+    assert 0 < probes <= 64 * np.count_nonzero(edges) and probes < np.count_nonzero(fine.probe_mask)
+    # The tool's choice: a share of the cells holding surfaces, those where pieces meet first.
+    flags = refinement_flags(coarse, 0.5)
+    assert np.count_nonzero(flags) == int(0.5 * np.count_nonzero(pieces)) and not np.any(flags & (pieces == 0))
+    assert np.all(flags[edges]) if np.count_nonzero(edges) <= np.count_nonzero(flags) else np.all(edges[flags])
+
+
 def _skylit_box(rho: float) -> SceneData:
     """test_closed_box_bounces_sum_to_the_geometric_series's box with its 0.2 m hole in the lid."""
     walls = box((-1, -1, 0), (1, 1, 2))

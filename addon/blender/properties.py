@@ -30,6 +30,7 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, FloatVectorProp
 
 from ..engine import Settings
 from ..engine.settings import AUTO, DEFAULT_ORDINATE_RESOLUTION, PLANNED, TRANSPORTS
+from ..preview_schedule import PREVIEW_DEFAULTS
 
 BACKEND_ITEMS = [
     ("auto", "Auto", "GPU compute where an OpenGL 4.3 context can be created, otherwise numpy"),
@@ -296,13 +297,16 @@ class LPV_SceneSettings(bpy.types.PropertyGroup):
         default=False,
     )
     preview_resolution: IntProperty(
-        name="Preview Resolution", description="Cells along the longest side for the quick auto-update bake", default=16, min=1, max=512
+        name="Preview Resolution", description="Cells along the longest side for the quick auto-update bake",
+        default=PREVIEW_DEFAULTS["preview_resolution"], min=1, max=512,
     )
     preview_iterations: IntProperty(
-        name="Preview Iterations", description="Propagation steps of the quick auto-update bake", default=8, min=0, max=10000
+        name="Preview Iterations", description="Propagation steps of the quick auto-update bake",
+        default=PREVIEW_DEFAULTS["preview_iterations"], min=0, max=10000,
     )
     preview_rsm_size: IntProperty(
-        name="Preview Shadow Map Size", description="Shadow map side of the quick auto-update bake", default=256, min=16, max=8192
+        name="Preview Shadow Map Size", description="Shadow map side of the quick auto-update bake",
+        default=PREVIEW_DEFAULTS["preview_rsm_size"], min=16, max=8192,
     )
     last_report: StringProperty(
         name="Last Bake", description="What the last bake did (JSON, shown in the panel)", default="", options={"HIDDEN"}

@@ -8,7 +8,11 @@ their bake time), and the grid itself (the exact one-bounce irradiance traced at
 probes.point_irradiance_cpu: what the probes tend to as cells shrink). The last row says how
 concentrated the error is: Final with the exact light on the tenth of the pixels where the two
 differ most (an oracle: no bake can know which those are; it bounds what refining the grid
-locally could give). Scenes: the sample scenes and held-out scenes that miss a target, with the
+locally could give). The rows after it emulate such a refinement with what a bake does know:
+Final, with a finer bake read instead in REFINE_SHARE of the dual cells holding surfaces, those
+where REFINE_MIN_PIECES or more surface pieces meet (concave corners, contacts, openings' edges,
+details) first, then those whose corner probes differ most (refinement_flags), and the probes a
+sparse level over those cells would trace (emulated_sparse_level). Scenes: the sample scenes and held-out scenes that miss a target, with the
 bounds the other tools give them. Writes the rows to --output as JSON and a table beside it.
 
     .venv/bin/python -m tools.accuracy.limits [--scenes atrium,living_room] [--output docs/accuracy/limits.json]
@@ -27,7 +31,7 @@ from addon.engine import Settings, bake, lookup
 from addon.engine.probes import point_irradiance_cpu
 from addon.engine.rays import CpuRayTracer
 from addon.engine.settings import PRESETS
-from addon.engine.visibility import CORNER_BITS, dual_cell
+from addon.engine.visibility import CORNER_BITS, dual_cell, dual_centre, dual_dims
 from sample_scenes import procedural
 from sample_scenes.held_out import HELD_OUT
 
@@ -38,6 +42,14 @@ from .reference import add_reference_arguments, cached_reference, machine
 REPO_ROOT = Path(__file__).resolve().parents[2]
 EXACT_RAYS = 1024  # per pixel: as many as the reference's samples per render
 ORACLE_SHARE = 0.10  # of the pixels
+# The emulated refinement's cells: a share of the dual cells holding surfaces (a sparse level of
+# 2x finer cells over a fifth of them traces about half Final's probes again), first those where
+# this many surface pieces meet, where the light changes within a cell (the living room's ceiling
+# by its opening's lintel, accuracy.md), then those whose corner probes' light differs most.
+REFINE_SHARE = 0.2
+REFINE_MIN_PIECES = 2
+# The finer bakes: probe budgets of 4x and 16x Final's, cells about 2x and 4x finer.
+FINER_BUDGETS = (2, 4, 16)
 
 
 def traced_corner_visibility(scene, grid, points, normals) -> np.ndarray:
@@ -55,6 +67,49 @@ def traced_corner_visibility(scene, grid, points, normals) -> np.ndarray:
     with CpuRayTracer.shared(scene.triangles) as tracer:
         blocked = tracer.occluded(origins.astype(np.float32), direction.astype(np.float32), length.astype(np.float32))
     return (~blocked).reshape(-1, 8).astype(np.float64)
+
+
+def pieces_per_dual_cell(volume) -> np.ndarray:
+    """int (dz, dy, dx): the surface pieces a 'visible' level keeps in each dual cell (its used
+    plane slots, visibility.analyse)."""
+    return np.count_nonzero(np.any(volume.planes[:, :3] != 0.0, axis=1), axis=0)
+
+
+def refinement_flags(volume, share: float = REFINE_SHARE) -> np.ndarray:
+    """bool (dz, dy, dx): `share` of the dual cells holding surfaces (rounded down), ranked by
+    whether REFINE_MIN_PIECES or more pieces meet there, then by the spread (largest minus
+    smallest) of the mean band-0 radiance of their traced corner probes."""
+    pieces = pieces_per_dual_cell(volume)
+    band0 = volume.radiance_sh[:, 0].mean(axis=0)  # (nz, ny, nx)
+    dz, dy, dx = pieces.shape
+    corners = np.stack([np.where(volume.probe_mask[z:z + dz, y:y + dy, x:x + dx], band0[z:z + dz, y:y + dy, x:x + dx], np.nan)
+                        for x, y, z in CORNER_BITS])
+    traced = np.any(np.isfinite(corners), axis=0)
+    spread = np.where(traced, np.nanmax(np.where(traced, corners, 0.0), axis=0) - np.nanmin(np.where(traced, corners, 0.0), axis=0), 0.0)
+    occupied = np.flatnonzero(pieces.reshape(-1) > 0)
+    order = np.lexsort((-spread.reshape(-1)[occupied], ~(pieces.reshape(-1)[occupied] >= REFINE_MIN_PIECES)))
+    flags = np.zeros(pieces.size, dtype=bool)
+    flags[occupied[order[: int(share * len(occupied))]]] = True
+    return flags.reshape(pieces.shape)
+
+
+def emulated_sparse_level(coarse, fine, points, flagged) -> tuple[np.ndarray, int]:
+    """What a sparse finer level over the coarse level's `flagged` dual cells (bool (dz, dy, dx))
+    would read and trace, emulated with a whole finer bake `fine`: (bool (N,): the points whose
+    coarse dual cell is flagged, which read the finer level; the probes it needs: the traced
+    probes of `fine` at the corners of its dual cells whose centres lie in a flagged cell, faces
+    between flagged and unflagged cells included)."""
+    cell = dual_cell(coarse.grid, points)
+    reads_fine = flagged[cell[:, 2], cell[:, 1], cell[:, 0]]
+    fd = dual_dims(fine.grid)
+    x, y, z = np.meshgrid(np.arange(fd[0]), np.arange(fd[1]), np.arange(fd[2]), indexing="ij")
+    fine_cells = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+    under = dual_cell(coarse.grid, dual_centre(fine.grid, fine_cells))
+    inside = fine_cells[flagged[under[:, 2], under[:, 1], under[:, 0]]]
+    corners = np.minimum(inside[:, None, :] + CORNER_BITS[None], np.asarray(fine.grid.dims) - 1).reshape(-1, 3)
+    nx, ny = fine.grid.dims[0], fine.grid.dims[1]
+    probes = np.unique(corners[:, 0] + nx * (corners[:, 1] + ny * corners[:, 2]))
+    return reads_fine, int(np.count_nonzero(fine.probe_mask.reshape(-1)[probes]))
 
 
 def _settings(name: str, **override) -> Settings:
@@ -89,11 +144,14 @@ def rows_for(name: str, width: int, height: int, samples: int, cache: Path) -> l
     rays = 8 * final.stats["rays_per_probe"]
     more_rays = bake(scene, _settings(name, rays=rays))
     row(f"final, {rays} rays", more_rays.irradiance(points, normals), more_rays.stats["seconds"]["total"], "8x the rays per probe")
-    for factor in (2, 4):
+    finer = {}
+    for factor in FINER_BUDGETS:
         budget = factor * PRESETS["final"]["probe_budget"]
-        finer = bake(scene, _settings(name, probe_budget=budget))
-        row(f"final, {budget:,} probes", finer.irradiance(points, normals), finer.stats["seconds"]["total"],
-            f"{factor}x the probe budget (cells {finer.grid.cell_size:.3g} m against {final.grid.cell_size:.3g} m)")
+        level = bake(scene, _settings(name, probe_budget=budget))
+        finer[factor] = (level, level.irradiance(points, normals))
+        row(f"final, {budget:,} probes", finer[factor][1], level.stats["seconds"]["total"],
+            f"{factor}x the probe budget ({level.stats['probes']:,} probes, cells {level.grid.cell_size:.3g} m against "
+            f"{final.grid.cell_size:.3g} m)")
     started = time.perf_counter()
     exact = point_irradiance_cpu(scene, points, normals, rays=EXACT_RAYS)
     row("exact at the pixels", exact, time.perf_counter() - started, f"{EXACT_RAYS} rays from every pixel, no grid")
@@ -103,6 +161,16 @@ def rows_for(name: str, width: int, height: int, samples: int, cache: Path) -> l
     mixed[worst] = exact[worst]
     row(f"final, exact on the worst {ORACLE_SHARE:.0%}", mixed, float("nan"),
         "an oracle: the exact light where Final is farthest from it")
+    pieces = pieces_per_dual_cell(final)
+    flagged = refinement_flags(final)
+    meeting = np.count_nonzero(pieces >= REFINE_MIN_PIECES) / np.count_nonzero(pieces)
+    for factor in FINER_BUDGETS[1:]:
+        level, light = finer[factor]
+        reads_fine, probes = emulated_sparse_level(final, level, points, flagged)
+        row(f"final + {factor}x-budget cells on {REFINE_SHARE:.0%}", np.where(reads_fine[:, None], light, final_light), float("nan"),
+            f"emulated sparse level on {REFINE_SHARE:.0%} of the dual cells holding surfaces ({meeting:.0%} have >= "
+            f"{REFINE_MIN_PIECES} pieces): {reads_fine.mean():.0%} of the pixels read cells of {level.grid.cell_size:.3g} m; the "
+            f"level's own probes: {probes:,} ({probes / final.stats['probes']:.2f}x Final's {final.stats['probes']:,})")
     return rows
 
 

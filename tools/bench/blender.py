@@ -409,6 +409,7 @@ def preview_run(scene, sun, overrides: dict, geometry_cache) -> dict:
 
 def bench_preview(scenes, backends, preview_settings: dict, repeats: int) -> tuple[list[dict], list[str]]:
     import addon
+    from addon import preview_schedule
     from addon.blender import pipeline, preview
 
     print(f"\n== preview latency: sun turned {SUN_TURN_DEGREES:g} degrees, then depsgraph + signature + extract + bake "
@@ -437,12 +438,12 @@ def bench_preview(scenes, backends, preview_settings: dict, repeats: int) -> tup
                 rays = pipeline.transport_name(scene.lpv.transport, scene.lpv.backend) == "rays"  # 'auto' as the bake decides it
                 for backend in backends:
                     for iterations in preview_settings["iterations"][:1] if rays else preview_settings["iterations"]:
-                        # The first refinement step, which bakes preview.PREVIEW_BOUNCES bounce: the live
+                        # The first refinement step, which bakes preview_schedule.PREVIEW_BOUNCES bounce: the live
                         # preview's own for the rays transport, the given sizes for the lpv one.
                         overrides = ({**preview.refinement_steps(scene.lpv)[0], "backend": backend} if rays else
                                      {"resolution": preview_settings["resolution"], "iterations": iterations,
                                       "rsm_size": preview_settings["rsm_size"], "backend": backend,
-                                      "bounces": preview.PREVIEW_BOUNCES})
+                                      "bounces": preview_schedule.PREVIEW_BOUNCES})
                         label = (f"probes {overrides['probe_budget']} rays {overrides['rays']}" if rays else
                                  f"it {iterations:<3} rsm {overrides['rsm_size']}")
                         preview_run(scene, sun, overrides, geometry_cache)  # warm-up: shaders, first writes

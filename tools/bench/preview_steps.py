@@ -5,9 +5,10 @@ asserts nothing.
         [--final-resolution 32] [--quick]
 
 For each sample scene and backend, with one stage cache (cache.py) as the add-on keeps one, the
-steps auto-update bakes after a change with the add-on's defaults for these transports
-(preview.refinement_steps: Preview Resolution 16, Preview Iterations 8, Preview Shadow Map 256,
-one bounce; each next step doubles them up to the final settings, whose bounces are 'auto'),
+steps auto-update bakes after a change with the add-on's defaults for these transports (the
+add-on's own schedule, addon.preview_schedule: Preview Resolution 16, Preview Iterations 8,
+Preview Shadow Map 256, one bounce; each next step doubles them up to the final settings,
+whose bounces are 'auto'),
 then the first step again after the sun turns 3 and 6 degrees: what the cache gives back there
 ('reused': the occlusion and the lookup's surface pieces do not depend on the sun). Per step:
 wall seconds of bake() and its stages' seconds. Convergence stops propagation at 1% of the flux
@@ -19,25 +20,22 @@ from __future__ import annotations
 import argparse
 import math
 import tempfile
+from types import SimpleNamespace
 
 from addon.engine import SceneData, Settings, Sun, bake
 from addon.engine.cache import StageCache
+from addon.preview_schedule import PREVIEW_DEFAULTS, refinement_steps
 from sample_scenes import procedural
 
-PREVIEW = {"resolution": 16, "iterations": 8, "rsm_size": 256}
 SUN_TURNS_DEGREES = (3.0, 6.0)
 
 
-def refinement(final_resolution: int) -> list[dict]:
-    """The steps: the preview's sizes doubling (each capped at the final's) up to the final, one
-    bounce before the last and 'auto' on it (preview._bounce_overrides)."""
-    final = {"resolution": final_resolution, "iterations": 2 * final_resolution, "rsm_size": 1024}
-    current = {k: min(v, final[k]) for k, v in PREVIEW.items()}
-    steps = [dict(current)]
-    while current != final:
-        current = {k: min(final[k], 2 * v) for k, v in current.items()}
-        steps.append(dict(current))
-    return [{**s, "bounces": 1} for s in steps[:-1]] + [{**steps[-1], "bounces": "auto"}]
+def refinement(transport: str, final_resolution: int) -> list[dict]:
+    """The steps of the add-on's schedule for its default preview settings, Auto Bounces and a
+    final bake of `final_resolution` cells, 2x as many iterations and a 1024 shadow map."""
+    lpv = SimpleNamespace(**PREVIEW_DEFAULTS, resolution=final_resolution, iterations=2 * final_resolution, rsm_size=1024,
+                          bounces_auto=True)
+    return refinement_steps(lpv, transport)
 
 
 def turned(scene: SceneData, degrees: float) -> SceneData:
@@ -52,9 +50,11 @@ def turned(scene: SceneData, degrees: float) -> SceneData:
 def run(name: str, transport: str, backend: str, final_resolution: int) -> None:
     sample = procedural.load(name)
     cache = StageCache(tempfile.mkdtemp(prefix="lpv_preview_steps_"))
-    steps = refinement(final_resolution)
+    steps = refinement(transport, final_resolution)
     plan = [(0.0, k, step) for k, step in enumerate(steps)] + [(d, 0, steps[0]) for d in SUN_TURNS_DEGREES]
     for degrees, k, step in plan:
+        # The add-on applies a step's overrides to scene.lpv's settings: Auto Bounces where a step names none.
+        step = {"bounces": "auto", **step}
         settings = Settings(bounds=sample.bounds, backend=backend, transport=transport, converge_fraction=0.01, **step)
         volume = bake(turned(sample.scene, degrees), settings, cache=cache)
         seconds = volume.stats["seconds"]
