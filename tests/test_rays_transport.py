@@ -245,8 +245,9 @@ def test_emulated_sparse_level_reads_and_counts_only_the_flagged_cells():
     its share of the cells holding surfaces, those where pieces meet first. All flagged: every
     point, and every traced probe; none: nothing; the box's wall-ceiling edge (two pieces meet
     there): the cells where the count of pieces says so, and only probes near them."""
+    from addon.engine.refine import pieces_per_dual_cell, refinement_flags
     from addon.engine.visibility import dual_cell
-    from tools.accuracy.limits import emulated_sparse_level, pieces_per_dual_cell, refinement_flags
+    from tools.accuracy.limits import emulated_sparse_level
 
     scene, _, _, points, normals = sealed_box(0.0)
     bounds = ((-1.5, -1.5, 0.0), (1.5, 1.5, 2.5))

@@ -194,9 +194,16 @@ ON_PIECE_ALIGNMENT = 0.7  # |n . n_j| from which a point starts to count as on p
 ANCHOR_RAMP = 0.1  # x's distance to a plane (in TOLERANCEs) from which its side decides which piece x is on
 
 
+def _sparse_columns(ids: np.ndarray, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(column of each flat index in the sorted `ids`, whether it is there)."""
+    column = np.minimum(np.searchsorted(ids, flat), max(len(ids) - 1, 0))
+    return column, (ids[column] == flat) if len(ids) else np.zeros(len(flat), dtype=bool)
+
+
 def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes: np.ndarray, grid: Grid, points, normals,
                          plane_visibility: np.ndarray | None = None, anchors: np.ndarray | None = None,
-                         corner_visibility: np.ndarray | None = None) -> np.ndarray:
+                         corner_visibility: np.ndarray | None = None, region: np.ndarray | None = None,
+                         probe_ids: np.ndarray | None = None) -> np.ndarray:
     """Indirect irradiance (N, 3) float32 from probes: radiance_sh (3, 9, nz, ny, nx) incident
     radiance SH (sh.SH9_ORDER), probe_mask (nz, ny, nx), planes (K, 4, dz, dy, dx), and
     plane_visibility (K, 8, dz, dy, dx) with anchors (K, 3, dz, dy, dx), or None, of
@@ -204,7 +211,12 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
     visibility v'_i (corner c picks the upper probe along axis k where bit k of c is set) and so
     counts the point as on a piece (kappa = (1 - alpha) (1 - o) with o = 1):
     the accuracy tool passes the segments it traced from each point to its corner probes, to
-    measure what the baked visibility loses against exact visibility (tools.accuracy.limits)."""
+    measure what the baked visibility loses against exact visibility (tools.accuracy.limits).
+    A sparse level (refine.py) stores only some dual cells and probes: `region`, the sorted flat
+    indices of its dual cells, whose columns planes, plane_visibility and anchors hold ((K, 4, M)
+    and so on), and `probe_ids`, the sorted flat indices of its probes, whose columns radiance_sh
+    (3, 9, Q) and probe_mask (Q,) hold. A dual cell outside the region has no planes and a probe
+    outside probe_ids counts as never traced."""
     from .visibility import dual_cell, dual_centre
 
     p, n = _check_points(points, normals)
@@ -214,7 +226,16 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
     u = np.clip((p - np.asarray(grid.origin)) / h - 0.5, 0.0, dims - 1)
     i0 = dual_cell(grid, p)
     f = u - i0
-    plane = planes[:, :, i0[:, 2], i0[:, 1], i0[:, 0]].astype(np.float64)  # (K, 4, N)
+    if region is None:
+        def per_dual_cell(data):  # (K, c, dz, dy, dx) -> (K, c, N)
+            return data[:, :, i0[:, 2], i0[:, 1], i0[:, 0]].astype(np.float64)
+    else:
+        ddims = np.maximum(dims - 1, 1)
+        column, stored = _sparse_columns(region, i0[:, 0] + ddims[0] * (i0[:, 1] + ddims[1] * i0[:, 2]))
+
+        def per_dual_cell(data, missing=0.0):  # (K, c, M) -> (K, c, N); `missing` outside the region
+            return np.where(stored, data[:, :, column].astype(np.float64), missing)
+    plane = per_dual_cell(planes)  # (K, 4, N)
     centre = dual_centre(grid, i0)
     side_x = np.einsum("kjn,nj->kn", plane[:, :3], p - centre) + plane[:, 3]
     a = np.clip(np.abs(side_x) / tolerance - 1.0, 0.0, 1.0)
@@ -224,14 +245,14 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
         facing = np.abs(np.einsum("kjn,nj->kn", plane[:, :3], n))
         on = used * np.clip(2.0 - 2.0 * np.abs(side_x) / tolerance, 0.0, 1.0) * np.clip((facing - ON_PIECE_ALIGNMENT) / 0.2, 0.0, 1.0)
         if anchors is not None:
-            anchor = anchors[:, :, i0[:, 2], i0[:, 1], i0[:, 0]].astype(np.float64)  # (K, 3, N), from the centre
+            anchor = per_dual_cell(anchors)  # (K, 3, N), from the centre
             side_anchor = np.einsum("kjn,mjn->mkn", plane[:, :3], anchor) + plane[None, :, 3]  # (piece m, plane k, N)
             sharp = np.clip(np.abs(side_x) / (ANCHOR_RAMP * tolerance), 0.0, 1.0)  # (K, N)
             same_side = np.clip(sign_x[None] * side_anchor / tolerance, 0.0, 1.0)
             on = on * np.prod(1.0 - sharp[None] * (1.0 - same_side), axis=1)
         on_total = on.sum(axis=0)
         on_share = np.minimum(on_total, 1.0)
-        traced = plane_visibility[:, :, i0[:, 2], i0[:, 1], i0[:, 0]].astype(np.float64)  # (K, 8, N)
+        traced = per_dual_cell(plane_visibility)  # (K, 8, N); unused slots weigh nothing (on = 0)
         piece = np.einsum("kn,kcn->cn", on, traced) / np.maximum(on_total, 1e-30)  # (8, N)
     basis = sh.irradiance_basis(n)  # (N, 9)
     flat_sh = radiance_sh.reshape(3, 9, -1)
@@ -244,6 +265,11 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
         w = np.prod(np.where(pick, f, 1.0 - f), axis=1)
         c = np.asarray(grid.origin) + (c_index + 0.5) * h
         flat = c_index[:, 0] + nx * (c_index[:, 1] + ny * c_index[:, 2])
+        if probe_ids is not None:
+            flat, stored_probe = _sparse_columns(probe_ids, flat)
+            mask_here = flat_mask[flat] * stored_probe
+        else:
+            mask_here = flat_mask[flat]
         v = np.clip(np.einsum("ij,ij->i", c - p, n) / tolerance, 0.0, 1.0)  # b_i
         side_c = np.einsum("kjn,nj->kn", plane[:, :3], c - centre) + plane[:, 3]
         tests = np.prod(1.0 - a * (1.0 - np.clip(sign_x * side_c / tolerance, 0.0, 1.0)), axis=0)
@@ -251,7 +277,7 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
             tests = on_share * piece[corner] + (1.0 - on_share) * tests
         if corner_visibility is not None:
             tests = np.asarray(corner_visibility, dtype=np.float64)[:, corner]
-        corners.append((w * flat_mask[flat], v, v * tests, flat))
+        corners.append((w * mask_here, v, v * tests, flat))
     visible = sum(wm * seen for wm, _, seen, _ in corners)
     traced = sum(wm for wm, _, _, _ in corners)
     alpha = np.minimum(np.divide(visible, FALLBACK * traced, out=np.zeros_like(visible), where=traced > 0.0), 1.0)

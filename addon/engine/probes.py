@@ -121,6 +121,23 @@ def gather_cpu(scene: SceneData, grid: Grid, probe_mask: np.ndarray, rays: int =
     ray arrives from) instead of the sunlight, read from a lattice on the triangles (surface_light.py says why)."""
     nx, ny, nz = grid.dims
     cells = np.flatnonzero(probe_mask.reshape(-1))
+    gathered = gather_probes_cpu(scene, grid, cells, rays, progress, should_cancel, previous)
+    if gathered is None:
+        return None
+    out, shadow, retraced = gathered
+    radiance_sh = np.zeros((3, 9, nz * ny * nx), dtype=np.float32)
+    radiance_sh[:, :, cells] = out.transpose(1, 2, 0)
+    return GatherResult(radiance_sh.reshape(3, 9, nz, ny, nx), probe_mask.copy(), len(cells), len(cells) * rays, shadow, retraced)
+
+
+def gather_probes_cpu(scene: SceneData, grid: Grid, cells: np.ndarray, rays: int = DEFAULT_RAYS,
+                      progress: Optional[Callable[[float], None]] = None, should_cancel: Optional[Callable[[], bool]] = None,
+                      previous=None) -> Optional[tuple[np.ndarray, int, int]]:
+    """gather_cpu for the probes at the centres of `cells` (flat cell indices of `grid`) only:
+    (their SH (P, 3, 9) float64, shadow rays, rays traced again), or None when cancelled. A sparse
+    level (refine.py) gathers its probes so, without the grid's whole array."""
+    nx, ny, nz = grid.dims
+    cells = np.asarray(cells, dtype=np.int64)
     h = grid.cell_size
     lo, hi = scene.bounds()
     scale = float(np.max(np.abs(np.concatenate([lo, hi])))) + 1e-30
@@ -157,10 +174,7 @@ def gather_cpu(scene: SceneData, grid: Grid, probe_mask: np.ndarray, rays: int =
         done = tracer.map_chunks(chunk, len(cells), per_chunk)
     if any(r is None for r in done):
         return None
-    radiance_sh = np.zeros((3, 9, nz * ny * nx), dtype=np.float32)
-    radiance_sh[:, :, cells] = out.transpose(1, 2, 0)
-    return GatherResult(radiance_sh.reshape(3, 9, nz, ny, nx), probe_mask.copy(), len(cells), len(cells) * rays,
-                        sum(d[0] for d in done), sum(d[1] for d in done))
+    return out, sum(d[0] for d in done), sum(d[1] for d in done)
 
 
 def hit_radiance(tracer: CpuRayTracer, origins: np.ndarray, directions: np.ndarray, towards: np.ndarray,

@@ -63,6 +63,9 @@ class SurfaceData:
     samples: int
     plane_visibility: Optional[np.ndarray] = None  # float32 (K, 8, dz, dy, dx); None: not traced (no Embree)
     anchors: Optional[np.ndarray] = None  # float32 (K, 3, dz, dy, dx)
+    # Analysed over a region (first_pass's `region`): its sorted flat dual-cell indices (M,), and
+    # planes, anchors and plane_visibility hold one column per region cell: (K, 4, M) and so on.
+    region: Optional[np.ndarray] = None
 
 
 def dual_dims(grid: Grid) -> np.ndarray:
@@ -123,6 +126,18 @@ def _placements(grid: Grid, points: np.ndarray) -> tuple[np.ndarray, np.ndarray,
     return sample, lower[sample] + step[sample] * up[corner], flats[sample, corner]
 
 
+def _placements_in(grid: Grid, points: np.ndarray, region: Optional[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """_placements, with `region` (sorted flat dual-cell indices, or None for every dual cell):
+    only the placements in the region, each with its cell's index in the region instead of its
+    flat index (the column of the analysis' arrays)."""
+    sample, cell, flat = _placements(grid, points)
+    if region is None:
+        return sample, cell, flat
+    column = np.minimum(np.searchsorted(region, flat), max(len(region) - 1, 0))
+    inside = region[column] == flat if len(region) else np.zeros(len(flat), dtype=bool)
+    return sample[inside], cell[inside], column[inside]
+
+
 def _oriented(prepared, tri: np.ndarray) -> np.ndarray:
     """The samples' triangle normals with their largest component made positive (one orientation per plane)."""
     normal = prepared.normal[tri]
@@ -130,11 +145,11 @@ def _oriented(prepared, tri: np.ndarray) -> np.ndarray:
     return normal * np.where(largest < 0.0, -1.0, 1.0)
 
 
-def analyse(triangles: np.ndarray, grid: Grid) -> SurfaceData:
+def analyse(triangles: np.ndarray, grid: Grid, region: Optional[np.ndarray] = None, sampled: Optional[np.ndarray] = None) -> SurfaceData:
     """The probe mask and the dual cells' pieces of `triangles` (T, 3, 3) on `grid` (module
     docstring). Three passes over the samples: planes, pieces, the pieces' visibility (the last
-    only where Embree is available)."""
-    return first_pass(triangles, grid).finish()
+    only where Embree is available). first_pass says what `region` and `sampled` restrict."""
+    return first_pass(triangles, grid, region, sampled).finish()
 
 
 @dataclass
@@ -150,55 +165,64 @@ class FirstPass:
     plane_of_cell: Optional[np.ndarray]
     count: int
     probe_mask: np.ndarray  # bool (nz, ny, nx), from occupied
+    region: Optional[np.ndarray] = None  # sorted flat dual-cell indices (first_pass); None: every dual cell
 
     def finish(self) -> SurfaceData:
         """Passes 2 and 3: the pieces, their anchors and their traced visibility."""
-        grid = self.grid
+        grid, region = self.grid, self.region
         ddims = dual_dims(grid)
-        D = int(np.prod(ddims))
+        D = int(np.prod(ddims)) if region is None else len(region)
         K = PIECES_PER_DUAL_CELL
-        empty = (K,) + tuple(int(n) for n in ddims[::-1])
+
+        def columns(per_cell: np.ndarray) -> np.ndarray:  # (D, K, c) -> (K, c, dz, dy, dx), or (K, c, M) over a region
+            shape = (D,) if region is not None else (ddims[2], ddims[1], ddims[0])
+            return np.ascontiguousarray(np.moveaxis(per_cell.reshape(shape + per_cell.shape[1:]), (-2, -1), (0, 1)))
+
         if self.occupied is None:
-            return SurfaceData(self.probe_mask, np.zeros((K, 4) + empty[1:], np.float32), 0, 0,
-                               np.ones((K, 8) + empty[1:], np.float32), np.zeros((K, 3) + empty[1:], np.float32))
-        pieces = _pieces(self.prepared, grid, self.plane_keys, self.plane_of_cell)
+            return SurfaceData(self.probe_mask, columns(np.zeros((D, K, 4), np.float32)), 0, 0, columns(np.ones((D, K, 8), np.float32)),
+                               columns(np.zeros((D, K, 3), np.float32)), region)
+        pieces = _pieces(self.prepared, grid, self.plane_keys, self.plane_of_cell, region)
         planes = np.zeros((D, K, 4), dtype=np.float32)
         anchors = np.zeros((D, K, 3), dtype=np.float32)
         planes[pieces.cell, pieces.rank] = self.plane_of_cell[pieces.cell, pieces.plane]
         anchors[pieces.cell, pieces.rank] = pieces.anchor
         visibility = None
         if tracer_available():
-            visibility = _piece_visibility(self.triangles, grid, pieces)
-            visibility = np.ascontiguousarray(visibility.reshape(ddims[2], ddims[1], ddims[0], K, 8).transpose(3, 4, 0, 1, 2))
-        return SurfaceData(self.probe_mask,
-                           np.ascontiguousarray(planes.reshape(ddims[2], ddims[1], ddims[0], K, 4).transpose(3, 4, 0, 1, 2)),
-                           pieces.dropped, self.count, visibility,
-                           np.ascontiguousarray(anchors.reshape(ddims[2], ddims[1], ddims[0], K, 3).transpose(3, 4, 0, 1, 2)))
+            visibility = columns(_piece_visibility(self.triangles, grid, pieces, region).reshape(D, K, 8))
+        return SurfaceData(self.probe_mask, columns(planes), pieces.dropped, self.count, visibility, columns(anchors), region)
 
 
-def first_pass(triangles: np.ndarray, grid: Grid) -> FirstPass:
-    """Pass 1 (_planes): the occupied dual cells, hence the probe mask, and each cell's planes."""
-    prepared = occlusion.prepare_triangles(triangles, grid, SAMPLE_EDGE)
-    if len(prepared.area) == 0:
-        return FirstPass(triangles, grid, prepared, None, (), None, 0, np.zeros(grid.shape_zyx, dtype=bool))
-    occupied, plane_keys, plane_of_cell, count = _planes(prepared, grid)
-    return FirstPass(triangles, grid, prepared, occupied, plane_keys, plane_of_cell, count,
-                     probe_mask(grid, occupied.reshape(dual_dims(grid)[::-1])))
+def first_pass(triangles: np.ndarray, grid: Grid, region: Optional[np.ndarray] = None,
+               sampled: Optional[np.ndarray] = None) -> FirstPass:
+    """Pass 1 (_planes): the occupied dual cells, hence the probe mask, and each cell's planes.
+    `region`: sorted flat dual-cell indices to analyse (the others hold nothing; the arrays then
+    have one column per region cell, SurfaceData.region); `sampled`: the indices of the triangles
+    that may cross the region (only they are sampled; all of them are traced against)."""
+    subset = triangles if sampled is None else triangles[sampled]
+    prepared = occlusion.prepare_triangles(subset, grid, SAMPLE_EDGE)
+    region = None if region is None else np.asarray(region, dtype=np.int64)
+    if len(prepared.area) == 0 or (region is not None and len(region) == 0):
+        return FirstPass(triangles, grid, prepared, None, (), None, 0, np.zeros(grid.shape_zyx, dtype=bool), region)
+    occupied, plane_keys, plane_of_cell, count = _planes(prepared, grid, region)
+    if region is None:
+        mask = probe_mask(grid, occupied.reshape(dual_dims(grid)[::-1]))
+    else:
+        mask = probe_mask_of_cells(grid, _unflat(grid, region[occupied]))
+    return FirstPass(triangles, grid, prepared, occupied, plane_keys, plane_of_cell, count, mask, region)
 
 
-def _planes(prepared, grid: Grid):
+def _planes(prepared, grid: Grid, region: Optional[np.ndarray] = None):
     """Pass 1: the occupied dual cells (bool D), the plane groups' sorted keys, each dual cell's
     largest PIECES_PER_DUAL_CELL planes (float64 (D, K, 4), unused 0; the key of each kept group
     maps to its (cell, index) through plane_index), and the sample count."""
-    ddims = dual_dims(grid)
-    D = int(np.prod(ddims))
+    D = int(np.prod(dual_dims(grid))) if region is None else len(region)
     K = PIECES_PER_DUAL_CELL
     occupied = np.zeros(D, dtype=bool)
     keys, areas, normals, offsets = [], [], [], []
     count = 0
     for tri, points in occlusion.sample_points(prepared, SAMPLE_CHUNK):
         count += len(points)
-        sample, cell, flat = _placements(grid, points)
+        sample, cell, flat = _placements_in(grid, points, region)
         occupied[flat] = True
         points, tri = points[sample], tri[sample]
         normal = _oriented(prepared, tri)
@@ -251,14 +275,14 @@ class _Pieces:
     chosen_normal: np.ndarray  # (M, 3)
 
 
-def _sample_pieces(prepared, grid: Grid, tri, points, plane_keys, plane_of_cell):
+def _sample_pieces(prepared, grid: Grid, tri, points, plane_keys, plane_of_cell, region=None):
     """Per placement of the samples (_placements): its sample, its flat dual cell, the index of
     its plane in the cell (-1: not a kept plane), its side bits against the cell's other planes
     (bit k: clearly on the positive side of plane k), its position from the cell's centre and its
     triangle's oriented normal."""
     unique, plane_index = plane_keys
     h = grid.cell_size
-    sample, cell, flat = _placements(grid, points)
+    sample, cell, flat = _placements_in(grid, points, region)
     points, tri = points[sample], tri[sample]
     normal = _oriented(prepared, tri)
     centred = points - dual_centre(grid, cell)
@@ -284,7 +308,7 @@ def _sample_hash(index: np.ndarray) -> np.ndarray:
     return x ^ (x >> np.uint64(31))
 
 
-def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell) -> _Pieces:
+def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell, region=None) -> _Pieces:
     """Pass 2: the kept planes' samples split into pieces by side bits; each cell's largest
     PIECES_PER_DUAL_CELL pieces (by area), with their anchors and about VISIBILITY_SAMPLES samples
     of each (chosen by _sample_hash) that its traced visibility is measured from."""
@@ -293,7 +317,7 @@ def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell) -> _Pieces:
     picked = {"key": [], "point": [], "normal": []}
     seen = 0  # placements met so far: each one's global index, for its hash
     for tri, points in occlusion.sample_points(prepared, SAMPLE_CHUNK):
-        sample, flat, plane, bits, centred, normal = _sample_pieces(prepared, grid, tri, points, plane_keys, plane_of_cell)
+        sample, flat, plane, bits, centred, normal = _sample_pieces(prepared, grid, tri, points, plane_keys, plane_of_cell, region)
         placement_hash = _sample_hash(np.arange(seen, seen + len(sample), dtype=np.uint64))
         seen += len(sample)
         ok = plane >= 0
@@ -350,7 +374,7 @@ def tracer_available() -> bool:
     return available()[0]
 
 
-def _piece_visibility(triangles: np.ndarray, grid: Grid, pieces: _Pieces) -> np.ndarray:
+def _piece_visibility(triangles: np.ndarray, grid: Grid, pieces: _Pieces, region: Optional[np.ndarray] = None) -> np.ndarray:
     """Pass 3, plane_visibility (module docstring) as (D * K, 8): from the samples each kept
     piece chose in pass 2 (about VISIBILITY_SAMPLES), a shadow ray to each of
     its dual cell's 8 corner probes (clamped to the grid as the lookup clamps them), leaving the
@@ -361,7 +385,7 @@ def _piece_visibility(triangles: np.ndarray, grid: Grid, pieces: _Pieces) -> np.
     K = PIECES_PER_DUAL_CELL
     dims = np.asarray(grid.dims)
     h = grid.cell_size
-    slots = int(np.prod(dual_dims(grid))) * K
+    slots = (int(np.prod(dual_dims(grid))) if region is None else len(region)) * K
     piece_keys = (pieces.cell * K + pieces.plane) * (1 << K) + pieces.side
     piece_order = np.argsort(piece_keys)
     piece_keys = piece_keys[piece_order]
@@ -369,7 +393,8 @@ def _piece_visibility(triangles: np.ndarray, grid: Grid, pieces: _Pieces) -> np.
     if len(pieces.chosen_key) == 0:
         return np.ones((slots, 8), dtype=np.float32)
     sample_slot = piece_slot[np.searchsorted(piece_keys, pieces.chosen_key)]
-    cell = _unflat(grid, pieces.chosen_key // (K << K))
+    column = pieces.chosen_key // (K << K)
+    cell = _unflat(grid, column if region is None else region[column])
     scale = float(np.max(np.abs(np.concatenate([grid.origin, grid.upper])))) + h
     offset_length = np.float32(scale * 2.0**-16)
     p = pieces.chosen_point.astype(np.float32)
@@ -388,6 +413,15 @@ def _piece_visibility(triangles: np.ndarray, grid: Grid, pieces: _Pieces) -> np.
     free = np.bincount(index, weights=~blocked, minlength=slots * 8)
     total = np.bincount(index, minlength=slots * 8)
     return np.divide(free, total, out=np.ones_like(free), where=total > 0).reshape(slots, 8).astype(np.float32)
+
+
+def probe_mask_of_cells(grid: Grid, cells: np.ndarray) -> np.ndarray:
+    """The probes at the corners of dual cells (N, 3) -> bool (nz, ny, nx), corners clamped to the
+    grid as probe_mask clamps them."""
+    mask = np.zeros(grid.shape_zyx, dtype=bool)
+    corners = np.minimum(np.asarray(cells, dtype=np.int64)[:, None, :] + CORNER_BITS[None], np.asarray(grid.dims) - 1).reshape(-1, 3)
+    mask[corners[:, 2], corners[:, 1], corners[:, 0]] = True
+    return mask
 
 
 def probe_mask(grid: Grid, occupied: np.ndarray) -> np.ndarray:

@@ -8,11 +8,12 @@ their bake time), and the grid itself (the exact one-bounce irradiance traced at
 probes.point_irradiance_cpu: what the probes tend to as cells shrink). The last row says how
 concentrated the error is: Final with the exact light on the tenth of the pixels where the two
 differ most (an oracle: no bake can know which those are; it bounds what refining the grid
-locally could give). The rows after it emulate such a refinement with what a bake does know:
-Final, with a finer bake read instead in REFINE_SHARE of the dual cells holding surfaces, those
-where REFINE_MIN_PIECES or more surface pieces meet (concave corners, contacts, openings' edges,
-details) first, then those whose corner probes differ most (refinement_flags), and the probes a
-sparse level over those cells would trace (emulated_sparse_level). Scenes: the sample scenes and held-out scenes that miss a target, with the
+locally could give). The rows after it refine it with what a bake does know: the engine's refined
+level (refine.py: probes twice as fine in REFINE_SHARE of the dual cells holding surfaces, those
+where REFINE_MIN_PIECES or more surface pieces meet first, then those whose corner probes differ
+most), without and with its ring; and two emulations of such a level without its seams, Final
+with a whole finer bake read in the same cells, with the probes a sparse level over them would
+trace (emulated_sparse_level). Scenes: the sample scenes and held-out scenes that miss a target, with the
 bounds the other tools give them. Writes the rows to --output as JSON and a table beside it.
 
     .venv/bin/python -m tools.accuracy.limits [--scenes atrium,living_room] [--output docs/accuracy/limits.json]
@@ -27,9 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from addon.engine import Settings, bake, lookup
+from addon.engine import Settings, bake, lookup, refine
 from addon.engine.probes import point_irradiance_cpu
 from addon.engine.rays import CpuRayTracer
+from addon.engine.refine import REFINE_MIN_PIECES, REFINE_SHARE, pieces_per_dual_cell, refinement_flags
 from addon.engine.settings import PRESETS
 from addon.engine.visibility import CORNER_BITS, dual_cell, dual_centre, dual_dims
 from sample_scenes import procedural
@@ -42,12 +44,6 @@ from .reference import add_reference_arguments, cached_reference, machine
 REPO_ROOT = Path(__file__).resolve().parents[2]
 EXACT_RAYS = 1024  # per pixel: as many as the reference's samples per render
 ORACLE_SHARE = 0.10  # of the pixels
-# The emulated refinement's cells: a share of the dual cells holding surfaces (a sparse level of
-# 2x finer cells over a fifth of them traces about half Final's probes again), first those where
-# this many surface pieces meet, where the light changes within a cell (the living room's ceiling
-# by its opening's lintel, accuracy.md), then those whose corner probes' light differs most.
-REFINE_SHARE = 0.2
-REFINE_MIN_PIECES = 2
 # The finer bakes: probe budgets of 4x and 16x Final's, cells about 2x and 4x finer.
 FINER_BUDGETS = (2, 4, 16)
 
@@ -67,30 +63,6 @@ def traced_corner_visibility(scene, grid, points, normals) -> np.ndarray:
     with CpuRayTracer.shared(scene.triangles) as tracer:
         blocked = tracer.occluded(origins.astype(np.float32), direction.astype(np.float32), length.astype(np.float32))
     return (~blocked).reshape(-1, 8).astype(np.float64)
-
-
-def pieces_per_dual_cell(volume) -> np.ndarray:
-    """int (dz, dy, dx): the surface pieces a 'visible' level keeps in each dual cell (its used
-    plane slots, visibility.analyse)."""
-    return np.count_nonzero(np.any(volume.planes[:, :3] != 0.0, axis=1), axis=0)
-
-
-def refinement_flags(volume, share: float = REFINE_SHARE) -> np.ndarray:
-    """bool (dz, dy, dx): `share` of the dual cells holding surfaces (rounded down), ranked by
-    whether REFINE_MIN_PIECES or more pieces meet there, then by the spread (largest minus
-    smallest) of the mean band-0 radiance of their traced corner probes."""
-    pieces = pieces_per_dual_cell(volume)
-    band0 = volume.radiance_sh[:, 0].mean(axis=0)  # (nz, ny, nx)
-    dz, dy, dx = pieces.shape
-    corners = np.stack([np.where(volume.probe_mask[z:z + dz, y:y + dy, x:x + dx], band0[z:z + dz, y:y + dy, x:x + dx], np.nan)
-                        for x, y, z in CORNER_BITS])
-    traced = np.any(np.isfinite(corners), axis=0)
-    spread = np.where(traced, np.nanmax(np.where(traced, corners, 0.0), axis=0) - np.nanmin(np.where(traced, corners, 0.0), axis=0), 0.0)
-    occupied = np.flatnonzero(pieces.reshape(-1) > 0)
-    order = np.lexsort((-spread.reshape(-1)[occupied], ~(pieces.reshape(-1)[occupied] >= REFINE_MIN_PIECES)))
-    flags = np.zeros(pieces.size, dtype=bool)
-    flags[occupied[order[: int(share * len(occupied))]]] = True
-    return flags.reshape(pieces.shape)
 
 
 def emulated_sparse_level(coarse, fine, points, flagged) -> tuple[np.ndarray, int]:
@@ -161,6 +133,16 @@ def rows_for(name: str, width: int, height: int, samples: int, cache: Path) -> l
     mixed[worst] = exact[worst]
     row(f"final, exact on the worst {ORACLE_SHARE:.0%}", mixed, float("nan"),
         "an oracle: the exact light where Final is farthest from it")
+    for ring in (False, True):
+        started = time.perf_counter()
+        level = refine.refine(scene, final, final.stats["rays_per_probe"], ring=ring)
+        seconds = time.perf_counter() - started
+        light = refine.refined_irradiance_cpu(final, level, points, normals)
+        reads = level.flags[tuple(dual_cell(final.grid, points)[:, ::-1].T)]
+        row(f"final + refined level{', ring' if ring else ''}", light, final.stats["seconds"]["total"] + seconds,
+            f"refine.refine{' (ring=True)' if ring else ''}: {np.count_nonzero(level.refined)} dual cells refined, {reads.mean():.0%} of the "
+            f"pixels read cells of {level.grid.cell_size:.3g} m; {level.traced:,} probes traced ({level.traced / final.stats['probes']:.2f}x "
+            f"Final's), {level.interpolated:,} interpolated; {seconds:.1f} s of it")
     pieces = pieces_per_dual_cell(final)
     flagged = refinement_flags(final)
     meeting = np.count_nonzero(pieces >= REFINE_MIN_PIECES) / np.count_nonzero(pieces)
