@@ -129,13 +129,15 @@ vec3 lookup_visible(lvec3 p, lvec3 n) {
 #ifdef LOOKUP_PLANE_VISIBILITY
     for (int k = 0; k < LOOKUP_PLANES; ++k) {
 #ifdef LOOKUP_ANCHORS
-        // On piece k only on the side of every other plane that the piece's anchor lies on.
+        // On piece k only on the side of every other plane that the piece's anchor lies on; a plane
+        // the anchor lies on (the piece's own) tells nothing (g_jk in lookup.py).
         lvec3 anchor;
         for (int j = 0; j < 3; ++j) anchor[j] = lreal(uintBitsToFloat(lookup_surfaces[lookup_anchor_offset + (k * 3 + j) * duals + dual]));
         for (int m = 0; m < LOOKUP_PLANES; ++m) {
             lreal sharp = clamp(abs(side_x[m]) / (lookup_anchor_ramp * tolerance), 0.0, 1.0);
             lreal side_anchor = dot(plane[m].xyz, anchor) + plane[m].w;
-            on[k] *= 1.0 - sharp * (1.0 - clamp(side_sign[m] * side_anchor / tolerance, 0.0, 1.0));
+            lreal apart = clamp(abs(side_anchor) / tolerance, 0.0, 1.0);
+            on[k] *= 1.0 - sharp * apart * (1.0 - clamp(side_sign[m] * side_anchor / tolerance, 0.0, 1.0));
         }
 #endif
         on_total += on[k];

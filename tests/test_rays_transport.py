@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from addon.engine import SceneData, Settings, Sun, bake
-from lpv_testing import box, quad
+from lpv_testing import box, quad, window_room
 
 pytest.importorskip("embreex")
 
@@ -236,6 +236,25 @@ def test_traced_corner_visibility_reads_as_the_baked_pieces_on_a_plain_wall():
     assert baked.min() > 0.0
     np.testing.assert_allclose(read(seen), baked, rtol=0.01)
     assert np.all(read(np.zeros_like(seen)) == 0.0)
+
+
+def test_a_point_just_off_its_surface_beside_a_single_plane_wall_reads_no_light_through_it():
+    """A point on a ceiling 1-3 cm from a single-plane wall with sunlit ground outside, and the
+    same point 1-6 mm under the ceiling (a curved or displaced surface is off its plane by as
+    much): both count as on the ceiling's piece and read the same light. Before the lookup left
+    the piece's own plane out of its side tests (lookup.py, g_jk), the point 1 mm off read 0.90
+    W/m^2 of the sunlit outside through the wall against 0.24 on the ceiling."""
+    scene = window_room()
+    vol = bake(scene, Settings(transport="rays", resolution=16, bounds=((-0.5, -0.5, -0.2), (4.5, 4.5, 2.7)), rays=128, backend="cpu"))
+    ys = np.linspace(1.2, 2.8, 9)
+    on_ceiling = None
+    for off in (0.0, 1e-3, 3e-3, 6e-3):
+        points = np.array([[x, y, 2.5 - off] for x in (0.01, 0.02, 0.03) for y in ys])
+        light = vol.irradiance(points, np.tile([0.0, 0.0, -1.0], (len(points), 1)))[:, 0]
+        if on_ceiling is None:
+            on_ceiling = light
+            assert 0.0 < light.max() < 0.4  # the room's light by the lintel, not the outside's (about 1 W/m^2)
+        np.testing.assert_allclose(light, on_ceiling, rtol=0.05, err_msg=f"{off} m under the ceiling")
 
 
 def test_emulated_sparse_level_reads_and_counts_only_the_flagged_cells():

@@ -7,24 +7,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from addon.engine import SceneData, Settings, Sun, bake, lookup, refine, visibility
+from addon.engine import Settings, bake, lookup, refine, visibility
 from addon.engine.grid import Grid
 from addon.engine.probes import point_irradiance_cpu
-from lpv_testing import box, quad
+from lpv_testing import window_room
 
 pytest.importorskip("embreex")
-
-
-def window_room() -> SceneData:
-    """A 4 x 4 x 2.5 m room of single planes whose x = 0 wall has a 2 x 1.2 m opening from 0.8 m to
-    2.0 m high (a 0.5 m lintel above it), on a sunlit 40 m ground; a low sun shines in through it."""
-    walls = box((0, 0, 0), (4, 4, 2.5))
-    walls = walls[~np.isclose(walls[:, :, 0], 0.0).all(axis=1)]
-    opening_wall = [quad((0, 0, 0), (0, 4, 0), (0, 0, 0.8)), quad((0, 0, 2.0), (0, 4, 0), (0, 0, 0.5)),
-                    quad((0, 0, 0.8), (0, 1, 0), (0, 0, 1.2)), quad((0, 3, 0.8), (0, 1, 0), (0, 0, 1.2))]
-    ground = quad((-20, -20, -0.001), (40, 0, 0), (0, 40, 0))
-    tris = np.concatenate([walls] + opening_wall + [ground])
-    return SceneData(tris, np.full((len(tris), 3), 0.6, np.float32), Sun((0.8, 0.1, -0.5), (3.0, 3.0, 3.0)))
 
 
 # The room's bounds with a margin that puts its walls and ceiling between the probes and away

@@ -377,10 +377,18 @@ def _piece_visibility(build: NodeBuilder, tag: str, shared: Shared, count: int, 
         name = f"{tag}Piece {m}"
         anchor = build.add("ShaderNodeSeparateColor", f"{name} Anchor XYZ", {0: textures["anchors"][m].outputs["Color"]}, mode="RGB").outputs
         anchor_xyz = [build.combine(anchor[a], anchor[a], anchor[a], f"{name} Anchor {'XYZ'[a]} Splat") for a in range(3)]
-        # x on the same side of every plane k as the piece's anchor: 1 - a'_k (1 - clamp(sgn(s_k(x))
-        # s_k(anchor) / TOL h, 0, 1)), a Map Range of s_k(anchor) from [0, sgn TOL h] to [1 - a'_k, 1]
-        tests = [build.map_range(_linear_at(build, group, anchor_xyz, f"{name} {group.name} Anchor Side"), (0.0,) * 3, signed[g],
-                                 sharp[g], (1.0,) * 3, f"{name} {group.name} Same Side", True) for g, group in enumerate(groups)]
+        # x on the same side of every plane k as the piece's anchor: 1 - a'_k g_k (1 - clamp(sgn(s_k(x))
+        # s_k(anchor) / TOL h, 0, 1)), a Map Range of s_k(anchor) from [0, sgn TOL h] to [1 - a'_k g_k, 1],
+        # with g_k = clamp(|s_k(anchor)| / TOL h, 0, 1): a plane the anchor lies on (the piece's own)
+        # tells nothing (lookup.py)
+        tests = []
+        for g, group in enumerate(groups):
+            label = f"{name} {group.name}"
+            side_anchor = _linear_at(build, group, anchor_xyz, f"{label} Anchor Side")
+            apart = build.map_range(build.vector_math("ABSOLUTE", side_anchor, label=f"{label} Anchor Distance"), (0.0,) * 3, (tol,) * 3,
+                                    (0.0,) * 3, (1.0,) * 3, f"{label} Anchor Apart", True)
+            floor = build.map_range(apart, (0.0,) * 3, (1.0,) * 3, (1.0,) * 3, sharp[g], f"{label} Test Floor", True)
+            tests.append(build.map_range(side_anchor, (0.0,) * 3, signed[g], floor, (1.0,) * 3, f"{label} Same Side", True))
         same_side = _product(build, tests, min(3, count), f"{name} Same Side")
         weights.append(build.math("MULTIPLY", on_x[m // 3][m % 3], same_side, label=f"{name} On"))
     total = weights[0]

@@ -162,11 +162,17 @@ def irradiance_gpu(gpu, volume_buffer, grid: Grid, points, normals) -> np.ndarra
 # plane tests, which stand for the whole plane and so also drop probes past a free edge or a convex
 # corner: with o_j = clamp(2 - 2 |s_j(x)| / TOLERANCE, 0, 1) clamp((|n . n_j| - 0.7) / 0.2, 0, 1) q_j
 # (x on piece j: within half the tolerance of its plane, facing along its normal, and on the same
-# side of every other plane k as the piece's anchor: q_j = prod_k (1 - a'_k (1 - clamp(sgn(s_k(x))
-# s_k(anchor_j) / TOLERANCE, 0, 1))), a'_k = clamp(|s_k(x)| / (ANCHOR_RAMP TOLERANCE), 0, 1). A point
-# on a ceiling where it meets a wall lies near the wall's plane too, a point on a cabinet 2 cm from
-# a wall near the wall's, and a floor inside a room is coplanar with the ground outside it, but the
-# wall's piece, or the ground's, sees the wall's other side), o = min(1, sum_j o_j),
+# side of every other plane k as the piece's anchor: q_j = prod_k (1 - a'_k g_jk (1 - clamp(sgn(s_k(x))
+# s_k(anchor_j) / TOLERANCE, 0, 1))), a'_k = clamp(|s_k(x)| / (ANCHOR_RAMP TOLERANCE), 0, 1), g_jk =
+# clamp(|s_k(anchor_j)| / TOLERANCE, 0, 1). A point on a ceiling where it meets a wall lies near
+# the wall's plane too, a point on a cabinet 2 cm from a wall near the wall's, and a floor inside a
+# room is coplanar with the ground outside it, but the wall's piece, or the ground's, sees the
+# wall's other side. g_jk leaves out the planes the anchor lies on, the piece's own above all (and
+# a coplanar piece's): without it a point a tenth of the tolerance off its own plane (a curved
+# surface, which its plane stands for to within the tolerance; a point 1 mm under a ceiling at
+# 0.31 m cells) counted as on no piece, and 2 cm from a single-plane wall the plane tests' ramps
+# let the sunlit probes outside through: 0.90 W/m^2 where the exact light is 0.07, on the pieces
+# 0.24 (tests/test_rays_transport.py). o = min(1, sum_j o_j),
 #   v'_i = b_i (o sum_j o_j V_ji / sum_j o_j + (1 - o) prod_j p_ij).
 # Only visible probes count (a hidden probe adds nothing, not even a little: through a wall a
 # little is a leak). With V = sum_i w_i m_i v'_i (the visible weight), W = sum_i w_i m_i (the
@@ -249,7 +255,8 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
             side_anchor = np.einsum("kjn,mjn->mkn", plane[:, :3], anchor) + plane[None, :, 3]  # (piece m, plane k, N)
             sharp = np.clip(np.abs(side_x) / (ANCHOR_RAMP * tolerance), 0.0, 1.0)  # (K, N)
             same_side = np.clip(sign_x[None] * side_anchor / tolerance, 0.0, 1.0)
-            on = on * np.prod(1.0 - sharp[None] * (1.0 - same_side), axis=1)
+            apart = np.clip(np.abs(side_anchor) / tolerance, 0.0, 1.0)  # g_jk
+            on = on * np.prod(1.0 - sharp[None] * apart * (1.0 - same_side), axis=1)
         on_total = on.sum(axis=0)
         on_share = np.minimum(on_total, 1.0)
         traced = per_dual_cell(plane_visibility)  # (K, 8, N); unused slots weigh nothing (on = 0)
