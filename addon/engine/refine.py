@@ -28,6 +28,12 @@ pieces (visibility.analyse over the region), and the probes at their corners, of
 A point in a flagged coarse dual cell reads the level with the coarse level's lookup maths
 (lookup.probe_irradiance_cpu over the region); elsewhere the coarse level.
 
+With `ring` the level also holds the coarse dual cells around the flagged ones (dilated), and
+traces every fine probe that a flagged cell holds: a line of flagged cells one cell thick (the
+cells along a corner) has no probe inside it, so without the ring it reads the coarse light; the
+ring's cells, read through the level too, interpolate between those probes and the coarse light
+on the ring's outer faces.
+
 The bake does not call this stage yet: it refines a one-bounce level, on the CPU, and the
 write-back has no format for the level. The accuracy tool measures it (tools.accuracy.limits)."""
 
@@ -197,7 +203,7 @@ def refine(scene: SceneData, coarse, rays: int, share: float = REFINE_SHARE, fla
     reads = (dilated(flags) & ~midplanes) if ring else flags
     fine = nested_grid(coarse.grid)
     region = region_of(reads, fine)
-    surfaces = visibility.analyse(scene.triangles, fine, region, triangles_near(scene.triangles, coarse.grid, flags))
+    surfaces = visibility.analyse(scene.triangles, fine, region, triangles_near(scene.triangles, coarse.grid, reads))
     z, y, x = np.nonzero(surfaces.probe_mask)
     probes = np.stack([x, y, z], axis=1)
     nx, ny = fine.dims[0], fine.dims[1]
