@@ -200,12 +200,6 @@ ON_PIECE_ALIGNMENT = 0.7  # |n . n_j| from which a point starts to count as on p
 ANCHOR_RAMP = 0.1  # x's distance to a plane (in TOLERANCEs) from which its side decides which piece x is on
 
 
-def _sparse_columns(ids: np.ndarray, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(column of each flat index in the sorted `ids`, whether it is there)."""
-    column = np.minimum(np.searchsorted(ids, flat), max(len(ids) - 1, 0))
-    return column, (ids[column] == flat) if len(ids) else np.zeros(len(flat), dtype=bool)
-
-
 def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes: np.ndarray, grid: Grid, points, normals,
                          plane_visibility: np.ndarray | None = None, anchors: np.ndarray | None = None,
                          corner_visibility: np.ndarray | None = None, region: np.ndarray | None = None,
@@ -223,7 +217,7 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
     and so on), and `probe_ids`, the sorted flat indices of its probes, whose columns radiance_sh
     (3, 9, Q) and probe_mask (Q,) hold. A dual cell outside the region has no planes and a probe
     outside probe_ids counts as never traced."""
-    from .visibility import dual_cell, dual_centre
+    from .visibility import dual_cell, dual_centre, dual_dims, sparse_columns
 
     p, n = _check_points(points, normals)
     h = grid.cell_size
@@ -236,11 +230,11 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
         def per_dual_cell(data):  # (K, c, dz, dy, dx) -> (K, c, N)
             return data[:, :, i0[:, 2], i0[:, 1], i0[:, 0]].astype(np.float64)
     else:
-        ddims = np.maximum(dims - 1, 1)
-        column, stored = _sparse_columns(region, i0[:, 0] + ddims[0] * (i0[:, 1] + ddims[1] * i0[:, 2]))
+        ddims = dual_dims(grid)
+        column, stored = sparse_columns(region, i0[:, 0] + ddims[0] * (i0[:, 1] + ddims[1] * i0[:, 2]))
 
-        def per_dual_cell(data, missing=0.0):  # (K, c, M) -> (K, c, N); `missing` outside the region
-            return np.where(stored, data[:, :, column].astype(np.float64), missing)
+        def per_dual_cell(data):  # (K, c, M) -> (K, c, N); 0 outside the region (no planes, no pieces)
+            return np.where(stored, data[:, :, column].astype(np.float64), 0.0)
     plane = per_dual_cell(planes)  # (K, 4, N)
     centre = dual_centre(grid, i0)
     side_x = np.einsum("kjn,nj->kn", plane[:, :3], p - centre) + plane[:, 3]
@@ -273,7 +267,7 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
         c = np.asarray(grid.origin) + (c_index + 0.5) * h
         flat = c_index[:, 0] + nx * (c_index[:, 1] + ny * c_index[:, 2])
         if probe_ids is not None:
-            flat, stored_probe = _sparse_columns(probe_ids, flat)
+            flat, stored_probe = sparse_columns(probe_ids, flat)
             mask_here = flat_mask[flat] * stored_probe
         else:
             mask_here = flat_mask[flat]

@@ -94,7 +94,8 @@ class RefinedLevel:
     """A sparse level over the flagged dual cells of a coarse level (module docstring)."""
 
     grid: Grid  # nested_grid of the coarse level's
-    flags: np.ndarray  # bool (dz, dy, dx) over the coarse level's dual cells
+    refined: np.ndarray  # bool (dz, dy, dx) over the coarse level's dual cells: the flagged ones
+    reads: np.ndarray  # bool (dz, dy, dx): the coarse dual cells whose points read the level (with the ring, those around the flagged too)
     region: np.ndarray  # int64 (M,): sorted flat indices of the level's dual cells (8 per flagged coarse cell)
     probe_ids: np.ndarray  # int64 (Q,): sorted flat indices of its probes
     radiance_sh: np.ndarray  # float32 (3, 9, Q)
@@ -105,10 +106,14 @@ class RefinedLevel:
     traced: int  # probes traced for the level
     interpolated: int  # probes on faces with unflagged cells, read from the coarse level
     rays: int
-    refined: Optional[np.ndarray] = None  # bool (dz, dy, dx): the flagged cells (`flags` adds the ring around them)
+
+    def read_by(self, coarse_grid: Grid, points) -> np.ndarray:
+        """bool (N,): which points (N, 3) lie in a coarse dual cell that reads the level."""
+        cell = visibility.dual_cell(coarse_grid, np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        return self.reads[cell[:, 2], cell[:, 1], cell[:, 0]]
 
     def irradiance_cpu(self, points, normals) -> np.ndarray:
-        """The level's lookup at points (N, 3) that lie in its flagged cells."""
+        """The level's lookup at points (N, 3) that lie in the cells it is read in (read_by)."""
         return lookup.probe_irradiance_cpu(self.radiance_sh, self.probe_mask, self.planes, self.grid, points, normals,
                                            self.plane_visibility, self.anchors, region=self.region, probe_ids=self.probe_ids)
 
@@ -158,7 +163,7 @@ def triangles_near(triangles: np.ndarray, grid: Grid, flags: np.ndarray) -> np.n
     return np.concatenate(found) if found else np.zeros(0, dtype=np.int64)
 
 
-def probe_kinds(flags: np.ndarray, probes: np.ndarray, ring: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def probe_kinds(flags: np.ndarray, probes: np.ndarray, ring: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """For fine probes (P, 3) (cell indices of the nested grid): (bool: a coarse probe, bool: one
     to trace). With `ring`, a probe is traced when one of the coarse dual cells whose closed box
     holds it is flagged; without, when all of them are. Along an axis an even index 2i lies on the
@@ -230,8 +235,8 @@ def refine(scene: SceneData, coarse, rays: int, share: float = REFINE_SHARE, fla
             return None
         radiance[:, :, traced] = gathered[0].transpose(1, 2, 0)
         mask[traced] = True
-    return RefinedLevel(fine, reads, region, ids.astype(np.int64), radiance, mask, surfaces.planes, surfaces.plane_visibility,
-                        surfaces.anchors, len(traced), int(np.count_nonzero(held)), rays, flags)
+    return RefinedLevel(fine, flags, reads, region, ids.astype(np.int64), radiance, mask, surfaces.planes, surfaces.plane_visibility,
+                        surfaces.anchors, len(traced), int(np.count_nonzero(held)), rays)
 
 
 def visible_interpolation(scene: SceneData, coarse, fine: Grid, probes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -275,14 +280,13 @@ def visible_interpolation(scene: SceneData, coarse, fine: Grid, probes: np.ndarr
 
 
 def refined_irradiance_cpu(coarse, level: RefinedLevel, points, normals) -> np.ndarray:
-    """Irradiance (N, 3) float32 of a coarse level with its refined level: points in a flagged
-    coarse dual cell read the refined level, the others the coarse one; both faded beyond the
+    """Irradiance (N, 3) float32 of a coarse level with its refined level: points in a coarse
+    dual cell that reads it (RefinedLevel.read_by) read the refined level, the others the coarse one; both faded beyond the
     coarse level's box as its own lookup is (lookup.bounds_fade)."""
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
     out = lookup.volume_irradiance_cpu(coarse, p, n).astype(np.float64)
-    cell = visibility.dual_cell(coarse.grid, p)
-    reads = level.flags[cell[:, 2], cell[:, 1], cell[:, 0]]
+    reads = level.read_by(coarse.grid, p)
     if np.any(reads):
         out[reads] = level.irradiance_cpu(p[reads], n[reads]) * lookup.bounds_fade(coarse.grid, p[reads])[:, None]
     return out.astype(np.float32)

@@ -126,6 +126,13 @@ def _placements(grid: Grid, points: np.ndarray) -> tuple[np.ndarray, np.ndarray,
     return sample, lower[sample] + step[sample] * up[corner], flats[sample, corner]
 
 
+def sparse_columns(ids: np.ndarray, flat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the column of each flat index in the sorted `ids`, whether it is there): how a sparse
+    level's arrays, one column per id, are indexed (a region's dual cells, a level's probes)."""
+    column = np.minimum(np.searchsorted(ids, flat), max(len(ids) - 1, 0))
+    return column, (ids[column] == flat) if len(ids) else np.zeros(len(flat), dtype=bool)
+
+
 def _placements_in(grid: Grid, points: np.ndarray, region: Optional[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """_placements, with `region` (sorted flat dual-cell indices, or None for every dual cell):
     only the placements in the region, each with its cell's index in the region instead of its
@@ -133,8 +140,7 @@ def _placements_in(grid: Grid, points: np.ndarray, region: Optional[np.ndarray])
     sample, cell, flat = _placements(grid, points)
     if region is None:
         return sample, cell, flat
-    column = np.minimum(np.searchsorted(region, flat), max(len(region) - 1, 0))
-    inside = region[column] == flat if len(region) else np.zeros(len(flat), dtype=bool)
+    column, inside = sparse_columns(region, flat)
     return sample[inside], cell[inside], column[inside]
 
 
@@ -204,10 +210,8 @@ def first_pass(triangles: np.ndarray, grid: Grid, region: Optional[np.ndarray] =
     if len(prepared.area) == 0 or (region is not None and len(region) == 0):
         return FirstPass(triangles, grid, prepared, None, (), None, 0, np.zeros(grid.shape_zyx, dtype=bool), region)
     occupied, plane_keys, plane_of_cell, count = _planes(prepared, grid, region)
-    if region is None:
-        mask = probe_mask(grid, occupied.reshape(dual_dims(grid)[::-1]))
-    else:
-        mask = probe_mask_of_cells(grid, _unflat(grid, region[occupied]))
+    cells = np.flatnonzero(occupied) if region is None else region[occupied]
+    mask = probe_mask(grid, _unflat(grid, cells))
     return FirstPass(triangles, grid, prepared, occupied, plane_keys, plane_of_cell, count, mask, region)
 
 
@@ -415,27 +419,12 @@ def _piece_visibility(triangles: np.ndarray, grid: Grid, pieces: _Pieces, region
     return np.divide(free, total, out=np.ones_like(free), where=total > 0).reshape(slots, 8).astype(np.float32)
 
 
-def probe_mask_of_cells(grid: Grid, cells: np.ndarray) -> np.ndarray:
-    """The probes at the corners of dual cells (N, 3) -> bool (nz, ny, nx), corners clamped to the
-    grid as probe_mask clamps them."""
+def probe_mask(grid: Grid, cells: np.ndarray) -> np.ndarray:
+    """The probes at the corners of the occupied dual cells (N, 3) -> bool (nz, ny, nx): what the
+    lookup reads there (corners clamped to the grid, as lookup.interpolation does)."""
     mask = np.zeros(grid.shape_zyx, dtype=bool)
     corners = np.minimum(np.asarray(cells, dtype=np.int64)[:, None, :] + CORNER_BITS[None], np.asarray(grid.dims) - 1).reshape(-1, 3)
     mask[corners[:, 2], corners[:, 1], corners[:, 0]] = True
-    return mask
-
-
-def probe_mask(grid: Grid, occupied: np.ndarray) -> np.ndarray:
-    """The probes at the corners of the occupied dual cells (dz, dy, dx) -> bool (nz, ny, nx):
-    what the lookup reads there (corners clamped to the grid, as lookup.interpolation does)."""
-    nx, ny, nz = grid.dims
-    mask = np.zeros((nz, ny, nx), dtype=bool)
-    dz, dy, dx = occupied.shape
-    for corner in range(8):
-        ox, oy, oz = ((corner >> a) & 1 for a in range(3))
-        zs = np.minimum(np.arange(dz) + oz, nz - 1)
-        ys = np.minimum(np.arange(dy) + oy, ny - 1)
-        xs = np.minimum(np.arange(dx) + ox, nx - 1)
-        mask[np.ix_(zs, ys, xs)] |= occupied
     return mask
 
 

@@ -44,7 +44,8 @@ from .reference import add_reference_arguments, cached_reference, machine
 REPO_ROOT = Path(__file__).resolve().parents[2]
 EXACT_RAYS = 1024  # per pixel: as many as the reference's samples per render
 ORACLE_SHARE = 0.10  # of the pixels
-# The finer bakes: probe budgets of 4x and 16x Final's, cells about 2x and 4x finer.
+# The finer bakes: 2x, 4x and 16x Final's probe budget; the emulated sparse levels read the 4x and
+# 16x ones (cells about 2x and 4x finer).
 FINER_BUDGETS = (2, 4, 16)
 
 
@@ -138,7 +139,7 @@ def rows_for(name: str, width: int, height: int, samples: int, cache: Path) -> l
         level = refine.refine(scene, final, final.stats["rays_per_probe"], ring=ring)
         seconds = time.perf_counter() - started
         light = refine.refined_irradiance_cpu(final, level, points, normals)
-        reads = level.flags[tuple(dual_cell(final.grid, points)[:, ::-1].T)]
+        reads = level.read_by(final.grid, points)
         row(f"final + refined level{', ring' if ring else ''}", light, final.stats["seconds"]["total"] + seconds,
             f"refine.refine{' (ring=True)' if ring else ''}: {np.count_nonzero(level.refined)} dual cells refined, {reads.mean():.0%} of the "
             f"pixels read cells of {level.grid.cell_size:.3g} m; {level.traced:,} probes traced ({level.traced / final.stats['probes']:.2f}x "
