@@ -15,8 +15,8 @@
 //   lookup_radiance: float (3, 9, nz, ny, nx), incident radiance SH9 (sh.SH9_ORDER).
 //   lookup_surfaces: uint; words [0, 4 K D): the planes (K, 4, dz, dy, dx) as float bits; with
 //     LOOKUP_PLANE_VISIBILITY words [lookup_visibility_offset, + 8 K D): plane_visibility
-//     (K, 8, dz, dy, dx) as float bits; with LOOKUP_ANCHORS words [lookup_anchor_offset, + 3 K D):
-//     the pieces' anchors (K, 3, dz, dy, dx) as float bits; words [lookup_mask_offset, ...): the probe mask, bit
+//     (K, 8, dz, dy, dx) as float bits; with LOOKUP_ANCHORS words [lookup_anchor_offset, + 4 K D):
+//     the pieces' anchors and half thicknesses (K, 4, dz, dy, dx) as float bits; words [lookup_mask_offset, ...): the probe mask, bit
 //     (cell & 31) of word cell >> 5.
 #ifdef LOOKUP_DOUBLE
 #define lreal double
@@ -108,7 +108,7 @@ vec3 lookup_visible(lvec3 p, lvec3 n) {
     lvec4 plane[LOOKUP_PLANES];
     lreal across[LOOKUP_PLANES];  // a_j: how clearly p lies on one side
     lreal side_sign[LOOKUP_PLANES];
-    lreal side_x[LOOKUP_PLANES];
+    lreal sharp[LOOKUP_PLANES];  // p clearly on one side of plane j (ANCHOR_RAMP)
 #ifdef LOOKUP_PLANE_VISIBILITY
     lreal on[LOOKUP_PLANES];  // o_j: p on plane j's surface piece
     lreal on_total = 0.0;
@@ -116,14 +116,21 @@ vec3 lookup_visible(lvec3 p, lvec3 n) {
     for (int k = 0; k < LOOKUP_PLANES; ++k) {
         for (int j = 0; j < 4; ++j) plane[k][j] = lreal(uintBitsToFloat(lookup_surfaces[(k * 4 + j) * duals + dual]));
         lreal side = dot(plane[k].xyz, p - centre) + plane[k].w;
-        across[k] = clamp(abs(side) / tolerance - 1.0, 0.0, 1.0);
+        // A plane p's own surface may be (facing along it) drops nothing within the tolerance; one
+        // it crosses tells its side from lookup_anchor_ramp tolerances on (a_j in lookup.py).
+        lreal along = clamp((abs(dot(plane[k].xyz, n)) - lookup_alignment) / 0.2, 0.0, 1.0);
+        sharp[k] = clamp(abs(side) / (lookup_anchor_ramp * tolerance), 0.0, 1.0);
+        across[k] = along * clamp(abs(side) / tolerance - 1.0, 0.0, 1.0) + (1.0 - along) * sharp[k];
         side_sign[k] = sign(side);
-        side_x[k] = side;
 #ifdef LOOKUP_PLANE_VISIBILITY
-        // On piece j: within half the tolerance of its plane and facing along its normal.
+        // On piece j: within half the tolerance of its surface (its half thickness off its plane)
+        // and facing along its normal.
         bool used = any(notEqual(plane[k].xyz, lvec3(0.0)));
-        lreal facing = abs(dot(plane[k].xyz, n));
-        on[k] = used ? clamp(2.0 - 2.0 * abs(side) / tolerance, 0.0, 1.0) * clamp((facing - lookup_alignment) / 0.2, 0.0, 1.0) : lreal(0.0);
+        lreal off_piece = abs(side);
+#ifdef LOOKUP_ANCHORS
+        off_piece = max(off_piece - lreal(uintBitsToFloat(lookup_surfaces[lookup_anchor_offset + (k * 4 + 3) * duals + dual])), lreal(0.0));
+#endif
+        on[k] = used ? clamp(2.0 - 2.0 * off_piece / tolerance, 0.0, 1.0) * along : lreal(0.0);
 #endif
     }
 #ifdef LOOKUP_PLANE_VISIBILITY
@@ -132,12 +139,11 @@ vec3 lookup_visible(lvec3 p, lvec3 n) {
         // On piece k only on the side of every other plane that the piece's anchor lies on; a plane
         // the anchor lies on (the piece's own) tells nothing (g_jk in lookup.py).
         lvec3 anchor;
-        for (int j = 0; j < 3; ++j) anchor[j] = lreal(uintBitsToFloat(lookup_surfaces[lookup_anchor_offset + (k * 3 + j) * duals + dual]));
+        for (int j = 0; j < 3; ++j) anchor[j] = lreal(uintBitsToFloat(lookup_surfaces[lookup_anchor_offset + (k * 4 + j) * duals + dual]));
         for (int m = 0; m < LOOKUP_PLANES; ++m) {
-            lreal sharp = clamp(abs(side_x[m]) / (lookup_anchor_ramp * tolerance), 0.0, 1.0);
             lreal side_anchor = dot(plane[m].xyz, anchor) + plane[m].w;
-            lreal apart = clamp(abs(side_anchor) / tolerance, 0.0, 1.0);
-            on[k] *= 1.0 - sharp * apart * (1.0 - clamp(side_sign[m] * side_anchor / tolerance, 0.0, 1.0));
+            lreal apart = clamp(2.0 * abs(side_anchor) / tolerance - 1.0, 0.0, 1.0);
+            on[k] *= 1.0 - sharp[m] * apart * (1.0 - clamp(side_sign[m] * side_anchor / tolerance, 0.0, 1.0));
         }
 #endif
         on_total += on[k];

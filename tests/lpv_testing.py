@@ -8,28 +8,10 @@ from pathlib import Path
 import numpy as np
 
 from addon.engine import SceneData, Sun
+from tools.accuracy.leaks import box, quad  # noqa: F401  (the tests build their scenes from these)
 from tools.accuracy.sources import floor_scene  # noqa: F401  (the floor the tests bake; tests may import tools)
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def quad(corner, edge_a, edge_b) -> np.ndarray:
-    """Two triangles covering the parallelogram corner + s edge_a + t edge_b, s, t in [0, 1]."""
-    c, a, b = (np.asarray(v, dtype=np.float64) for v in (corner, edge_a, edge_b))
-    return np.array([[c, c + a, c + a + b], [c, c + a + b, c + b]], dtype=np.float32)
-
-
-def box(lower, upper) -> np.ndarray:
-    """The 12 triangles of an axis-aligned box."""
-    lo, hi = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
-    d = hi - lo
-    ex, ey, ez = np.diag(d)
-    faces = [
-        quad(lo, ey, ex), quad(lo + ez, ex, ey),  # bottom, top
-        quad(lo, ex, ez), quad(lo + ey, ez, ex),  # front, back
-        quad(lo, ez, ey), quad(lo + ex, ey, ez),  # left, right
-    ]
-    return np.concatenate(faces)
 
 
 def random_scene(seed: int, n_boxes: int = 3, n_loose: int = 20) -> tuple[SceneData, tuple]:

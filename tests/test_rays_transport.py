@@ -257,6 +257,83 @@ def test_a_point_just_off_its_surface_beside_a_single_plane_wall_reads_no_light_
         np.testing.assert_allclose(light, on_ceiling, rtol=0.05, err_msg=f"{off} m under the ceiling")
 
 
+def window_room_floor(resolution):
+    """window_room baked at `resolution` in a box 0.5 m round the room (None: Settings' default,
+    32 cells along the 40 m ground: 1.29 m cells), and points on its floor (N, 3) with their up normals, denser within 8 cm of the walls."""
+    size = {} if resolution is None else dict(resolution=resolution, bounds=((-0.5, -0.5, -0.2), (4.5, 4.5, 2.7)))
+    vol = bake(window_room(), Settings(transport="rays", rays=128, backend="cpu", **size))
+    near = np.array([0.005, 0.01, 0.02, 0.03, 0.05, 0.08])
+    t = np.concatenate([near, np.linspace(0.1, 3.9, 20), 4.0 - near])
+    x, y = np.meshgrid(t, t)
+    floor = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    return vol, floor, np.tile([0.0, 0.0, 1.0], (len(floor), 1))
+
+
+@pytest.mark.parametrize("resolution", [16, 24, 32, None])
+def test_the_floor_of_a_room_of_single_planes_reads_no_light_from_the_sunlit_ground_outside_its_corners(resolution):
+    """window_room's floor gets no one-bounce light (the sun lights only the floor and the ground;
+    the floor sees the walls, the ceiling and the sky through the window), and its walls are
+    single planes with the sunlit ground 1 mm under the floor outside them. Everywhere on the floor,
+    out to 5 mm from the walls and in the corners, it reads at most 2% of what the outer face of
+    the opening wall reads, at 16^3, 24^3, 32^3 and 1.29 m cells. Seen failing before
+    each of three mends (lookup.py, visibility._pieces): at 16^3 0.09 W/m^2 in the corner by the
+    opening (a piece's own plane counted a little in its side tests), at 32^3 0.23 (the floor and
+    ground pieces took every slot of the corner's dual cell and the walls' planes were gone; then
+    the inner floor's piece was dropped and the plane tests let the probes outside through within
+    2 tolerances of the wall), at 1.29 m cells 0.17 along the whole opening wall (5 mm from it the
+    point counted 22% as on the ground's piece outside); the outer wall reads 0.45. With the
+    add-on's defaults (settings.PLANNED, 0.16 m cells) the floor read 0.27 in a corner."""
+    vol, floor, up = window_room_floor(resolution)
+    light = vol.irradiance(floor, up)[:, 0]
+    outer_wall = vol.irradiance(np.array([[-0.01, 2.0, 0.4]]), np.array([[-1.0, 0.0, 0.0]]))[0, 0]
+    assert outer_wall > 0.3
+    worst = int(np.argmax(light))
+    assert light[worst] <= 0.02 * outer_wall, f"{light[worst]:.3f} W/m^2 at {floor[worst, :2]} (outer wall {outer_wall:.3f})"
+
+
+@pytest.mark.parametrize("resolution", [32, None])
+def test_the_gpu_lookup_reads_the_room_corners_as_the_cpu_does(gpu, resolution):
+    """The side tests of the floor test above (the plane tests' sharp ramp for a plane x's surface
+    crosses, g_jk's first tolerance) in probe_lookup.glsl: the same light."""
+    vol, floor, up = window_room_floor(resolution)
+    np.testing.assert_allclose(vol.irradiance(floor, up, backend="gpu"), vol.irradiance(floor, up), rtol=1e-3, atol=1e-5)
+
+
+# Sealed rooms of tools.accuracy.leaks that read the outside through a wall before the mends named
+# in visibility.py and lookup.py (each seed is one kind of leak: single planes on ground 1 mm
+# under the floor, 5 and 15 cm slab walls as overlapping boxes, ground 2 cm under, a piece that drew
+# no visibility sample).
+LEAKED_BEFORE = [0, 5, 7, 19, 41, 69, 84, 147, 150, 279]
+
+
+@pytest.mark.parametrize("seed", LEAKED_BEFORE)
+def test_a_sealed_room_stays_dark_out_to_its_corners(seed):
+    """Every point inside, on a grid down to 2 mm from the edges and corners, reads at most 1% of
+    what a wall facing the sunlit ground gets (the exact light inside is 0). Before: 2% to 126%."""
+    from tools.accuracy.leaks import LEAK_SHARE, sealed_room, worst_inside
+
+    room = sealed_room(seed)
+    share, point, normal = worst_inside(room)
+    assert share <= LEAK_SHARE, f"{room.describe()}: {share:.2%} at {point} (normal {normal})"
+
+
+@pytest.mark.parametrize("seed", [0, 84])
+def test_the_gpu_lookup_reads_the_sealed_rooms_as_the_cpu_does(gpu, seed):
+    """The pieces' half thickness (slab walls' two faces as one piece, a floor slab over the
+    ground) in probe_lookup.glsl: the same light inside and outside the room."""
+    from tools.accuracy.leaks import inner_points, sealed_room
+
+    room = sealed_room(seed)
+    assert room.thickness > 0.0
+    vol = bake(room.scene, room.settings)
+    assert np.any(vol.anchors[:, 3] > 0.0)
+    points, normals = inner_points(room)
+    outside = np.column_stack([np.full(50, room.inner_lower[0] - room.thickness - 1e-3), np.linspace(room.inner_lower[1], room.inner_upper[1], 50),
+                               np.linspace(0.1, room.inner_upper[2], 50)])
+    points, normals = np.concatenate([points, outside]), np.concatenate([normals, np.tile([-1.0, 0.0, 0.0], (50, 1))])
+    np.testing.assert_allclose(vol.irradiance(points, normals, backend="gpu"), vol.irradiance(points, normals), rtol=1e-3, atol=1e-5)
+
+
 def test_emulated_sparse_level_reads_and_counts_only_the_flagged_cells():
     """tools.accuracy.limits emulates a sparse finer level with a whole finer bake: points in a
     flagged dual cell of the coarse level read the finer one, and the probes counted are the

@@ -72,7 +72,7 @@ def test_sparse_lookup_reads_as_the_dense_one(room):
 
     sparse = lookup.probe_irradiance_cpu(vol.radiance_sh.reshape(3, 9, -1)[:, :, probes], np.ones(len(probes), dtype=bool),
                                          columns(vol.planes, 4), vol.grid, points, normals, columns(vol.plane_visibility, 8),
-                                         columns(vol.anchors, 3), region=cells, probe_ids=probes)
+                                         columns(vol.anchors, 4), region=cells, probe_ids=probes)
     assert dense[:200].max() > 0.0 and dense[200:].max() > 0.0
     np.testing.assert_allclose(sparse, dense, rtol=1e-6, atol=1e-9)
 

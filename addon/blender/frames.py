@@ -185,7 +185,7 @@ def empty_volume(levels: list[Grid], message: str, transport: str = "rays") -> L
                                        probe_mask=np.zeros(grid.shape_zyx, dtype=bool), lookup="visible",
                                        planes=np.zeros((count, 4) + dual, dtype=np.float32),
                                        plane_visibility=np.zeros((count, 8) + dual, dtype=np.float32) if pieces else None,
-                                       anchors=np.zeros((count, 3) + dual, dtype=np.float32) if pieces else None))
+                                       anchors=np.zeros((count, visibility.ANCHOR_WIDTH) + dual, dtype=np.float32) if pieces else None))
         else:
             volumes.append(LightVolume.from_intensity(grid, np.zeros((3, 4) + grid.shape_zyx, dtype=np.float32)))
     finest = volumes[0]

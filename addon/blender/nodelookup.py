@@ -301,7 +301,10 @@ def _plane_textures(build: NodeBuilder, tag: str, source: GroupLevel, cell, cell
 class _PlaneGroup:
     """Up to three of the dual cell's planes packed into vectors (a fourth and later plane in the
     next group; unused rows: normal 0, d 0): `columns` the planes' normals per axis, `beta` their
-    d, `side` s_j(x), `distance` |s_j(x)|, and the ramps of lookup.py that depend on x only."""
+    d, `side` s_j(x), `distance` |s_j(x)|, and the ramps of lookup.py that depend on x only
+    (_side_ramps): `aligned` how much x's surface may be plane j's (clamp((|n . n_j| -
+    ON_PIECE_ALIGNMENT) / 0.2, 0, 1)), `not_sharp` 1 - clamp(|s_j(x)| / (ANCHOR_RAMP TOL h), 0, 1)
+    and `signed` sgn(s_j(x)) TOL h (exact wherever not_sharp < 1)."""
 
     name: str
     rows: int
@@ -309,6 +312,25 @@ class _PlaneGroup:
     beta: object
     side: object
     distance: object
+    aligned: object = None
+    not_sharp: object = None
+    signed: object = None
+
+
+def _side_ramps(build: NodeBuilder, tag: str, shared: Shared, groups: list, tol: float) -> None:
+    """Each group's aligned, not_sharp and signed (_PlaneGroup), used by the plane tests and the pieces."""
+    normal_xyz = [build.combine(c, c, c, f"{tag}Normal {'XYZ'[axis]} Splat") for axis, c in enumerate(shared.normal_xyz)]
+    ramp = lookup.ANCHOR_RAMP * tol
+    for group in groups:
+        facing = build.vector_math("ABSOLUTE", _linear_at(build, group, normal_xyz, f"{group.name} Facing", beta=(0.0, 0.0, 0.0)),
+                                   label=f"{group.name} Alignment")
+        group.aligned = build.map_range(facing, (lookup.ON_PIECE_ALIGNMENT,) * 3, (lookup.ON_PIECE_ALIGNMENT + 0.2,) * 3, (0.0,) * 3,
+                                        (1.0,) * 3, f"{group.name} Aligned", True)
+        group.not_sharp = build.map_range(group.distance, (0.0,) * 3, (ramp,) * 3, (1.0,) * 3, (0.0,) * 3, f"{group.name} Not Sharp", True)
+        # a ramp far inside not_sharp's, so where it is not yet +-TOL h, not_sharp is 1 and the
+        # tests that use it pass whatever it gives
+        group.signed = build.map_range(group.side, (-1e-3 * ramp,) * 3, (1e-3 * ramp,) * 3, (-tol,) * 3, (tol,) * 3,
+                                       f"{group.name} Signed Tolerance", True)
 
 
 def _plane_groups(build: NodeBuilder, tag: str, planes: list, offset_xyz) -> list:
@@ -355,23 +377,15 @@ def _piece_visibility(build: NodeBuilder, tag: str, shared: Shared, count: int, 
     """lookup.py's pieces: the weight o_m of each piece m that x lies on, o = min(1, sum_m o_m),
     and per corner c the traced visibility sum_m o_m V_mc / sum_m o_m (0 where no piece counts).
     Returns (o, {corner index c: value}); tol = TOLERANCE h."""
-    x, y, z = shared.normal_xyz
-    normal_xyz = [build.combine(c, c, c, f"{tag}Normal {'XYZ'[axis]} Splat") for axis, c in enumerate((x, y, z))]
-    on_x, sharp, signed = [], [], []
-    for group in groups:
-        # within half the tolerance of the plane (full), out to the tolerance (none)
-        near = build.map_range(group.distance, (0.5 * tol,) * 3, (tol,) * 3, (1.0,) * 3, (0.0,) * 3, f"{group.name} Near", True)
-        facing = build.vector_math("ABSOLUTE", _linear_at(build, group, normal_xyz, f"{group.name} Facing", beta=(0.0, 0.0, 0.0)),
-                                   label=f"{group.name} Alignment")
-        aligned = build.map_range(facing, (lookup.ON_PIECE_ALIGNMENT,) * 3, (lookup.ON_PIECE_ALIGNMENT + 0.2,) * 3, (0.0,) * 3, (1.0,) * 3,
-                                  f"{group.name} Aligned", True)
-        on_x.append(build.separate(build.vector_math("MULTIPLY", near, aligned, label=f"{group.name} On Plane"), f"{group.name} On")[:3])
-        # 1 - a'_k (unused rows: 1) and sgn(s_k(x)) TOL h (a ramp far inside a'_k's, so where it
-        # is not yet +-TOL h, a'_k is 0 and the test passes whatever it gives)
-        ramp = lookup.ANCHOR_RAMP * tol
-        sharp.append(build.map_range(group.distance, (0.0,) * 3, (ramp,) * 3, (1.0,) * 3, (0.0,) * 3, f"{group.name} Not Sharp", True))
-        signed.append(build.map_range(group.side, (-1e-3 * ramp,) * 3, (1e-3 * ramp,) * 3, (-tol,) * 3, (tol,) * 3,
-                                      f"{group.name} Signed Tolerance", True))
+    on_x = []
+    for g, group in enumerate(groups):
+        # within half the tolerance of the piece's surface (full), out to the tolerance (none):
+        # |s_j(x)| less the piece's half thickness (its anchor's alpha), negative inside it
+        thickness = build.combine(*([textures["anchors"][m].outputs["Alpha"] for m in range(3 * g, min(3 * g + 3, count))]
+                                    + [0.0] * (3 * g + 3 - min(3 * g + 3, count))), f"{group.name} Half Thickness")
+        off_piece = build.vector_math("SUBTRACT", group.distance, thickness, label=f"{group.name} Off Piece")
+        near = build.map_range(off_piece, (0.5 * tol,) * 3, (tol,) * 3, (1.0,) * 3, (0.0,) * 3, f"{group.name} Near", True)
+        on_x.append(build.separate(build.vector_math("MULTIPLY", near, group.aligned, label=f"{group.name} On Plane"), f"{group.name} On")[:3])
     weights = []
     for m in range(count):
         name = f"{tag}Piece {m}"
@@ -379,16 +393,16 @@ def _piece_visibility(build: NodeBuilder, tag: str, shared: Shared, count: int, 
         anchor_xyz = [build.combine(anchor[a], anchor[a], anchor[a], f"{name} Anchor {'XYZ'[a]} Splat") for a in range(3)]
         # x on the same side of every plane k as the piece's anchor: 1 - a'_k g_k (1 - clamp(sgn(s_k(x))
         # s_k(anchor) / TOL h, 0, 1)), a Map Range of s_k(anchor) from [0, sgn TOL h] to [1 - a'_k g_k, 1],
-        # with g_k = clamp(|s_k(anchor)| / TOL h, 0, 1): a plane the anchor lies on (the piece's own)
-        # tells nothing (lookup.py)
+        # with g_k = clamp(2 |s_k(anchor)| / TOL h - 1, 0, 1): a plane the anchor lies on (the piece's
+        # own) tells nothing (lookup.py)
         tests = []
         for g, group in enumerate(groups):
             label = f"{name} {group.name}"
             side_anchor = _linear_at(build, group, anchor_xyz, f"{label} Anchor Side")
-            apart = build.map_range(build.vector_math("ABSOLUTE", side_anchor, label=f"{label} Anchor Distance"), (0.0,) * 3, (tol,) * 3,
-                                    (0.0,) * 3, (1.0,) * 3, f"{label} Anchor Apart", True)
-            floor = build.map_range(apart, (0.0,) * 3, (1.0,) * 3, (1.0,) * 3, sharp[g], f"{label} Test Floor", True)
-            tests.append(build.map_range(side_anchor, (0.0,) * 3, signed[g], floor, (1.0,) * 3, f"{label} Same Side", True))
+            apart = build.map_range(build.vector_math("ABSOLUTE", side_anchor, label=f"{label} Anchor Distance"), (0.5 * tol,) * 3,
+                                    (tol,) * 3, (0.0,) * 3, (1.0,) * 3, f"{label} Anchor Apart", True)
+            floor = build.map_range(apart, (0.0,) * 3, (1.0,) * 3, (1.0,) * 3, group.not_sharp, f"{label} Test Floor", True)
+            tests.append(build.map_range(side_anchor, (0.0,) * 3, group.signed, floor, (1.0,) * 3, f"{label} Same Side", True))
         same_side = _product(build, tests, min(3, count), f"{name} Same Side")
         weights.append(build.math("MULTIPLY", on_x[m // 3][m % 3], same_side, label=f"{name} On"))
     total = weights[0]
@@ -436,14 +450,18 @@ def _visibility_factors(build: NodeBuilder, tag: str, source: GroupLevel, shared
     q000 = [-0.5 * h if n > 1 else 0.0 for n in grid.dims]
     x, y, z = shared.normal_xyz
     groups = _plane_groups(build, tag, textures["planes"], offset_xyz) if textures.get("planes") else []
+    _side_ramps(build, tag, shared, groups, tol)
     ramps = []
     for group in groups:
-        # 1 - a_j and sgn(s_j(x)) TOL h (exact wherever a_j > 0; where |s_j(x)| <= TOL h, a_j = 0
-        # and p_ij = 1 whatever it gives). An unused row (s = 0) gets 1 - a = 1 and a from range
-        # [0, 0], which a Map Range maps to its to_min: 1.
-        one_minus_a = build.map_range(group.distance, (2.0 * tol,) * 3, (tol,) * 3, (0.0,) * 3, (1.0,) * 3, f"{group.name} One Minus A", True)
-        from_max = build.map_range(group.side, (-0.5 * tol,) * 3, (0.5 * tol,) * 3, (-tol,) * 3, (tol,) * 3, f"{group.name} Signed Range", True)
-        ramps.append((one_minus_a, from_max))
+        # 1 - a_j = aligned (1 - clamp(|s_j(x)| / (TOL h) - 1, 0, 1)) + (1 - aligned) not_sharp: a
+        # plane x's surface may be drops nothing within the tolerance, one it crosses from
+        # ANCHOR_RAMP TOL h on; and sgn(s_j(x)) TOL h (exact wherever a_j > 0). An unused row (s =
+        # 0) gets 1 - a = 1 (not_sharp 1; the on-plane ramp's range [2 TOL h, TOL h] gives 1).
+        on_plane = build.map_range(group.distance, (2.0 * tol,) * 3, (tol,) * 3, (0.0,) * 3, (1.0,) * 3,
+                                   f"{group.name} One Minus A On Plane", True)
+        difference = build.vector_math("SUBTRACT", on_plane, group.not_sharp, label=f"{group.name} One Minus A Difference")
+        one_minus_a = build.vector_math("MULTIPLY_ADD", group.aligned, difference, group.not_sharp, label=f"{group.name} One Minus A")
+        ramps.append((one_minus_a, group.signed))
     pieces = None
     if groups and source.pieces:  # a nested group of its own (nodebuild): about half the visibility's nodes
         part = build.subgroup(f"{tag}Pieces")

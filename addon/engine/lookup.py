@@ -152,19 +152,26 @@ def irradiance_gpu(gpu, volume_buffer, grid: Grid, points, normals) -> np.ndarra
 #   m_i   1 for a traced probe, 0 for one never traced (visibility.probe_mask);
 #   b_i   = clamp((c_i - x) . n / TOLERANCE, 0, 1): the probe must lie in front of x's own surface
 #         (a probe behind it, or on it, sees the other side);
-#   p_ij  = 1 - a_j (1 - clamp(sgn(s_j(x)) s_j(c_i) / TOLERANCE, 0, 1)), a_j = clamp(|s_j(x)| /
-#         TOLERANCE - 1, 0, 1): for each plane j of the dual cell, with x clearly on one side
-#         (|s_j(x)| >= 2 TOLERANCE), the probe must be clearly on the same side; the ramps make
-#         the weights continuous. A plane x lies on (its own surface) or an unused slot (s = 0)
-#         drops nothing.
+#   p_ij  = 1 - a_j (1 - clamp(sgn(s_j(x)) s_j(c_i) / TOLERANCE, 0, 1)): for each plane j of the
+#         dual cell, with x clearly on one side, the probe must be clearly on the same side; the
+#         ramps make the weights continuous. How clearly: a_j = l_j clamp(|s_j(x)| / TOLERANCE - 1,
+#         0, 1) + (1 - l_j) clamp(|s_j(x)| / (ANCHOR_RAMP TOLERANCE), 0, 1), l_j = clamp((|n . n_j|
+#         - ON_PIECE_ALIGNMENT) / 0.2, 0, 1) (how much x's surface may be plane j's). A plane x may
+#         lie on (its own surface, facing along it) drops nothing within the tolerance; a plane x's
+#         surface crosses (a floor under a wall, facing across it) tells x's side from ANCHOR_RAMP
+#         tolerances on. With the tolerance's ramp for both, a point on a floor within 2 tolerances
+#         of a single-plane wall with sunlit ground outside read the probes outside (0.23 W/m^2
+#         1 cm from the wall at 32^3, exact 0; the outer wall gets 0.45: tests/test_rays_transport.py).
+#         An unused slot (s = 0) drops nothing.
 # With plane_visibility (traced segments from each plane's surface piece to the dual cell's corner
 # probes, visibility.py), a point on a piece uses the piece's traced fraction V_ji instead of the
 # plane tests, which stand for the whole plane and so also drop probes past a free edge or a convex
-# corner: with o_j = clamp(2 - 2 |s_j(x)| / TOLERANCE, 0, 1) clamp((|n . n_j| - 0.7) / 0.2, 0, 1) q_j
-# (x on piece j: within half the tolerance of its plane, facing along its normal, and on the same
+# corner: with o_j = clamp(2 - 2 max(0, |s_j(x)| - tau_j) / TOLERANCE, 0, 1) clamp((|n . n_j| - 0.7)
+# / 0.2, 0, 1) q_j (x on piece j: within half the tolerance of its surface, tau_j the piece's half
+# thickness, visibility.py, facing along its normal, and on the same
 # side of every other plane k as the piece's anchor: q_j = prod_k (1 - a'_k g_jk (1 - clamp(sgn(s_k(x))
 # s_k(anchor_j) / TOLERANCE, 0, 1))), a'_k = clamp(|s_k(x)| / (ANCHOR_RAMP TOLERANCE), 0, 1), g_jk =
-# clamp(|s_k(anchor_j)| / TOLERANCE, 0, 1). A point on a ceiling where it meets a wall lies near
+# clamp(2 |s_k(anchor_j)| / TOLERANCE - 1, 0, 1). A point on a ceiling where it meets a wall lies near
 # the wall's plane too, a point on a cabinet 2 cm from a wall near the wall's, and a floor inside a
 # room is coplanar with the ground outside it, but the wall's piece, or the ground's, sees the
 # wall's other side. g_jk leaves out the planes the anchor lies on, the piece's own above all (and
@@ -172,7 +179,22 @@ def irradiance_gpu(gpu, volume_buffer, grid: Grid, points, normals) -> np.ndarra
 # surface, which its plane stands for to within the tolerance; a point 1 mm under a ceiling at
 # 0.31 m cells) counted as on no piece, and 2 cm from a single-plane wall the plane tests' ramps
 # let the sunlit probes outside through: 0.90 W/m^2 where the exact light is 0.07, on the pieces
-# 0.24 (tests/test_rays_transport.py). o = min(1, sum_j o_j),
+# 0.24 (tests/test_rays_transport.py). tau_j: the two faces of a slab wall thinner than a quarter
+# cell are one piece, whose plane lies between them; without it a point on the inner face of a 5
+# cm slab at 0.23 m cells, 2.7 tolerances off the piece's plane, counted as on no piece, and in a
+# corner with more planes than a dual cell keeps (the ceiling's dropped) the plane tests read the
+# sunlit probes outside (0.13 W/m^2 in a sealed room, exact 0; /tmp leak hunt of 2026-12-24, seed
+# 0). g_jk is 0 out to half a tolerance: an anchor is a mean of
+# samples and lies off its own plane by a little (1 mm below a floor merged with the ground 1 mm
+# under it), and a g_jk of a few hundredths there left x 0.6% on no piece, enough plane tests to
+# let the sunlit probes outside a room's corner into a reading whose visible weight was small
+# (0.09 W/m^2 on the floor, exact 0); and it is 1 from one tolerance on: with a ramp out to 2, a
+# point on a room's ceiling 2 mm from a slab wall counted 81% as on the ceiling's piece over the
+# wall, 1.2 tolerances past the wall's inner face, whose merged outer layer sees the sunlit
+# outside (0.15 W/m^2 in a sealed room, exact 0; /tmp leak hunt of 2026-12-24, seed 150). The ramp a'_k is ANCHOR_RAMP tolerances wide: light does
+# change sides there, and at 0.1 a point on a floor 5 mm from a single-plane wall counted 22% as on
+# the sunlit ground's piece outside it at 1.3 m cells (0.17 W/m^2, exact 0).
+# o = min(1, sum_j o_j),
 #   v'_i = b_i (o sum_j o_j V_ji / sum_j o_j + (1 - o) prod_j p_ij).
 # Only visible probes count (a hidden probe adds nothing, not even a little: through a wall a
 # little is a leak). With V = sum_i w_i m_i v'_i (the visible weight), W = sum_i w_i m_i (the
@@ -197,7 +219,7 @@ def irradiance_gpu(gpu, volume_buffer, grid: Grid, points, normals) -> np.ndarra
 TOLERANCE = 0.05
 FALLBACK = 1e-2
 ON_PIECE_ALIGNMENT = 0.7  # |n . n_j| from which a point starts to count as on piece j (full at 0.9)
-ANCHOR_RAMP = 0.1  # x's distance to a plane (in TOLERANCEs) from which its side decides which piece x is on
+ANCHOR_RAMP = 0.01  # x's distance to a plane (in TOLERANCEs) from which its side decides which piece x is on
 
 
 def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes: np.ndarray, grid: Grid, points, normals,
@@ -206,7 +228,7 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
                          probe_ids: np.ndarray | None = None) -> np.ndarray:
     """Indirect irradiance (N, 3) float32 from probes: radiance_sh (3, 9, nz, ny, nx) incident
     radiance SH (sh.SH9_ORDER), probe_mask (nz, ny, nx), planes (K, 4, dz, dy, dx), and
-    plane_visibility (K, 8, dz, dy, dx) with anchors (K, 3, dz, dy, dx), or None, of
+    plane_visibility (K, 8, dz, dy, dx) with anchors (K, 4, dz, dy, dx), or None, of
     visibility.analyse; the weights above. `corner_visibility` (N, 8), in [0, 1], replaces each corner's
     visibility v'_i (corner c picks the upper probe along axis k where bit k of c is set) and so
     counts the point as on a piece (kappa = (1 - alpha) (1 - o) with o = 1):
@@ -238,18 +260,20 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
     plane = per_dual_cell(planes)  # (K, 4, N)
     centre = dual_centre(grid, i0)
     side_x = np.einsum("kjn,nj->kn", plane[:, :3], p - centre) + plane[:, 3]
-    a = np.clip(np.abs(side_x) / tolerance - 1.0, 0.0, 1.0)
+    facing = np.abs(np.einsum("kjn,nj->kn", plane[:, :3], n))
+    along = np.clip((facing - ON_PIECE_ALIGNMENT) / 0.2, 0.0, 1.0)  # (K, N): how much x's surface may be plane k's
+    sharp = np.clip(np.abs(side_x) / (ANCHOR_RAMP * tolerance), 0.0, 1.0)
+    a = along * np.clip(np.abs(side_x) / tolerance - 1.0, 0.0, 1.0) + (1.0 - along) * sharp
     sign_x = np.sign(side_x)
     if plane_visibility is not None:
         used = np.any(plane[:, :3] != 0.0, axis=1)  # (K, N)
-        facing = np.abs(np.einsum("kjn,nj->kn", plane[:, :3], n))
-        on = used * np.clip(2.0 - 2.0 * np.abs(side_x) / tolerance, 0.0, 1.0) * np.clip((facing - ON_PIECE_ALIGNMENT) / 0.2, 0.0, 1.0)
-        if anchors is not None:
-            anchor = per_dual_cell(anchors)  # (K, 3, N), from the centre
-            side_anchor = np.einsum("kjn,mjn->mkn", plane[:, :3], anchor) + plane[None, :, 3]  # (piece m, plane k, N)
-            sharp = np.clip(np.abs(side_x) / (ANCHOR_RAMP * tolerance), 0.0, 1.0)  # (K, N)
+        anchor = per_dual_cell(anchors) if anchors is not None else None  # (K, 4, N): from the centre, and the half thickness
+        off_piece = np.abs(side_x) if anchor is None else np.maximum(np.abs(side_x) - anchor[:, 3], 0.0)
+        on = used * np.clip(2.0 - 2.0 * off_piece / tolerance, 0.0, 1.0) * along
+        if anchor is not None:
+            side_anchor = np.einsum("kjn,mjn->mkn", plane[:, :3], anchor[:, :3]) + plane[None, :, 3]  # (piece m, plane k, N)
             same_side = np.clip(sign_x[None] * side_anchor / tolerance, 0.0, 1.0)
-            apart = np.clip(np.abs(side_anchor) / tolerance, 0.0, 1.0)  # g_jk
+            apart = np.clip(2.0 * np.abs(side_anchor) / tolerance - 1.0, 0.0, 1.0)  # g_jk
             on = on * np.prod(1.0 - sharp[None] * apart * (1.0 - same_side), axis=1)
         on_total = on.sum(axis=0)
         on_share = np.minimum(on_total, 1.0)

@@ -102,7 +102,7 @@ class RefinedLevel:
     probe_mask: np.ndarray  # bool (Q,): the probes that hold light (traced, or read from traced coarse probes)
     planes: np.ndarray  # float32 (K, 4, M)
     plane_visibility: Optional[np.ndarray]  # float32 (K, 8, M)
-    anchors: Optional[np.ndarray]  # float32 (K, 3, M)
+    anchors: Optional[np.ndarray]  # float32 (K, 4, M)
     traced: int  # probes traced for the level
     interpolated: int  # probes on faces with unflagged cells, read from the coarse level
     rays: int

@@ -9,15 +9,19 @@ dual cell, from samples on the triangles (occlusion.sample_points, at most half 
 - probe_mask (nz, ny, nx): the probes that some shading point can read, the corners of every dual
   cell that holds a surface. Only these are traced (probes.py); the lookup weighs the others 0, so
   a point outside the baked region never mixes in an unbaked, black probe.
-- pieces: up to PIECES_PER_DUAL_CELL pieces of surface per dual cell, the largest by area. Samples
+- pieces: up to PIECES_PER_DUAL_CELL pieces of surface per dual cell, the largest. Samples
   are first grouped by plane (normal to about 10 degrees, offset to a quarter of a cell, so
   coplanar triangles are one plane and the two faces of a wall thinner than a quarter cell are
   one too), and the largest PIECES_PER_DUAL_CELL planes of the dual cell kept; then each plane's
   samples are split by the side of the other kept planes they lie on, so that a floor inside a
-  room and the ground outside it, coplanar but on either side of a wall, are two pieces. Per piece:
+  room and the ground outside it, coplanar but on either side of a wall, are two pieces; the
+  largest piece of each plane that splits another plane's pieces is kept first (_pieces). Per piece:
     planes (K, 4, dz, dy, dx): (nx, ny, nz, d) of its plane, s(y) = n . (y - centre) + d with
       `centre` the dual cell's centre and |n| = 1 (an unused slot is 0);
-    anchors (K, 3, dz, dy, dx): the mean of its samples, from the dual cell's centre (metres);
+    anchors (K, 4, dz, dy, dx): the mean of its samples, from the dual cell's centre (metres),
+      and the piece's half thickness: the largest distance of its samples from its plane (a
+      plane group holds every surface within a quarter cell of its plane: both faces of a slab
+      wall thinner than that, a floor laid over the ground);
     plane_visibility (K, 8, dz, dy, dx): from samples spread over the piece, the fraction of free
       segments to each of the 8 corner probes (Embree rays, each leaving the surface on the side
       the probe is on), corners in the lookup's order (x fastest).
@@ -38,6 +42,7 @@ from . import occlusion
 from .grid import Grid
 
 PIECES_PER_DUAL_CELL = 4
+ANCHOR_WIDTH = 4  # a piece's anchor (x, y, z) and its half thickness
 PLANES_PER_DUAL_CELL = PIECES_PER_DUAL_CELL  # one plane per piece (several pieces may share one)
 # Normals are grouped on a grid of 1/NORMAL_STEP per component (steps of about 10 degrees), with the
 # largest component made positive: the two sides of a plane are one group.
@@ -62,7 +67,7 @@ class SurfaceData:
     dropped_planes: int  # pieces beyond PIECES_PER_DUAL_CELL in some dual cell (the smallest)
     samples: int
     plane_visibility: Optional[np.ndarray] = None  # float32 (K, 8, dz, dy, dx); None: not traced (no Embree)
-    anchors: Optional[np.ndarray] = None  # float32 (K, 3, dz, dy, dx)
+    anchors: Optional[np.ndarray] = None  # float32 (K, 4, dz, dy, dx): anchor (3) and half thickness
     # Analysed over a region (first_pass's `region`): its sorted flat dual-cell indices (M,), and
     # planes, anchors and plane_visibility hold one column per region cell: (K, 4, M) and so on.
     region: Optional[np.ndarray] = None
@@ -186,16 +191,22 @@ class FirstPass:
 
         if self.occupied is None:
             return SurfaceData(self.probe_mask, columns(np.zeros((D, K, 4), np.float32)), 0, 0, columns(np.ones((D, K, 8), np.float32)),
-                               columns(np.zeros((D, K, 3), np.float32)), region)
+                               columns(np.zeros((D, K, ANCHOR_WIDTH), np.float32)), region)
         pieces = _pieces(self.prepared, grid, self.plane_keys, self.plane_of_cell, region)
+        traced = _piece_visibility(self.triangles, grid, pieces, region) if tracer_available() else None
+        kept, rank = _select(pieces, traced)
+        cell = pieces.cell[kept]
         planes = np.zeros((D, K, 4), dtype=np.float32)
-        anchors = np.zeros((D, K, 3), dtype=np.float32)
-        planes[pieces.cell, pieces.rank] = self.plane_of_cell[pieces.cell, pieces.plane]
-        anchors[pieces.cell, pieces.rank] = pieces.anchor
+        anchors = np.zeros((D, K, ANCHOR_WIDTH), dtype=np.float32)
+        planes[cell, rank] = self.plane_of_cell[cell, pieces.plane[kept]]
+        anchors[cell, rank, :3] = pieces.anchor[kept]
+        anchors[cell, rank, 3] = pieces.half_thickness[kept]
         visibility = None
-        if tracer_available():
-            visibility = columns(_piece_visibility(self.triangles, grid, pieces, region).reshape(D, K, 8))
-        return SurfaceData(self.probe_mask, columns(planes), pieces.dropped, self.count, visibility, columns(anchors), region)
+        if traced is not None:
+            visibility = np.ones((D, K, 8), dtype=np.float32)
+            visibility[cell, rank] = traced[kept]
+            visibility = columns(visibility)
+        return SurfaceData(self.probe_mask, columns(planes), len(pieces.key) - len(kept), self.count, visibility, columns(anchors), region)
 
 
 def first_pass(triangles: np.ndarray, grid: Grid, region: Optional[np.ndarray] = None,
@@ -255,23 +266,84 @@ def _planes(prepared, grid: Grid, region: Optional[np.ndarray] = None):
     rank = np.arange(len(order)) - np.maximum.accumulate(np.where(first, np.arange(len(order)), 0))
     keep = (rank < K) & (length[order] > 0.0)
     kept = order[keep]
+    group_rank = np.full(len(unique), -1, dtype=np.int64)
+    group_rank[kept] = rank[keep]
+    target = _parallel_target(grid, unique, offset, length, group_rank)
+    normal, offset = _merged_planes(target, normal, offset, length)
     plane_of_cell = np.zeros((D, K, 4))
     plane_of_cell[cell[kept], rank[keep], :3] = normal[kept]
     plane_of_cell[cell[kept], rank[keep], 3] = offset[kept]
-    # Each kept group's key with its index in its cell's planes; -1 for the rest.
-    plane_index = np.full(len(unique), -1, dtype=np.int64)
-    plane_index[kept] = rank[keep]
+    # Each group's key with the index of its plane in its cell's planes (its own, or the kept one
+    # it was merged into); -1 for the rest.
+    plane_index = np.where(target >= 0, group_rank[np.maximum(target, 0)], -1)
     return occupied, (unique, plane_index), plane_of_cell, count
+
+
+# A plane group that a dual cell cannot keep joins a kept parallel one closer than this (cells).
+MERGE_DISTANCE = 0.5
+
+
+def _parallel_target(grid: Grid, keys, offset, length, group_rank) -> np.ndarray:
+    """The group each plane group's samples go to (G,): itself where kept (group_rank >= 0); for
+    a group its cell cannot keep, the nearest kept group with the same normal step within
+    MERGE_DISTANCE, as one piece of two layers (the half thickness, _piece_visibility's layers);
+    else -1. Why: the corner of three slab walls holds six planes, the inner and outer faces, and
+    the outer ones are larger in the corner's dual cell: with four kept, the inner faces of two
+    walls were dropped, and a point in the room's corner on no piece read the sunlit probes outside
+    (0.27 W/m^2 in a sealed room of 5 cm slabs, exact 0; /tmp leak hunt of 2026-12-24, seeds 41 and
+    69). Merging every parallel group of a crowded cell instead (kept ones too) made floor slabs,
+    the ground under them and buried faces of overlapping wall boxes one piece and let the outside
+    in elsewhere (seed 61), and cost the atrium 0.7% of relative RMSE."""
+    target = np.where(group_rank >= 0, np.arange(len(keys)), -1)
+    dropped = np.flatnonzero((group_rank < 0) & (length > 0.0))
+    kept = np.flatnonzero(group_rank >= 0)
+    if len(dropped) == 0 or len(kept) == 0:
+        return target
+    direction = keys // _KEY_OFFSET  # the cell and the normal's steps
+    span = 4.0 * _KEY_OFFSET * OFFSET_STEP * grid.cell_size  # wider than any offset in a cell
+    sort_key = direction[kept] * span + offset[kept]
+    order = np.argsort(sort_key)
+    kept, sort_key = kept[order], sort_key[order]
+    at = np.searchsorted(sort_key, direction[dropped] * span + offset[dropped])
+    best = np.full(len(dropped), -1, dtype=np.int64)
+    best_gap = np.full(len(dropped), np.inf)
+    for neighbour in (np.maximum(at - 1, 0), np.minimum(at, len(kept) - 1)):
+        candidate = kept[neighbour]
+        gap = np.abs(offset[candidate] - offset[dropped])
+        better = (direction[candidate] == direction[dropped]) & (gap <= MERGE_DISTANCE * grid.cell_size) & (gap < best_gap)
+        best = np.where(better, candidate, best)
+        best_gap = np.where(better, gap, best_gap)
+    target[dropped] = best
+    return target
+
+
+def _merged_planes(target, normal, offset, length) -> tuple[np.ndarray, np.ndarray]:
+    """Each kept group's plane with the groups merged into it (_parallel_target): the sums of
+    their area-weighted normals and offsets (a group's normal and offset times its length),
+    renormalised as _planes does."""
+    joined = target >= 0
+    summed = np.zeros_like(normal)
+    np.add.at(summed, target[joined], normal[joined] * length[joined, None])
+    offsets = np.zeros_like(offset)
+    np.add.at(offsets, target[joined], offset[joined] * length[joined])
+    total = np.linalg.norm(summed, axis=1)
+    merged = (total > 0.0) & (np.bincount(target[joined], minlength=len(target)) > 1)
+    normal = np.where(merged[:, None], np.divide(summed, total[:, None], out=np.zeros_like(summed), where=total[:, None] > 0.0), normal)
+    offset = np.where(merged, np.divide(offsets, total, out=np.zeros_like(offsets), where=total > 0.0), offset)
+    return normal, offset
 
 
 @dataclass
 class _Pieces:
-    cell: np.ndarray  # (P,) flat dual cell of each kept piece
-    rank: np.ndarray  # (P,) its slot
+    """Pass 2's pieces, every one of them (_select keeps up to PIECES_PER_DUAL_CELL per cell)."""
+
+    key: np.ndarray  # (P,) sorted: (cell * K + plane) * 2^K + side bits
+    cell: np.ndarray  # (P,) flat dual cell of each piece (its column over a region)
     plane: np.ndarray  # (P,) the index of its plane among the cell's planes
     side: np.ndarray  # (P,) its side bits
+    area: np.ndarray  # (P,)
     anchor: np.ndarray  # (P, 3) mean of its samples from the dual cell's centre
-    dropped: int
+    half_thickness: np.ndarray  # (P,) the largest distance of its samples from its plane
     # The samples chosen for its traced visibility (_piece_visibility), per chosen sample: its
     # piece's key, its point (metres) and its triangle's oriented normal.
     chosen_key: np.ndarray  # (M,)
@@ -282,8 +354,9 @@ class _Pieces:
 def _sample_pieces(prepared, grid: Grid, tri, points, plane_keys, plane_of_cell, region=None):
     """Per placement of the samples (_placements): its sample, its flat dual cell, the index of
     its plane in the cell (-1: not a kept plane), its side bits against the cell's other planes
-    (bit k: clearly on the positive side of plane k), its position from the cell's centre and its
-    triangle's oriented normal."""
+    (bit k: clearly on the positive side of plane k), whether it is clearly on one side of every
+    other plane it crosses (farther than SIDE_MARGIN from each), its signed distance from its own plane, its position
+    from the cell's centre and its triangle's oriented normal."""
     unique, plane_index = plane_keys
     h = grid.cell_size
     sample, cell, flat = _placements_in(grid, points, region)
@@ -297,9 +370,17 @@ def _sample_pieces(prepared, grid: Grid, tri, points, plane_keys, plane_of_cell,
     side_of = np.einsum("skj,sj->sk", planes[:, :, :3], centred) + planes[:, :, 3]
     used = np.any(planes[:, :, :3] != 0.0, axis=2)
     positive = used & (side_of > SIDE_MARGIN * h)
-    positive[np.arange(len(plane)), np.maximum(plane, 0)] = False  # a piece's own plane sets no bit
+    own = np.zeros_like(used)
+    own[np.arange(len(plane)), np.maximum(plane, 0)] = True
+    positive &= ~own  # a piece's own plane sets no bit
+    # Clear of the planes it crosses: a parallel plane (a floor 2 cm over the ground) is a layer of
+    # its own, not a boundary the sample could lie on either side of.
+    own_normal = planes[np.arange(len(plane)), np.maximum(plane, 0), :3]
+    parallel = np.abs(np.einsum("skj,sj->sk", planes[:, :, :3], own_normal)) >= LAYER_ALIGNMENT
+    clear = np.all(~used | own | parallel | (np.abs(side_of) > SIDE_MARGIN * h), axis=1)
     bits = (positive * (1 << np.arange(PIECES_PER_DUAL_CELL))[None]).sum(axis=1)
-    return sample, flat, plane, bits, centred, normal
+    off_plane = side_of[np.arange(len(plane)), np.maximum(plane, 0)]
+    return sample, flat, plane, bits, clear, off_plane, centred, normal
 
 
 def _sample_hash(index: np.ndarray) -> np.ndarray:
@@ -313,15 +394,17 @@ def _sample_hash(index: np.ndarray) -> np.ndarray:
 
 
 def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell, region=None) -> _Pieces:
-    """Pass 2: the kept planes' samples split into pieces by side bits; each cell's largest
-    PIECES_PER_DUAL_CELL pieces (by area), with their anchors and about VISIBILITY_SAMPLES samples
+    """Pass 2: the kept planes' samples split into pieces by side bits; each cell's
+    PIECES_PER_DUAL_CELL pieces (the largest of each plane that splits others first, then by
+    area), with their anchors and about VISIBILITY_SAMPLES samples
     of each (chosen by _sample_hash) that its traced visibility is measured from."""
     K = PIECES_PER_DUAL_CELL
-    keys, areas, sums, counts = [], [], [], []
+    keys, areas, sums, thicknesses = [], [], [], []
     picked = {"key": [], "point": [], "normal": []}
     seen = 0  # placements met so far: each one's global index, for its hash
     for tri, points in occlusion.sample_points(prepared, SAMPLE_CHUNK):
-        sample, flat, plane, bits, centred, normal = _sample_pieces(prepared, grid, tri, points, plane_keys, plane_of_cell, region)
+        sample, flat, plane, bits, clear, off_plane, centred, normal = _sample_pieces(prepared, grid, tri, points, plane_keys, plane_of_cell,
+                                                                                      region)
         placement_hash = _sample_hash(np.arange(seen, seen + len(sample), dtype=np.uint64))
         seen += len(sample)
         ok = plane >= 0
@@ -332,11 +415,39 @@ def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell, region=None) -> _Pi
         keys.append(unique)
         areas.append(np.bincount(inverse, weights=area))
         sums.append(np.stack([np.bincount(inverse, weights=area * centred[ok, a]) for a in range(3)], axis=1))
-        counts.append(np.bincount(inverse))
-        # Each sample with the chance VISIBILITY_SAMPLES / its piece's samples in the chunk, by
-        # its hash (a piece split over two chunks gets about that many from each part).
-        chance = np.minimum(1.0, VISIBILITY_SAMPLES / counts[-1][inverse])
-        chosen = np.flatnonzero((placement_hash[ok] >> np.uint64(11)).astype(np.float64) < chance * 2.0**53)
+        thickest = np.zeros(len(unique))
+        np.maximum.at(thickest, inverse, np.abs(off_plane[ok]))
+        thicknesses.append(thickest)
+        # VISIBILITY_SAMPLES samples of each piece in the chunk (all it has if fewer), those of
+        # least hash (a piece split over two chunks gets that many from each part). Chosen each
+        # with the chance VISIBILITY_SAMPLES / its piece's samples, as before, a piece got none
+        # about once in e^8 = 3000 (a wall read through as if open: 0.64 W/m^2 in a sealed room of
+        # single planes, exact 0; /tmp leak hunt of 2026-12-24, seed 147). Only the
+        # samples clearly on one side of every other plane, where a piece has any: a sample
+        # within SIDE_MARGIN of another plane is counted on its negative side, and the sunlit
+        # ground just outside a single-plane wall then measured the inner floor's visibility
+        # (the probes outside seen 1/8 of the time: 0.17 W/m^2 on a sealed room's floor 2 mm from
+        # its wall, exact 0; /tmp leak hunt of 2026-12-24, seed 5).
+        clear_ok = clear[ok]
+        candidate = clear_ok | (np.bincount(inverse, weights=clear_ok)[inverse] == 0)
+        order = np.lexsort((placement_hash[ok], ~candidate, inverse))
+        start = np.r_[True, inverse[order][1:] != inverse[order][:-1]] if len(order) else np.zeros(0, dtype=bool)
+        rank = np.arange(len(order)) - np.maximum.accumulate(np.where(start, np.arange(len(order)), 0))
+        chosen = order[(rank < VISIBILITY_SAMPLES) & candidate[order]]
+        # A piece of layers (_piece_visibility) measures each side from the samples of the layer
+        # facing it: the VISIBILITY_SAMPLES / 2 samples farthest out on each side come too, or a
+        # floor slab merged with the slab's underside and the ground under it (three layers) drew
+        # no sample of its top and read every probe above it hidden (0.12 W/m^2 in a sealed room's
+        # corner, the fallback blending in the probes outside; /tmp leak hunt of 2026-12-24, seed 84).
+        side = off_plane[ok]
+        layered = (thickest > 1e-4 * grid.cell_size)[inverse]  # samples off the plane by more than float32 noise
+        extremes = [chosen]
+        for towards in (side, -side):
+            by_side = np.lexsort((placement_hash[ok], -towards, inverse))
+            first = np.r_[True, inverse[by_side][1:] != inverse[by_side][:-1]] if len(by_side) else np.zeros(0, dtype=bool)
+            place = np.arange(len(by_side)) - np.maximum.accumulate(np.where(first, np.arange(len(by_side)), 0))
+            extremes.append(by_side[(place < VISIBILITY_SAMPLES // 2) & layered[by_side] & candidate[by_side]])
+        chosen = np.unique(np.concatenate(extremes))
         placement = np.flatnonzero(ok)[chosen]
         picked["key"].append(key[chosen])
         picked["point"].append(points[sample[placement]])
@@ -345,17 +456,50 @@ def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell, region=None) -> _Pi
     inverse = inverse.reshape(-1)
     area = np.bincount(inverse, weights=np.concatenate(areas))
     anchor = np.stack([np.bincount(inverse, weights=np.concatenate(sums)[:, a]) for a in range(3)], axis=1) / area[:, None]
+    half_thickness = np.zeros(len(unique))
+    np.maximum.at(half_thickness, inverse, np.concatenate(thicknesses))
     cell = unique // (K << K)
-    order = np.lexsort((-area, cell))
-    first = np.r_[True, cell[order][1:] != cell[order][:-1]] if len(order) else np.zeros(0, dtype=bool)
-    rank = np.arange(len(order)) - np.maximum.accumulate(np.where(first, np.arange(len(order)), 0))
-    keep = rank < K
-    kept = order[keep]
     chosen_key = np.concatenate(picked["key"])
-    of_kept = np.flatnonzero(np.isin(chosen_key, unique[kept]))  # samples of the kept pieces only
-    return _Pieces(cell[kept], rank[keep], (unique[kept] >> K) % K, unique[kept] % (1 << K), anchor[kept],
-                   int(np.count_nonzero(~keep)), chosen_key[of_kept], np.concatenate(picked["point"])[of_kept],
-                   np.concatenate(picked["normal"])[of_kept])
+    return _Pieces(unique, cell, (unique >> K) % K, unique % (1 << K), area, anchor, half_thickness, chosen_key,
+                   np.concatenate(picked["point"]), np.concatenate(picked["normal"]))
+
+
+def _select(pieces: _Pieces, traced: Optional[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """(the indices of the pieces kept, each one's slot): up to PIECES_PER_DUAL_CELL per cell.
+
+    The lookup tells a plane's pieces apart by the planes that split them (their side bits), and
+    a plane none of whose pieces is kept is gone from its data. So one piece of each plane that
+    splits another plane's pieces is kept first: its largest that sees a corner probe (`traced`,
+    (P, 8), None: its largest), then the largest pieces. Kept by area alone, a floor and the
+    ground around a room's corner, split by both walls into four pieces, took all four slots: the
+    walls' planes were gone, a point on the floor 1 cm from them counted as on all four pieces and
+    read the outer ones' visibility of the sunlit probes outside (0.23 W/m^2 where the exact light
+    is 0, the outer wall's 0.45: tests/test_rays_transport.py). Keeping every plane's largest piece
+    first instead cost plane_room's Final 0.3% of relative RMSE. Why one that sees: slab walls
+    modelled as overlapping boxes hold faces buried in each other, and the buried part of a wall's
+    inner face, the larger in a room's corner, took its plane's slot from the part in the room (a
+    point there, on no piece, read the probes outside through the fallback: 0.11 W/m^2 in a sealed
+    room, exact 0; /tmp leak hunt of 2026-12-24, seed 19)."""
+    K = PIECES_PER_DUAL_CELL
+    key, cell, area = pieces.key, pieces.cell, pieces.area
+    if len(key) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    plane_group = key >> K  # cell * K + plane; `key` is sorted, so a plane's pieces are adjacent
+    bits = key % (1 << K)
+    starts = np.flatnonzero(np.r_[True, plane_group[1:] != plane_group[:-1]])
+    varying = np.bitwise_or.reduceat(bits, starts) ^ np.bitwise_and.reduceat(bits, starts)
+    splitting = np.zeros(int(cell.max()) + 1, dtype=np.int64)
+    np.bitwise_or.at(splitting, plane_group[starts] // K, varying)  # per cell: bit k set where plane k splits some plane's pieces
+    sees = np.ones(len(key), dtype=bool) if traced is None else traced.max(axis=1) > 0.0
+    by_plane = np.lexsort((-area, ~sees, plane_group))
+    first = by_plane[np.r_[True, plane_group[by_plane][1:] != plane_group[by_plane][:-1]]]
+    needed = np.zeros(len(key), dtype=bool)
+    needed[first] = ((splitting[cell[first]] >> (plane_group[first] % K)) & 1).astype(bool)
+    order = np.lexsort((-area, ~needed, cell))
+    start = np.r_[True, cell[order][1:] != cell[order][:-1]]
+    rank = np.arange(len(order)) - np.maximum.accumulate(np.where(start, np.arange(len(order)), 0))
+    keep = rank < K
+    return order[keep], rank[keep]
 
 
 # Group keys packed into one int64: the dual cell, the normal's three steps (|n| NORMAL_STEP at most:
@@ -379,24 +523,29 @@ def tracer_available() -> bool:
 
 
 def _piece_visibility(triangles: np.ndarray, grid: Grid, pieces: _Pieces, region: Optional[np.ndarray] = None) -> np.ndarray:
-    """Pass 3, plane_visibility (module docstring) as (D * K, 8): from the samples each kept
+    """Pass 3, plane_visibility (module docstring) of every piece, (P, 8): from the samples each
     piece chose in pass 2 (about VISIBILITY_SAMPLES), a shadow ray to each of
     its dual cell's 8 corner probes (clamped to the grid as the lookup clamps them), leaving the
     surface on the side the probe lies on; the fraction of free rays. A piece none of whose
-    samples was chosen (unlikely) blocks nothing."""
+    samples was chosen (unlikely) blocks nothing.
+
+    Layers: a plane group holds every surface within a quarter cell of its plane, so a floor laid
+    2 cm over the ground, or a thin wall's two faces, are one piece of two layers. A point on the
+    piece that faces a probe lies on the layer facing it, so a sample with a parallel surface of
+    its piece over it on the probe's side (a short ray along its normal, _covered) does not count
+    for that probe (and a piece whose every sample has one sees none there). Counted, the
+    ground's samples under a room's floor by its single-plane wall saw the sunlit probes outside through the gap under the wall
+    (a third of them: 0.04 W/m^2 on the sealed floor, exact 0; /tmp leak hunt of 2026-12-24,
+    seed 7)."""
     from .rays import CpuRayTracer
 
     K = PIECES_PER_DUAL_CELL
     dims = np.asarray(grid.dims)
     h = grid.cell_size
-    slots = (int(np.prod(dual_dims(grid))) if region is None else len(region)) * K
-    piece_keys = (pieces.cell * K + pieces.plane) * (1 << K) + pieces.side
-    piece_order = np.argsort(piece_keys)
-    piece_keys = piece_keys[piece_order]
-    piece_slot = (pieces.cell * K + pieces.rank)[piece_order]
+    slots = len(pieces.key)
     if len(pieces.chosen_key) == 0:
         return np.ones((slots, 8), dtype=np.float32)
-    sample_slot = piece_slot[np.searchsorted(piece_keys, pieces.chosen_key)]
+    sample_slot = np.searchsorted(pieces.key, pieces.chosen_key)  # each sample's piece
     column = pieces.chosen_key // (K << K)
     cell = _unflat(grid, column if region is None else region[column])
     scale = float(np.max(np.abs(np.concatenate([grid.origin, grid.upper])))) + h
@@ -413,10 +562,40 @@ def _piece_visibility(triangles: np.ndarray, grid: Grid, pieces: _Pieces, region
         origins, directions, lengths = origin.reshape(-1, 3), direction.reshape(-1, 3), distance.reshape(-1) * np.float32(1.0 - 1e-4)
         blocked = np.concatenate(tracer.map_chunks(lambda a, b: tracer.occluded(origins[a:b], directions[a:b], lengths[a:b]),
                                                    len(origins), SAMPLE_CHUNK))
+        # Over the piece's thickness (both faces of a thin slab) and a grouping step beyond it.
+        reach = OFFSET_STEP * h + 2.0 * pieces.half_thickness[sample_slot]
+        covered = np.where(side > 0.0, _covered(tracer, p, normal, offset_length, reach)[:, None],
+                           _covered(tracer, p, -normal, offset_length, reach)[:, None]).reshape(-1)
     index = (sample_slot[:, None] * 8 + np.arange(8)[None]).reshape(-1)
-    free = np.bincount(index, weights=~blocked, minlength=slots * 8)
     total = np.bincount(index, minlength=slots * 8)
-    return np.divide(free, total, out=np.ones_like(free), where=total > 0).reshape(slots, 8).astype(np.float32)
+    free_facing = np.bincount(index, weights=~blocked & ~covered, minlength=slots * 8)
+    facing = np.bincount(index, weights=~covered, minlength=slots * 8)
+    # A piece all of whose samples have a layer over them on a side (the ground under a room's
+    # floor) is hidden from that side: 0. Read from all its samples instead, the ground 2 cm under
+    # a floor saw the sunlit outside through the gap under the wall, and a point on the floor,
+    # within the tolerance of the ground's plane too, read it (0.07 W/m^2 in a sealed room, exact
+    # 0; /tmp leak hunt of 2026-12-24, seed 279).
+    visible = np.divide(free_facing, facing, out=np.zeros_like(free_facing), where=facing > 0)
+    return np.where(total > 0, visible, 1.0).reshape(slots, 8).astype(np.float32)
+
+
+# |cos| between a sample's normal and a surface over it from which that surface counts as a layer
+# of the same plane (_covered): the plane groups' normals agree to about 10 degrees.
+LAYER_ALIGNMENT = 0.9
+
+
+def _covered(tracer, points: np.ndarray, directions: np.ndarray, offset, length: np.ndarray) -> np.ndarray:
+    """bool (S,): whether a surface about parallel to each sample's (|cos| >= LAYER_ALIGNMENT)
+    lies within `length` (S,) of it along `directions` (its normal, turned to one side)."""
+    origins = (points + offset * directions).astype(np.float32)
+    directions = directions.astype(np.float32)
+
+    def chunk(a: int, b: int) -> np.ndarray:
+        hits = tracer.intersect(origins[a:b], directions[a:b])
+        return (hits.distance < length[a:b]) & (np.abs(np.einsum("ij,ij->i", hits.normal, directions[a:b])) >= LAYER_ALIGNMENT)
+
+    parts = tracer.map_chunks(chunk, len(points), SAMPLE_CHUNK)
+    return np.concatenate(parts) if parts else np.zeros(0, dtype=bool)
 
 
 def probe_mask(grid: Grid, cells: np.ndarray) -> np.ndarray:
@@ -451,7 +630,7 @@ def memory_bytes(grid: Grid, settings, scene, backend: str = "cpu") -> dict[str,
         # and 5 float64 sums; bounded by the samples and by a few groups per dual cell.
         "plane_groups": 96 * min(S, 16 * D),
         # The cells' planes (float64 K x 4) while building, and the outputs: occupied dual cells
-        # and the probe mask (bool), the planes, anchors and visibility (float32 K x (4 + 3 + 8))
+        # and the probe mask (bool), the planes, anchors and visibility (float32 K x (4 + 4 + 8))
         # and the visibility sums (float64 2 x K x 8).
-        "surface_data": D + C + 32 * K * D + 60 * K * D + 128 * K * D,
+        "surface_data": D + C + 32 * K * D + 64 * K * D + 128 * K * D,
     }

@@ -50,8 +50,10 @@ class LightVolume:
     probe_mask: bool (nz, ny, nx), the probes that were traced (None: every cell holds light).
     planes: float32 (K, 4, dz, dy, dx), the dual cells' surface planes (visibility.py; None: none).
     plane_visibility: float32 (K, 8, dz, dy, dx), each surface piece's fraction of free segments
-    to each corner probe of its dual cell, and anchors: float32 (K, 3, dz, dy, dx), the mean of
-    each piece's samples from its dual cell's centre (visibility.py; None: the plane tests alone).
+    to each corner probe of its dual cell, and anchors: float32 (K, 4, dz, dy, dx), the mean of
+    each piece's samples from its dual cell's centre and the piece's half thickness (visibility.py;
+    None: the plane tests alone). Anchors of 3 components (a bake saved before the half thickness
+    existed) read as half thickness 0, the lookup they were baked for.
     intensity_sh: the 'lpv' transport's own result, float32 (3, 4, nz, ny, nx): the radiant
     intensity (W/sr) accumulated over the injected light and every propagation step, which
     radiance_sh is derived from (from_intensity); None for other transports.
@@ -89,7 +91,9 @@ class LightVolume:
             dual = tuple(int(n) for n in np.maximum(np.asarray(self.grid.shape_zyx) - 1, 1))
             if self.planes.ndim != 5 or self.planes.shape[1] != 4 or self.planes.shape[2:] != dual:
                 raise ValueError(f"planes must have shape (K, 4) + {dual}, got {self.planes.shape}")
-        for name, width in (("plane_visibility", 8), ("anchors", 3)):
+        if self.anchors is not None and self.anchors.ndim == 5 and self.anchors.shape[1] == 3:
+            self.anchors = np.concatenate([self.anchors, np.zeros_like(self.anchors[:, :1])], axis=1)
+        for name, width in (("plane_visibility", 8), ("anchors", 4)):
             array = getattr(self, name)
             if array is not None and (self.planes is None or array.shape != (self.planes.shape[0], width) + self.planes.shape[2:]):
                 raise ValueError(f"{name} must have shape (K, {width}, dz, dy, dx) of the planes'")

@@ -27,7 +27,8 @@ cascades multiply the levels.
   (dual_dims: max(n - 1, 1) cells per axis), in a near-square grid of pages. With K planes:
     page k          plane k, RGBA = (nx, ny, nz, d), s(x) = n . (x - dual centre) + d (unused: 0);
   and for a level with pieces (plane_visibility and anchors; 4 K pages, 4 x 4 for K = 4):
-    page K + m      piece m's anchor (from the dual cell's centre, metres): RGB, A = 0;
+    page K + m      piece m's anchor (from the dual cell's centre, metres): RGB, A = its half
+                    thickness (metres; 0 in images written before it existed);
     page 2K + 2m    piece m's traced visibility of corners 0-3 (corner c = px + 2 py + 4 pz) as RGBA,
     page 2K + 2m + 1  of corners 4-7.
 
@@ -252,7 +253,7 @@ def volume_from_probes(image: np.ndarray, layout: PagedLayout) -> tuple[np.ndarr
 
 def planes_image(planes: np.ndarray, layout: PagedLayout, plane_visibility: Optional[np.ndarray] = None,
                  anchors: Optional[np.ndarray] = None) -> np.ndarray:
-    """(K, 4, dz, dy, dx) planes, and with pieces their (K, 8, ...) visibility and (K, 3, ...)
+    """(K, 4, dz, dy, dx) planes, and with pieces their (K, 8, ...) visibility and (K, 4, ...)
     anchors -> the planes image, float32 (height, width, 4), rows from the bottom (the pages of
     the module docstring)."""
     page = layout.page
@@ -260,7 +261,7 @@ def planes_image(planes: np.ndarray, layout: PagedLayout, plane_visibility: Opti
     pieces = plane_visibility is not None
     if pieces != (anchors is not None):
         raise ValueError("plane_visibility and anchors go together")
-    shapes = {"planes": (planes, 4)} | ({"plane_visibility": (plane_visibility, 8), "anchors": (anchors, 3)} if pieces else {})
+    shapes = {"planes": (planes, 4)} | ({"plane_visibility": (plane_visibility, 8), "anchors": (anchors, 4)} if pieces else {})
     for name, (array, channels) in shapes.items():
         expected = (count, channels, page.nz, page.ny, page.nx)
         if array.shape != expected:
@@ -272,7 +273,7 @@ def planes_image(planes: np.ndarray, layout: PagedLayout, plane_visibility: Opti
     for k in range(count):
         _fill_page(image, layout, k, list(planes[k]))
         if pieces:
-            _fill_page(image, layout, anchor_page(count, k), list(anchors[k]) + [0.0])
+            _fill_page(image, layout, anchor_page(count, k), list(anchors[k]))
             for half in range(2):
                 _fill_page(image, layout, visibility_page(count, k, half), list(plane_visibility[k, 4 * half : 4 * half + 4]))
     return image
@@ -280,13 +281,13 @@ def planes_image(planes: np.ndarray, layout: PagedLayout, plane_visibility: Opti
 
 def planes_from_image(image: np.ndarray, layout: PagedLayout, count: int) -> tuple:
     """The inverse of planes_image for `count` planes: (planes float32 (K, 4, dz, dy, dx),
-    plane_visibility (K, 8, ...) and anchors (K, 3, ...), both None without pieces)."""
+    plane_visibility (K, 8, ...) and anchors (K, 4, ...), both None without pieces)."""
     _check_image(image, layout, "the planes image")
     pieces = layout.pages == surface_pages(count, True)
     planes = np.stack([_read_page(image, layout, k) for k in range(count)])
     if not pieces:
         return planes, None, None
-    anchors = np.stack([_read_page(image, layout, anchor_page(count, k))[:3] for k in range(count)])
+    anchors = np.stack([_read_page(image, layout, anchor_page(count, k)) for k in range(count)])
     visibility = np.stack([np.concatenate([_read_page(image, layout, visibility_page(count, k, half)) for half in range(2)])
                            for k in range(count)])
     return planes, visibility, anchors

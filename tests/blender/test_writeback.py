@@ -83,6 +83,10 @@ def visibility_triangles() -> np.ndarray:
     # falls back to the probes in front of it (lookup.py).
     for y in (0.35, 0.55):
         triangles += _quad_triangles([(-1.3, y, -0.4), (-0.4, y, -0.4), (-0.4, y, 1.6), (-1.3, y, 1.6)])
+    # A layer 2 cm under half of the tilted plane (a floor laid over the ground): their pieces
+    # have a half thickness, and the points on the plane lie off the pieces' planes by 0.04 cells.
+    tilted = PLANES[1]
+    triangles += _quad_triangles([(x, y, _plane_height(tilted, x, y) - 0.02) for x, y in ((0.2, -1.05), (0.65, -1.05), (0.65, 1.05), (0.2, 1.05))])
     return np.array(triangles, dtype=np.float64)
 
 
@@ -402,6 +406,13 @@ def test_node_group_irradiance_matches_engine(scene, tmp_path, engine, kind):
     piece it reads those in front of it), within 2% at every pixel (of the engine's light over
     its footprint)."""
     volume = VOLUME_KINDS[kind](scale=0.8)
+    if kind == "visible":
+        # The pieces with a half thickness (the layer under the tilted plane) see the corners in
+        # a pattern the plane tests do not give, so that counting a point as on them or not (the
+        # thickness) changes its light.
+        layered = (volume.anchors[:, 3] > 0.0)[:, None]
+        pattern = np.array([1.0, 0.2, 0.6, 1.0, 0.3, 1.0, 0.8, 0.4], dtype=np.float32)[None, :, None, None, None]
+        volume = dataclasses.replace(volume, plane_visibility=np.where(layered, volume.plane_visibility * pattern, volume.plane_visibility))
     scene.lpv.intensity = 1.25
     writeback.write_back(scene, volume, 1, [])
     group = bpy.data.node_groups[writeback.NODE_GROUP_NAME]
@@ -415,6 +426,11 @@ def test_node_group_irradiance_matches_engine(scene, tmp_path, engine, kind):
         assert _max_relative_error(1.25 * plain.irradiance(points, normals), expected) > 0.2
         planes_only = dataclasses.replace(volume, plane_visibility=None, anchors=None)  # and the pieces change it too
         print(f"\npieces change the light by up to {_max_relative_error(1.25 * planes_only.irradiance(points, normals), expected):.2f}")
+        flat = volume.anchors.copy()
+        flat[:, 3] = 0.0  # and the pieces' half thickness (the layer under the tilted plane)
+        thickness_change = _max_relative_error(1.25 * dataclasses.replace(volume, anchors=flat).irradiance(points, normals), expected)
+        print(f"half thickness changes the light by up to {thickness_change:.3f}")
+        assert thickness_change > 0.03
     error = float(_footprint_errors(lambda p, n: 1.25 * volume.irradiance(p, n), rendered[pixels[:, 0], pixels[:, 1]],
                                     points, normals, FOOTPRINTS[engine]).max())
     print(f"\n{engine} {kind}: {len(points)} points, max relative error {error:.2e}, render {seconds:.2f} s, {len(nodegroup.all_nodes(group))} nodes")
