@@ -415,9 +415,6 @@ def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell, region=None) -> _Pi
         keys.append(unique)
         areas.append(np.bincount(inverse, weights=area))
         sums.append(np.stack([np.bincount(inverse, weights=area * centred[ok, a]) for a in range(3)], axis=1))
-        thickest = np.zeros(len(unique))
-        np.maximum.at(thickest, inverse, np.abs(off_plane[ok]))
-        thicknesses.append(thickest)
         # VISIBILITY_SAMPLES samples of each piece in the chunk (all it has if fewer), those of
         # least hash (a piece split over two chunks gets that many from each part). Chosen each
         # with the chance VISIBILITY_SAMPLES / its piece's samples, as before, a piece got none
@@ -430,24 +427,31 @@ def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell, region=None) -> _Pi
         # its wall, exact 0; /tmp leak hunt of 2026-12-24, seed 5).
         clear_ok = clear[ok]
         candidate = clear_ok | (np.bincount(inverse, weights=clear_ok)[inverse] == 0)
-        order = np.lexsort((placement_hash[ok], ~candidate, inverse))
-        start = np.r_[True, inverse[order][1:] != inverse[order][:-1]] if len(order) else np.zeros(0, dtype=bool)
-        rank = np.arange(len(order)) - np.maximum.accumulate(np.where(start, np.arange(len(order)), 0))
-        chosen = order[(rank < VISIBILITY_SAMPLES) & candidate[order]]
+        hash_ok = placement_hash[ok]
+        # One int64 sort key: the piece, candidates first, then the hash's top bits (a lexsort of
+        # the three took a second per million placements).
+        hash_bits = 62 - max(int(len(unique)).bit_length(), 1)
+        order = np.argsort((inverse.astype(np.int64) << (hash_bits + 1)) | ((~candidate).astype(np.int64) << hash_bits)
+                           | (hash_ok >> np.uint64(64 - hash_bits)).astype(np.int64))
+        grouped = inverse[order]
+        chosen = order[(_rank_in_group(grouped) < VISIBILITY_SAMPLES) & candidate[order]]
+        # Every piece of `unique` has a sample, so the runs of `grouped` are the pieces in order.
+        thickest = (np.maximum.reduceat(np.abs(off_plane[ok])[order], np.flatnonzero(np.r_[True, grouped[1:] != grouped[:-1]]))
+                    if len(order) else np.zeros(0))
+        thicknesses.append(thickest)
         # A piece of layers (_piece_visibility) measures each side from the samples of the layer
         # facing it: the VISIBILITY_SAMPLES / 2 samples farthest out on each side come too, or a
         # floor slab merged with the slab's underside and the ground under it (three layers) drew
         # no sample of its top and read every probe above it hidden (0.12 W/m^2 in a sealed room's
         # corner, the fallback blending in the probes outside; /tmp leak hunt of 2026-12-24, seed 84).
-        side = off_plane[ok]
-        layered = (thickest > 1e-4 * grid.cell_size)[inverse]  # samples off the plane by more than float32 noise
-        extremes = [chosen]
-        for towards in (side, -side):
-            by_side = np.lexsort((placement_hash[ok], -towards, inverse))
-            first = np.r_[True, inverse[by_side][1:] != inverse[by_side][:-1]] if len(by_side) else np.zeros(0, dtype=bool)
-            place = np.arange(len(by_side)) - np.maximum.accumulate(np.where(first, np.arange(len(by_side)), 0))
-            extremes.append(by_side[(place < VISIBILITY_SAMPLES // 2) & layered[by_side] & candidate[by_side]])
-        chosen = np.unique(np.concatenate(extremes))
+        layers = np.flatnonzero((thickest > 1e-4 * grid.cell_size)[inverse] & candidate)  # off the plane by more than float32 noise
+        if len(layers):
+            side = off_plane[ok][layers]
+            extremes = [chosen]
+            for towards in (side, -side):
+                by_side = np.lexsort((hash_ok[layers], -towards, inverse[layers]))
+                extremes.append(layers[by_side[_rank_in_group(inverse[layers][by_side]) < VISIBILITY_SAMPLES // 2]])
+            chosen = np.unique(np.concatenate(extremes))
         placement = np.flatnonzero(ok)[chosen]
         picked["key"].append(key[chosen])
         picked["point"].append(points[sample[placement]])
@@ -462,6 +466,14 @@ def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell, region=None) -> _Pi
     chosen_key = np.concatenate(picked["key"])
     return _Pieces(unique, cell, (unique >> K) % K, unique % (1 << K), area, anchor, half_thickness, chosen_key,
                    np.concatenate(picked["point"]), np.concatenate(picked["normal"]))
+
+
+def _rank_in_group(group: np.ndarray) -> np.ndarray:
+    """Each element's place (0, 1, ...) within its run of equal values of a grouped array."""
+    if len(group) == 0:
+        return np.zeros(0, dtype=np.int64)
+    start = np.r_[True, group[1:] != group[:-1]]
+    return np.arange(len(group)) - np.maximum.accumulate(np.where(start, np.arange(len(group)), 0))
 
 
 def _select(pieces: _Pieces, traced: Optional[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -496,8 +508,7 @@ def _select(pieces: _Pieces, traced: Optional[np.ndarray]) -> tuple[np.ndarray, 
     needed = np.zeros(len(key), dtype=bool)
     needed[first] = ((splitting[cell[first]] >> (plane_group[first] % K)) & 1).astype(bool)
     order = np.lexsort((-area, ~needed, cell))
-    start = np.r_[True, cell[order][1:] != cell[order][:-1]]
-    rank = np.arange(len(order)) - np.maximum.accumulate(np.where(start, np.arange(len(order)), 0))
+    rank = _rank_in_group(cell[order])
     keep = rank < K
     return order[keep], rank[keep]
 
