@@ -54,25 +54,32 @@ def box(lower, upper) -> np.ndarray:
 
 @dataclass
 class SealedRoom:
-    scene: SceneData
+    scene: SceneData  # in the world: the room turned by `yaw` about the vertical through the origin
     settings: Settings
     inner_lower: np.ndarray  # the room's inside, metres
     inner_upper: np.ndarray
     thickness: float  # of its walls (0: single planes)
     ground_below: float  # how far the ground lies under the floor's underside
     ground_irradiance: float  # the sun's on the ground, W/m^2
+    yaw: float = 0.0  # radians; inner_lower and inner_upper are in the room's own frame
+
+    def to_world(self, vectors: np.ndarray) -> np.ndarray:
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        return np.asarray(vectors) @ np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
 
     def describe(self) -> str:
         walls = "single planes" if self.thickness == 0.0 else f"{self.thickness * 100:.0f} cm slabs"
+        walls += f" turned {np.degrees(self.yaw):.0f} deg" if self.yaw else ""
         cells = "planned" if self.settings.probe_budget else f"{self.settings.resolution} cells"
         return (f"{walls}, ground {self.ground_below * 1000:.0f} mm under, inside {np.round(self.inner_lower, 2)}-"
                 f"{np.round(self.inner_upper, 2)}, {cells}")
 
 
-def sealed_room(seed: int, planned: bool = False) -> SealedRoom:
+def sealed_room(seed: int, planned: bool = False, rotated: bool = False) -> SealedRoom:
     """Case `seed` of the module docstring (deterministic). planned: baked with the add-on's
     defaults for a new scene instead (settings.PLANNED: the planner's bounds and cells from the
-    probe budget, one bounce, 64 rays)."""
+    probe budget, one bounce, 64 rays). rotated: the room (and its ground) turned about the
+    vertical by a random angle, so no wall is parallel to the cells' faces."""
     rng = np.random.default_rng(seed)
     size = rng.uniform([1.5, 1.5, 2.0], [6.0, 6.0, 3.5])
     lower = rng.uniform(-1, 1, 3) * [1, 1, 0]
@@ -89,15 +96,23 @@ def sealed_room(seed: int, planned: bool = False) -> SealedRoom:
                      ((lo[0], lo[1], lo[2]), (hi[0], lo[1] + t, hi[2])), ((lo[0], hi[1] - t, lo[2]), (hi[0], hi[1], hi[2]))):
             parts.append(box(a, b))
     triangles = np.concatenate(parts)
+    yaw = float(np.random.default_rng(seed + 1_000_003).uniform(0.05, np.pi / 2 - 0.05)) if rotated else 0.0
+    if rotated:
+        c, s = np.cos(yaw), np.sin(yaw)
+        triangles = (triangles.astype(np.float64) @ np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])).astype(np.float32)
     azimuth, elevation = rng.uniform(0, 2 * np.pi), rng.uniform(0.2, 1.2)
     direction = (-np.cos(elevation) * np.cos(azimuth), -np.cos(elevation) * np.sin(azimuth), -np.sin(elevation))
     scene = SceneData(triangles, np.full((len(triangles), 3), ALBEDO, np.float32), Sun(direction, (SUN_IRRADIANCE,) * 3))
     resolution = int(rng.integers(10, 40))
     pad = rng.uniform(0.1, 1.0)
-    settings = Settings(transport="rays", resolution=resolution, bounds=(tuple(lower - pad), tuple(upper + pad)), rays=64, backend="cpu")
+    corners = np.array([[x, y, z] for x in (lower[0], upper[0]) for y in (lower[1], upper[1]) for z in (lower[2], upper[2])])
+    if rotated:
+        corners = corners @ np.array([[np.cos(yaw), np.sin(yaw), 0.0], [-np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+    box_lower, box_upper = corners.min(axis=0) - pad, corners.max(axis=0) + pad
+    settings = Settings(transport="rays", resolution=resolution, bounds=(tuple(box_lower), tuple(box_upper)), rays=64, backend="cpu")
     if planned:
         settings = Settings(**{**PLANNED, "bounces": 1, "rays": 64, "transport": "rays", "backend": "cpu"})
-    return SealedRoom(scene, settings, lower + t, upper - t, t, ground_below, SUN_IRRADIANCE * float(np.sin(elevation)))
+    return SealedRoom(scene, settings, lower + t, upper - t, t, ground_below, SUN_IRRADIANCE * float(np.sin(elevation)), yaw)
 
 
 def inner_points(room: SealedRoom) -> tuple[np.ndarray, np.ndarray]:
@@ -118,7 +133,7 @@ def inner_points(room: SealedRoom) -> tuple[np.ndarray, np.ndarray]:
             n[:, axis] = 1.0 if side == 0 else -1.0
             points.append(p)
             normals.append(n)
-    return np.concatenate(points), np.concatenate(normals)
+    return room.to_world(np.concatenate(points)), room.to_world(np.concatenate(normals))
 
 
 def worst_inside(room: SealedRoom) -> tuple[float, np.ndarray, np.ndarray]:
@@ -134,11 +149,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", default="0:300", help="first:end (end excluded)")
     parser.add_argument("--planned", action="store_true", help="bake with the add-on's defaults (settings.PLANNED)")
+    parser.add_argument("--rotated", action="store_true", help="turn each room about the vertical: no wall along the cells' faces")
     args = parser.parse_args(argv)
     first, end = (int(v) for v in args.seeds.split(":"))
     leaks = []
     for seed in range(first, end):
-        room = sealed_room(seed, args.planned)
+        room = sealed_room(seed, args.planned, args.rotated)
         share, point, normal = worst_inside(room)
         leaked = share > LEAK_SHARE
         print(f"seed {seed:4d}  {room.describe():80s}  worst inside {share:7.2%}{'  LEAK at ' + str(np.round(point, 3)) if leaked else ''}",
