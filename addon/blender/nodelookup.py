@@ -381,8 +381,8 @@ def _piece_visibility(build: NodeBuilder, tag: str, shared: Shared, count: int, 
     for g, group in enumerate(groups):
         # within half the tolerance of the piece's surface (full), out to the tolerance (none):
         # |s_j(x)| less the piece's half thickness (its anchor's alpha), negative inside it
-        thickness = build.combine(*([textures["anchors"][m].outputs["Alpha"] for m in range(3 * g, min(3 * g + 3, count))]
-                                    + [0.0] * (3 * g + 3 - min(3 * g + 3, count))), f"{group.name} Half Thickness")
+        rows = [textures["anchors"][3 * g + r].outputs["Alpha"] for r in range(group.rows)]
+        thickness = build.combine(*(rows + [0.0] * (3 - group.rows)), f"{group.name} Half Thickness")
         off_piece = build.vector_math("SUBTRACT", group.distance, thickness, label=f"{group.name} Off Piece")
         near = build.map_range(off_piece, (0.5 * tol,) * 3, (tol,) * 3, (1.0,) * 3, (0.0,) * 3, f"{group.name} Near", True)
         on_x.append(build.separate(build.vector_math("MULTIPLY", near, group.aligned, label=f"{group.name} On Plane"), f"{group.name} On")[:3])

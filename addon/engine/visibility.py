@@ -15,7 +15,7 @@ dual cell, from samples on the triangles (occlusion.sample_points, at most half 
   one too), and the largest PIECES_PER_DUAL_CELL planes of the dual cell kept; then each plane's
   samples are split by the side of the other kept planes they lie on, so that a floor inside a
   room and the ground outside it, coplanar but on either side of a wall, are two pieces; the
-  largest piece of each plane that splits another plane's pieces is kept first (_pieces). Per piece:
+  piece of each plane that splits another plane's pieces is kept first (_select). Per piece:
     planes (K, 4, dz, dy, dx): (nx, ny, nz, d) of its plane, s(y) = n . (y - centre) + d with
       `centre` the dual cell's centre and |n| = 1 (an unused slot is 0);
     anchors (K, 4, dz, dy, dx): the mean of its samples, from the dual cell's centre (metres),
@@ -262,8 +262,7 @@ def _planes(prepared, grid: Grid, region: Optional[np.ndarray] = None):
     offset = np.divide(offset * area, length, out=np.zeros_like(offset), where=length > 0.0)
     cell = unique // _KEY_CELL
     order = np.lexsort((-area, cell))
-    first = np.r_[True, cell[order][1:] != cell[order][:-1]] if len(order) else np.zeros(0, dtype=bool)
-    rank = np.arange(len(order)) - np.maximum.accumulate(np.where(first, np.arange(len(order)), 0))
+    rank = _rank_in_group(cell[order])
     keep = (rank < K) & (length[order] > 0.0)
     kept = order[keep]
     group_rank = np.full(len(unique), -1, dtype=np.int64)
@@ -370,16 +369,17 @@ def _sample_pieces(prepared, grid: Grid, tri, points, plane_keys, plane_of_cell,
     side_of = np.einsum("skj,sj->sk", planes[:, :, :3], centred) + planes[:, :, 3]
     used = np.any(planes[:, :, :3] != 0.0, axis=2)
     positive = used & (side_of > SIDE_MARGIN * h)
+    own_slot = (np.arange(len(plane)), np.maximum(plane, 0))
     own = np.zeros_like(used)
-    own[np.arange(len(plane)), np.maximum(plane, 0)] = True
+    own[own_slot] = True
     positive &= ~own  # a piece's own plane sets no bit
     # Clear of the planes it crosses: a parallel plane (a floor 2 cm over the ground) is a layer of
     # its own, not a boundary the sample could lie on either side of.
-    own_normal = planes[np.arange(len(plane)), np.maximum(plane, 0), :3]
+    own_normal = planes[own_slot][:, :3]
     parallel = np.abs(np.einsum("skj,sj->sk", planes[:, :, :3], own_normal)) >= LAYER_ALIGNMENT
     clear = np.all(~used | own | parallel | (np.abs(side_of) > SIDE_MARGIN * h), axis=1)
     bits = (positive * (1 << np.arange(PIECES_PER_DUAL_CELL))[None]).sum(axis=1)
-    off_plane = side_of[np.arange(len(plane)), np.maximum(plane, 0)]
+    off_plane = side_of[own_slot]
     return sample, flat, plane, bits, clear, off_plane, centred, normal
 
 
@@ -394,10 +394,10 @@ def _sample_hash(index: np.ndarray) -> np.ndarray:
 
 
 def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell, region=None) -> _Pieces:
-    """Pass 2: the kept planes' samples split into pieces by side bits; each cell's
-    PIECES_PER_DUAL_CELL pieces (the largest of each plane that splits others first, then by
-    area), with their anchors and about VISIBILITY_SAMPLES samples
-    of each (chosen by _sample_hash) that its traced visibility is measured from."""
+    """Pass 2: the kept planes' samples split into pieces by side bits, every piece (_select
+    keeps PIECES_PER_DUAL_CELL per cell), with its area, anchor and half thickness, and the
+    samples its traced visibility is measured from (VISIBILITY_SAMPLES of least _sample_hash, and
+    more for a piece of layers)."""
     K = PIECES_PER_DUAL_CELL
     keys, areas, sums, thicknesses = [], [], [], []
     picked = {"key": [], "point": [], "normal": []}
@@ -436,8 +436,7 @@ def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell, region=None) -> _Pi
         grouped = inverse[order]
         chosen = order[(_rank_in_group(grouped) < VISIBILITY_SAMPLES) & candidate[order]]
         # Every piece of `unique` has a sample, so the runs of `grouped` are the pieces in order.
-        thickest = (np.maximum.reduceat(np.abs(off_plane[ok])[order], np.flatnonzero(np.r_[True, grouped[1:] != grouped[:-1]]))
-                    if len(order) else np.zeros(0))
+        thickest = np.maximum.reduceat(np.abs(off_plane[ok])[order], np.flatnonzero(_run_starts(grouped))) if len(order) else np.zeros(0)
         thicknesses.append(thickest)
         # A piece of layers (_piece_visibility) measures each side from the samples of the layer
         # facing it: the VISIBILITY_SAMPLES / 2 samples farthest out on each side come too, or a
@@ -468,12 +467,15 @@ def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell, region=None) -> _Pi
                    np.concatenate(picked["point"]), np.concatenate(picked["normal"]))
 
 
+def _run_starts(group: np.ndarray) -> np.ndarray:
+    """bool: where each run of equal values of a grouped array begins."""
+    return np.r_[True, group[1:] != group[:-1]] if len(group) else np.zeros(0, dtype=bool)
+
+
 def _rank_in_group(group: np.ndarray) -> np.ndarray:
     """Each element's place (0, 1, ...) within its run of equal values of a grouped array."""
-    if len(group) == 0:
-        return np.zeros(0, dtype=np.int64)
-    start = np.r_[True, group[1:] != group[:-1]]
-    return np.arange(len(group)) - np.maximum.accumulate(np.where(start, np.arange(len(group)), 0))
+    index = np.arange(len(group))
+    return index - np.maximum.accumulate(np.where(_run_starts(group), index, 0))
 
 
 def _select(pieces: _Pieces, traced: Optional[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
@@ -498,13 +500,13 @@ def _select(pieces: _Pieces, traced: Optional[np.ndarray]) -> tuple[np.ndarray, 
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     plane_group = key >> K  # cell * K + plane; `key` is sorted, so a plane's pieces are adjacent
     bits = key % (1 << K)
-    starts = np.flatnonzero(np.r_[True, plane_group[1:] != plane_group[:-1]])
+    starts = np.flatnonzero(_run_starts(plane_group))
     varying = np.bitwise_or.reduceat(bits, starts) ^ np.bitwise_and.reduceat(bits, starts)
     splitting = np.zeros(int(cell.max()) + 1, dtype=np.int64)
     np.bitwise_or.at(splitting, plane_group[starts] // K, varying)  # per cell: bit k set where plane k splits some plane's pieces
     sees = np.ones(len(key), dtype=bool) if traced is None else traced.max(axis=1) > 0.0
     by_plane = np.lexsort((-area, ~sees, plane_group))
-    first = by_plane[np.r_[True, plane_group[by_plane][1:] != plane_group[by_plane][:-1]]]
+    first = by_plane[_run_starts(plane_group[by_plane])]
     needed = np.zeros(len(key), dtype=bool)
     needed[first] = ((splitting[cell[first]] >> (plane_group[first] % K)) & 1).astype(bool)
     order = np.lexsort((-area, ~needed, cell))
@@ -535,19 +537,18 @@ def tracer_available() -> bool:
 
 def _piece_visibility(triangles: np.ndarray, grid: Grid, pieces: _Pieces, region: Optional[np.ndarray] = None) -> np.ndarray:
     """Pass 3, plane_visibility (module docstring) of every piece, (P, 8): from the samples each
-    piece chose in pass 2 (about VISIBILITY_SAMPLES), a shadow ray to each of
-    its dual cell's 8 corner probes (clamped to the grid as the lookup clamps them), leaving the
-    surface on the side the probe lies on; the fraction of free rays. A piece none of whose
-    samples was chosen (unlikely) blocks nothing.
+    piece chose in pass 2 (every piece draws some), a shadow ray to each of its dual cell's 8
+    corner probes (clamped to the grid as the lookup clamps them), leaving the surface on the side
+    the probe lies on; the fraction of free rays.
 
     Layers: a plane group holds every surface within a quarter cell of its plane, so a floor laid
     2 cm over the ground, or a thin wall's two faces, are one piece of two layers. A point on the
     piece that faces a probe lies on the layer facing it, so a sample with a parallel surface of
     its piece over it on the probe's side (a short ray along its normal, _covered) does not count
     for that probe (and a piece whose every sample has one sees none there). Counted, the
-    ground's samples under a room's floor by its single-plane wall saw the sunlit probes outside through the gap under the wall
-    (a third of them: 0.04 W/m^2 on the sealed floor, exact 0; /tmp leak hunt of 2026-12-24,
-    seed 7)."""
+    ground's samples under a room's floor by its single-plane wall saw the sunlit probes outside
+    through the gap under the wall (a third of them: 0.04 W/m^2 on the sealed floor, exact 0;
+    /tmp leak hunt of 2026-12-24, seed 7)."""
     from .rays import CpuRayTracer
 
     K = PIECES_PER_DUAL_CELL

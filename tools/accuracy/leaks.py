@@ -52,6 +52,12 @@ def box(lower, upper) -> np.ndarray:
                            quad(lo, ez, ey), quad(lo + ex, ey, ez)])  # left, right
 
 
+def turn(yaw: float) -> np.ndarray:
+    """The matrix that turns row vectors by `yaw` radians about the vertical (v @ turn(yaw))."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 @dataclass
 class SealedRoom:
     scene: SceneData  # in the world: the room turned by `yaw` about the vertical through the origin
@@ -64,8 +70,7 @@ class SealedRoom:
     yaw: float = 0.0  # radians; inner_lower and inner_upper are in the room's own frame
 
     def to_world(self, vectors: np.ndarray) -> np.ndarray:
-        c, s = np.cos(self.yaw), np.sin(self.yaw)
-        return np.asarray(vectors) @ np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        return np.asarray(vectors) @ turn(self.yaw)
 
     def describe(self) -> str:
         walls = "single planes" if self.thickness == 0.0 else f"{self.thickness * 100:.0f} cm slabs"
@@ -97,17 +102,13 @@ def sealed_room(seed: int, planned: bool = False, rotated: bool = False) -> Seal
             parts.append(box(a, b))
     triangles = np.concatenate(parts)
     yaw = float(np.random.default_rng(seed + 1_000_003).uniform(0.05, np.pi / 2 - 0.05)) if rotated else 0.0
-    if rotated:
-        c, s = np.cos(yaw), np.sin(yaw)
-        triangles = (triangles.astype(np.float64) @ np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])).astype(np.float32)
+    triangles = (triangles.astype(np.float64) @ turn(yaw)).astype(np.float32)
     azimuth, elevation = rng.uniform(0, 2 * np.pi), rng.uniform(0.2, 1.2)
     direction = (-np.cos(elevation) * np.cos(azimuth), -np.cos(elevation) * np.sin(azimuth), -np.sin(elevation))
     scene = SceneData(triangles, np.full((len(triangles), 3), ALBEDO, np.float32), Sun(direction, (SUN_IRRADIANCE,) * 3))
     resolution = int(rng.integers(10, 40))
     pad = rng.uniform(0.1, 1.0)
-    corners = np.array([[x, y, z] for x in (lower[0], upper[0]) for y in (lower[1], upper[1]) for z in (lower[2], upper[2])])
-    if rotated:
-        corners = corners @ np.array([[np.cos(yaw), np.sin(yaw), 0.0], [-np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+    corners = np.array([[x, y, z] for x in (lower[0], upper[0]) for y in (lower[1], upper[1]) for z in (lower[2], upper[2])]) @ turn(yaw)
     box_lower, box_upper = corners.min(axis=0) - pad, corners.max(axis=0) + pad
     settings = Settings(transport="rays", resolution=resolution, bounds=(tuple(box_lower), tuple(box_upper)), rays=64, backend="cpu")
     if planned:
