@@ -34,6 +34,7 @@ uniform int lookup_mask_offset;
 uniform int lookup_visibility_offset;  // LOOKUP_PLANE_VISIBILITY
 uniform int lookup_anchor_offset;  // LOOKUP_ANCHORS
 uniform lreal lookup_anchor_ramp;  // lookup.ANCHOR_RAMP
+uniform lreal lookup_parallel_left_out;  // lookup.PARALLEL_LEFT_OUT
 uniform lreal lookup_alignment;  // lookup.ON_PIECE_ALIGNMENT
 uniform lreal lookup_tolerance;  // lookup.TOLERANCE, in cells
 uniform lreal lookup_fallback;  // lookup.FALLBACK
@@ -109,6 +110,7 @@ vec3 lookup_visible(lvec3 p, lvec3 n) {
     lreal across[LOOKUP_PLANES];  // a_j: how clearly p lies on one side
     lreal side_sign[LOOKUP_PLANES];
     lreal sharp[LOOKUP_PLANES];  // p clearly on one side of plane j (ANCHOR_RAMP)
+    lreal along_p[LOOKUP_PLANES];  // l_j: how much p's surface may be plane j's
 #ifdef LOOKUP_PLANE_VISIBILITY
     lreal on[LOOKUP_PLANES];  // o_j: p on plane j's surface piece
     lreal on_total = 0.0;
@@ -119,6 +121,7 @@ vec3 lookup_visible(lvec3 p, lvec3 n) {
         // A plane p's own surface may be (facing along it) drops nothing within the tolerance; one
         // it crosses tells its side from lookup_anchor_ramp tolerances on (a_j in lookup.py).
         lreal along = clamp((abs(dot(plane[k].xyz, n)) - lookup_alignment) / 0.2, 0.0, 1.0);
+        along_p[k] = along;
         sharp[k] = clamp(abs(side) / (lookup_anchor_ramp * tolerance), 0.0, 1.0);
         across[k] = along * clamp(abs(side) / tolerance - 1.0, 0.0, 1.0) + (1.0 - along) * sharp[k];
         side_sign[k] = sign(side);
@@ -133,16 +136,23 @@ vec3 lookup_visible(lvec3 p, lvec3 n) {
         on[k] = used ? clamp(2.0 - 2.0 * off_piece / tolerance, 0.0, 1.0) * along : lreal(0.0);
 #endif
     }
+#if defined(LOOKUP_PLANE_VISIBILITY) && defined(LOOKUP_ANCHORS)
+    lreal anchor_ahead[LOOKUP_PLANES];  // d_k = n . (anchor_k - p), for the fallback's tests
+#endif
 #ifdef LOOKUP_PLANE_VISIBILITY
     for (int k = 0; k < LOOKUP_PLANES; ++k) {
 #ifdef LOOKUP_ANCHORS
         // On piece k only on the side of every other plane that the piece's anchor lies on; a plane
-        // the anchor lies on (the piece's own) tells nothing (g_jk in lookup.py).
+        // the anchor lies on (the piece's own) tells nothing (g_jk in lookup.py: a ramp for a plane
+        // parallel to the piece's, sharp for one that crosses it).
         lvec3 anchor;
         for (int j = 0; j < 3; ++j) anchor[j] = lreal(uintBitsToFloat(lookup_surfaces[lookup_anchor_offset + (k * 4 + j) * duals + dual]));
+        anchor_ahead[k] = dot(n, anchor - (p - centre));
         for (int m = 0; m < LOOKUP_PLANES; ++m) {
             lreal side_anchor = dot(plane[m].xyz, anchor) + plane[m].w;
-            lreal apart = clamp(2.0 * abs(side_anchor) / tolerance - 1.0, 0.0, 1.0);
+            lreal parallel = clamp((abs(dot(plane[k].xyz, plane[m].xyz)) - lookup_alignment) / 0.2, 0.0, 1.0);
+            lreal apart = parallel * clamp(2.0 * abs(side_anchor) / tolerance - 1.0, 0.0, 1.0)
+                          + (1.0 - parallel) * clamp(abs(side_anchor) / (lookup_anchor_ramp * tolerance), 0.0, 1.0);
             on[k] *= 1.0 - sharp[m] * apart * (1.0 - clamp(side_sign[m] * side_anchor / tolerance, 0.0, 1.0));
         }
 #endif
@@ -157,7 +167,7 @@ vec3 lookup_visible(lvec3 p, lvec3 n) {
     float b[9];
     lookup_irradiance_basis(vec3(n), b);
     // Two passes over the corners: the visible and traced weights first (alpha, kappa), then the
-    // blend with weights w_i m_i (v'_i + kappa b_i).
+    // blend with weights w_i m_i (v'_i + kappa b_i f_i).
     lreal seen_weight[8], back_weight[8];
     int cell_of[8];
     lreal visible = 0.0, traced = 0.0;
@@ -174,11 +184,24 @@ vec3 lookup_visible(lvec3 p, lvec3 n) {
         lvec3 c = lookup_origin + (lvec3(ci) + 0.5) * h;
         lreal v = clamp(dot(c - p, n) / tolerance, 0.0, 1.0);
         lreal tests = 1.0;
+        lreal fallback_tests = 1.0;  // f_i
 #if LOOKUP_PLANES > 0
+        lreal side_c[LOOKUP_PLANES];
         for (int k = 0; k < LOOKUP_PLANES; ++k) {
-            lreal side_c = dot(plane[k].xyz, c - centre) + plane[k].w;
-            tests *= 1.0 - across[k] * (1.0 - clamp(side_sign[k] * side_c / tolerance, 0.0, 1.0));
+            side_c[k] = dot(plane[k].xyz, c - centre) + plane[k].w;
+            tests *= 1.0 - across[k] * (1.0 - clamp(side_sign[k] * side_c[k] / tolerance, 0.0, 1.0));
         }
+#if defined(LOOKUP_PLANE_VISIBILITY) && defined(LOOKUP_ANCHORS)
+        // The fallback keeps the test of a plane j crossing p's surface for a probe on the side of
+        // that surface where j's anchor is (or within a tolerance of it), and leaves out a plane
+        // parallel to it: f_i in lookup.py.
+        lreal ahead_c = dot(c - p, n);
+        for (int j = 0; j < LOOKUP_PLANES; ++j) {
+            lreal rho = clamp(anchor_ahead[j] / (lookup_anchor_ramp * tolerance), -1.0, 1.0) - lookup_parallel_left_out * along_p[j];
+            lreal on_piece = clamp(1.0 + rho * ahead_c / tolerance, 0.0, 1.0);
+            fallback_tests *= 1.0 - across[j] * (1.0 - clamp(side_sign[j] * side_c[j] / tolerance, 0.0, 1.0)) * on_piece;
+        }
+#endif
 #ifdef LOOKUP_PLANE_VISIBILITY
         lreal piece = 0.0;
         for (int k = 0; k < LOOKUP_PLANES; ++k) {
@@ -189,7 +212,7 @@ vec3 lookup_visible(lvec3 p, lvec3 n) {
 #endif
 #endif
         seen_weight[corner] = wm * v * tests;
-        back_weight[corner] = wm * v;
+        back_weight[corner] = wm * v * fallback_tests;
         cell_of[corner] = cell;
         visible += seen_weight[corner];
         traced += wm;

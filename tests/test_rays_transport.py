@@ -317,6 +317,35 @@ def test_a_sealed_room_stays_dark_out_to_its_corners(seed):
     assert share <= LEAK_SHARE, f"{room.describe()}: {share:.2%} at {point} (normal {normal})"
 
 
+# Sealed rooms turned about the vertical (`leaks --rotated`) that leaked before the fallback's
+# plane tests (lookup.py's f_i) and the sharp g_jk for planes crossing a piece's (67 and 91): single
+# planes and 5 and 15 cm slabs, 12-254% of the outer wall's light inside before.
+TURNED_LEAKED_BEFORE = [0, 5, 18, 19, 29, 51, 67, 91]
+
+
+@pytest.mark.parametrize("seed", TURNED_LEAKED_BEFORE)
+def test_a_turned_sealed_room_stays_dark_out_to_its_corners(seed):
+    """As above, with the room turned 3-87 degrees about the vertical, so that no wall lies along
+    the cells' faces and the dual cells of its corners hold more pieces than they keep."""
+    from tools.accuracy.leaks import LEAK_SHARE, sealed_room, worst_inside
+
+    room = sealed_room(seed, rotated=True)
+    share, point, normal = worst_inside(room)
+    assert share <= LEAK_SHARE, f"{room.describe()}: {share:.2%} at {point} (normal {normal})"
+
+
+@pytest.mark.parametrize("seed", [5, 51])
+def test_the_gpu_lookup_reads_the_turned_rooms_as_the_cpu_does(gpu, seed):
+    """The fallback's plane tests and the sharp g_jk in probe_lookup.glsl: the same light inside
+    the turned rooms, on single planes (5) and 15 cm slabs (51)."""
+    from tools.accuracy.leaks import inner_points, sealed_room
+
+    room = sealed_room(seed, rotated=True)
+    vol = bake(room.scene, room.settings)
+    points, normals = inner_points(room)
+    np.testing.assert_allclose(vol.irradiance(points, normals, backend="gpu"), vol.irradiance(points, normals), rtol=1e-3, atol=1e-5)
+
+
 @pytest.mark.parametrize("seed", [0, 84])
 def test_the_gpu_lookup_reads_the_sealed_rooms_as_the_cpu_does(gpu, seed):
     """The pieces' half thickness (slab walls' two faces as one piece, a floor slab over the

@@ -387,20 +387,32 @@ def _piece_visibility(build: NodeBuilder, tag: str, shared: Shared, count: int, 
         near = build.map_range(off_piece, (0.5 * tol,) * 3, (tol,) * 3, (1.0,) * 3, (0.0,) * 3, f"{group.name} Near", True)
         on_x.append(build.separate(build.vector_math("MULTIPLY", near, group.aligned, label=f"{group.name} On Plane"), f"{group.name} On")[:3])
     weights = []
+    ramp = lookup.ANCHOR_RAMP * tol
     for m in range(count):
         name = f"{tag}Piece {m}"
         anchor = build.add("ShaderNodeSeparateColor", f"{name} Anchor XYZ", {0: textures["anchors"][m].outputs["Color"]}, mode="RGB").outputs
         anchor_xyz = [build.combine(anchor[a], anchor[a], anchor[a], f"{name} Anchor {'XYZ'[a]} Splat") for a in range(3)]
+        normal = build.add("ShaderNodeSeparateColor", f"{name} Normal XYZ", {0: textures["planes"][m].outputs["Color"]}, mode="RGB").outputs
+        normal_xyz = [build.combine(normal[a], normal[a], normal[a], f"{name} Normal {'XYZ'[a]} Splat") for a in range(3)]
         # x on the same side of every plane k as the piece's anchor: 1 - a'_k g_k (1 - clamp(sgn(s_k(x))
         # s_k(anchor) / TOL h, 0, 1)), a Map Range of s_k(anchor) from [0, sgn TOL h] to [1 - a'_k g_k, 1],
-        # with g_k = clamp(2 |s_k(anchor)| / TOL h - 1, 0, 1): a plane the anchor lies on (the piece's
-        # own) tells nothing (lookup.py)
+        # with g_k = l_k clamp(2 |s_k(anchor)| / TOL h - 1, 0, 1) + (1 - l_k) clamp(|s_k(anchor)| /
+        # (ANCHOR_RAMP TOL h), 0, 1), l_k = clamp((|n_m . n_k| - 0.7) / 0.2, 0, 1): a plane the anchor
+        # lies on (the piece's own) tells nothing, one crossing the piece's tells from a little off
+        # it (lookup.py)
         tests = []
         for g, group in enumerate(groups):
             label = f"{name} {group.name}"
             side_anchor = _linear_at(build, group, anchor_xyz, f"{label} Anchor Side")
-            apart = build.map_range(build.vector_math("ABSOLUTE", side_anchor, label=f"{label} Anchor Distance"), (0.5 * tol,) * 3,
-                                    (tol,) * 3, (0.0,) * 3, (1.0,) * 3, f"{label} Anchor Apart", True)
+            distance = build.vector_math("ABSOLUTE", side_anchor, label=f"{label} Anchor Distance")
+            parallel_ramp = build.map_range(distance, (0.5 * tol,) * 3, (tol,) * 3, (0.0,) * 3, (1.0,) * 3, f"{label} Anchor Apart Parallel", True)
+            sharp_ramp = build.map_range(distance, (0.0,) * 3, (ramp,) * 3, (0.0,) * 3, (1.0,) * 3, f"{label} Anchor Apart Sharp", True)
+            facing = build.vector_math("ABSOLUTE", _linear_at(build, group, normal_xyz, f"{label} Normals", beta=(0.0, 0.0, 0.0)),
+                                       label=f"{label} Normals Facing")
+            parallel = build.map_range(facing, (lookup.ON_PIECE_ALIGNMENT,) * 3, (lookup.ON_PIECE_ALIGNMENT + 0.2,) * 3, (0.0,) * 3,
+                                       (1.0,) * 3, f"{label} Parallel", True)
+            difference = build.vector_math("SUBTRACT", parallel_ramp, sharp_ramp, label=f"{label} Anchor Apart Difference")
+            apart = build.vector_math("MULTIPLY_ADD", parallel, difference, sharp_ramp, label=f"{label} Anchor Apart")
             floor = build.map_range(apart, (0.0,) * 3, (1.0,) * 3, (1.0,) * 3, group.not_sharp, f"{label} Test Floor", True)
             tests.append(build.map_range(side_anchor, (0.0,) * 3, group.signed, floor, (1.0,) * 3, f"{label} Same Side", True))
         same_side = _product(build, tests, min(3, count), f"{name} Same Side")
@@ -423,6 +435,40 @@ def _piece_visibility(build: NodeBuilder, tag: str, shared: Shared, count: int, 
     return share, values
 
 
+def _fallback_ranges(build: NodeBuilder, tag: str, shared: Shared, textures: dict, groups: list, back_beta, tol: float) -> list:
+    """Per plane group, rho_j of lookup._fallback_tests for every corner: clamp(d_j / (ANCHOR_RAMP TOL
+    h), -1, 1) - PARALLEL_LEFT_OUT l_j, with d_j = n . (anchor_j - x) = n . anchor_j + back_beta
+    (back_beta = -n . (x - centre)). One vector per group, and two nodes per corner and group
+    (_fallback_tests): with more, two cascade levels ran out of Cycles' SVM stack."""
+    ramp = lookup.ANCHOR_RAMP * tol
+    ahead = []
+    for m, anchor in enumerate(textures["anchors"]):  # n . anchor_m from the anchor's components (a colour into a vector
+        # socket would be a conversion node, which Cycles compiles after all others: nodegroup.py)
+        components = build.add("ShaderNodeSeparateColor", f"{tag}Fallback Anchor {m} XYZ", {0: anchor.outputs["Color"]}, mode="RGB").outputs
+        value = back_beta
+        for axis in range(3):
+            value = build.math("MULTIPLY_ADD", shared.normal_xyz[axis], components[axis], value, label=f"{tag}Anchor {m} Ahead {'XYZ'[axis]}")
+        ahead.append(value)
+    sides = []
+    for g, group in enumerate(groups):
+        rows = ahead[3 * g : 3 * g + group.rows]
+        d = build.combine(*(rows + [0.0] * (3 - len(rows))), f"{group.name} Anchors Ahead")
+        rho = build.map_range(d, (-ramp,) * 3, (ramp,) * 3, (-1.0,) * 3, (1.0,) * 3, f"{group.name} Anchors Side", True)
+        sides.append(build.vector_math("MULTIPLY_ADD", group.aligned, (-lookup.PARALLEL_LEFT_OUT,) * 3, rho, label=f"{group.name} Fallback Side"))
+    return sides
+
+
+def _fallback_tests(build: NodeBuilder, label: str, sides: list, tests: list, ahead_c, count: int, tol: float):
+    """lookup._fallback_tests for one corner c: f = prod_j (1 - (1 - T_j) clamp(1 + rho_j n . (c - x)
+    / TOL h, 0, 1)), T_j the corner's plane tests (`tests`, per group: 1 - a_j (1 - clamp(sgn(s_j(x))
+    s_j(c) / TOL h, 0, 1))), rho_j from _fallback_ranges (`sides`), ahead_c = n . (c - x): per group
+    a Map Range of rho_j n . (c - x) from [-TOL h, 0] to [1, T_j]. An unused plane's T is 1; tol =
+    TOLERANCE h."""
+    factors = [build.map_range(build.scale(rho, ahead_c, f"{label} Planes {g} Fallback Probe Side"), (-tol,) * 3, (0.0,) * 3, (1.0,) * 3, test,
+                               f"{label} Planes {g} Fallback Tests", True) for g, (rho, test) in enumerate(zip(sides, tests))]
+    return _product(build, factors, min(3, count), f"{label} Fallback")
+
+
 def _visibility_factors(build: NodeBuilder, tag: str, source: GroupLevel, shared: Shared, textures: dict, offset, offset_xyz) -> tuple:
     """Per corner (_corners), the visibility of its probe over FALLBACK: v'_i / FALLBACK (lookup.py;
     the scale makes the weights' sum comparable with the traced probes' weight directly,
@@ -442,8 +488,9 @@ def _visibility_factors(build: NodeBuilder, tag: str, source: GroupLevel, shared
     floats, its ramp's to range [0, 1 / FALLBACK]. With pieces, the planes' product is blended
     with the pieces' traced visibility (_piece_visibility) before the back-face factor.
 
-    Returns (v'_i / FALLBACK by corner, b_i / FALLBACK by corner, o: the share of x on pieces, None
-    for a level without them): lookup.py's fallback blends in b_i where x is on no piece."""
+    Returns (v'_i / FALLBACK by corner, b_i f_i / FALLBACK by corner (f_i = 1 without pieces), o:
+    the share of x on pieces, None for a level without them): lookup.py's fallback blends in b_i
+    f_i where x is on no piece."""
     grid = source.grid
     h = grid.cell_size
     tol = lookup.TOLERANCE * h
@@ -475,6 +522,7 @@ def _visibility_factors(build: NodeBuilder, tag: str, source: GroupLevel, shared
         if q000[axis] != 0.0:
             back = build.math("MULTIPLY_ADD", (x, y, z)[axis], q000[axis], back, label=f"{tag}Back Face Corner 000 {'XYZ'[axis]}")
     starts = {(0, 0, 0): (back, [_linear_at(build, group, [(q,) * 3 for q in q000], f"{group.name} Corner 000") for group in groups])}
+    fallback = _fallback_ranges(build, tag, shared, textures, groups, back_beta, tol) if pieces is not None else None
 
     # Corner by corner (the nodes of one corner together, so that few values are alive at a time):
     # V from the corner with its first set axis cleared, each group's ramps, their product.
@@ -494,6 +542,9 @@ def _visibility_factors(build: NodeBuilder, tag: str, source: GroupLevel, shared
             tests = [build.map_range(side, (0.0, 0.0, 0.0), from_max, one_minus_a, (1.0,) * 3, f"{group.name} Corner {label} Tests", True)
                      for group, side, (one_minus_a, from_max) in zip(groups, sides, ramps)]
             planes = _product(build, tests, min(3, source.planes), name)
+            if fallback is not None:  # b_i f_i (lookup.py)
+                tested = _fallback_tests(build, name, fallback, tests, back_value, source.planes, tol)
+                backs[corner] = build.math("MULTIPLY", value, tested, label=f"{name} Back Face Fallback")
             if pieces is not None:
                 share, traced = pieces
                 c = corner[0] + 2 * corner[1] + 4 * corner[2]

@@ -171,7 +171,9 @@ def irradiance_gpu(gpu, volume_buffer, grid: Grid, points, normals) -> np.ndarra
 # thickness, visibility.py, facing along its normal, and on the same
 # side of every other plane k as the piece's anchor: q_j = prod_k (1 - a'_k g_jk (1 - clamp(sgn(s_k(x))
 # s_k(anchor_j) / TOLERANCE, 0, 1))), a'_k = clamp(|s_k(x)| / (ANCHOR_RAMP TOLERANCE), 0, 1), g_jk =
-# clamp(2 |s_k(anchor_j)| / TOLERANCE - 1, 0, 1). A point on a ceiling where it meets a wall lies near
+# l_jk clamp(2 |s_k(anchor_j)| / TOLERANCE - 1, 0, 1) + (1 - l_jk) clamp(|s_k(anchor_j)| / (ANCHOR_RAMP
+# TOLERANCE), 0, 1), l_jk = clamp((|n_j . n_k| - 0.7) / 0.2, 0, 1) (plane k parallel to piece j's).
+# A point on a ceiling where it meets a wall lies near
 # the wall's plane too, a point on a cabinet 2 cm from a wall near the wall's, and a floor inside a
 # room is coplanar with the ground outside it, but the wall's piece, or the ground's, sees the
 # wall's other side. g_jk leaves out the planes the anchor lies on, the piece's own above all (and
@@ -191,7 +193,12 @@ def irradiance_gpu(gpu, volume_buffer, grid: Grid, points, normals) -> np.ndarra
 # (0.09 W/m^2 on the floor, exact 0); and it is 1 from one tolerance on: with a ramp out to 2, a
 # point on a room's ceiling 2 mm from a slab wall counted 81% as on the ceiling's piece over the
 # wall, 1.2 tolerances past the wall's inner face, whose merged outer layer sees the sunlit
-# outside (0.15 W/m^2 in a sealed room, exact 0; /tmp leak hunt of 2026-12-24, seed 150). The ramp a'_k is ANCHOR_RAMP tolerances wide: light does
+# outside (0.15 W/m^2 in a sealed room, exact 0; /tmp leak hunt of 2026-12-24, seed 150). Those
+# ramps are for planes parallel to the piece's; for a plane that crosses it g_jk is sharp, as a_k
+# is: a piece may be a strip beside a wall (the ground outside a turned room, whose anchor lay 0.6
+# tolerances from the wall), and with the parallel ramp a point on the floor inside counted 36% as
+# on it and read the sunlit probe it sees (0.32 W/m^2, exact 0; `python -m tools.accuracy.leaks
+# --rotated`, seed 91). The ramp a'_k is ANCHOR_RAMP tolerances wide: light does
 # change sides there, and at 0.1 a point on a floor 5 mm from a single-plane wall counted 22% as on
 # the sunlit ground's piece outside it at 1.3 m cells (0.17 W/m^2, exact 0).
 # o = min(1, sum_j o_j),
@@ -199,7 +206,7 @@ def irradiance_gpu(gpu, volume_buffer, grid: Grid, points, normals) -> np.ndarra
 # Only visible probes count (a hidden probe adds nothing, not even a little: through a wall a
 # little is a leak). With V = sum_i w_i m_i v'_i (the visible weight), W = sum_i w_i m_i (the
 # traced probes') and alpha = min(1, V / (FALLBACK W)):
-#   E(x, n) = (alpha + kappa) sum_i u_i E_i(n) / sum_i u_i,  u_i = w_i m_i (v'_i + kappa b_i),
+#   E(x, n) = (alpha + kappa) sum_i u_i E_i(n) / sum_i u_i,  u_i = w_i m_i (v'_i + kappa b_i f_i),
 #   kappa = (1 - alpha) (1 - o).
 # Where the visible probes hold at least FALLBACK of the traced weight (alpha = 1) only they count.
 # Where they hold less, two cases differ by what says the probes are hidden:
@@ -210,16 +217,49 @@ def irradiance_gpu(gpu, volume_buffer, grid: Grid, points, normals) -> np.ndarra
 # - x on no piece (o = 0): only the plane tests, which stand for whole planes and so also drop the
 #   probes past every convex edge. On a detail narrower than a cell with more faces than a dual
 #   cell keeps pieces (a column's shaft, a baluster, a plinth beside a slab) they drop all 8; such
-#   a point is in the open, so it reads the probes in front of its own surface (b_i alone), blended
-#   in as the visible weight falls (kappa -> 1). Measured on the atrium at Final (one bounce, 2.3%
-#   of its pixels read 0 where Cycles has 0.5-21x the mean indirect light): relative RMSE 39.0% ->
-#   29.6%, bias -7.7% -> -0.4%; no other sample scene changed by 0.05%.
+#   a point is in the open, so it reads the probes in front of its own surface (b_i), blended in as
+#   the visible weight falls (kappa -> 1). Measured on the atrium at Final (one bounce, 2.3% of its
+#   pixels read 0 where Cycles has 0.5-21x the mean indirect light): relative RMSE 39.0% -> 29.6%,
+#   bias -7.7% -> -0.4%; no other sample scene changed by 0.05%. But a point on a surface whose
+#   piece the dual cell did not keep may also lie in a corner of a room, and there the probes in
+#   front of it include those through a wall. So the fallback keeps the test of each plane j that
+#   crosses x's surface, for the probes on the side of that surface where j's piece is:
+#   f_i = prod_j (1 - a_j (1 - clamp(sgn(s_j(x)) s_j(c_i) / TOLERANCE, 0, 1)) e_ij),
+#   e_ij = clamp(1 + rho_j n . (c_i - x) / TOLERANCE, 0, 1), rho_j = clamp(d_j / (ANCHOR_RAMP
+#   TOLERANCE), -1, 1) - PARALLEL_LEFT_OUT l_j: the sign of d_j = n . (anchor_j - x) (0 for an
+#   anchor on x's plane, which so keeps the test), less a large number for a plane parallel to x's
+#   surface. A column's other faces lie behind the face x is on, so they pass the probes in front
+#   of it (past their edges); a wall standing on the floor x is on rises in front of it and stops
+#   the probes beyond it. A plane parallel to x's surface (l_j = 1: a ceiling over a floor) is left
+#   out, as before, for the probes more than 1/PARALLEL_LEFT_OUT of a tolerance in front of x (only
+#   those count, b_i): whether its piece reaches over x is what x's plane cannot tell. Measured
+#   (`python -m tools.accuracy.leaks`): turned rooms (`--rotated --seeds 0:100`) 24 of 100 leaked,
+#   now 1 (seed 23: a probe 0.2 mm from a wall); axis-aligned ones (0:300) and the add-on's
+#   defaults (--planned, 0:40) stay at 0; the one speck in the sealed_room sample scene (0.23 W/m^2
+#   on the floor behind a cabinet) went to 0; atrium at Final 26.8% -> 27.3% (with the parallel
+#   planes' tests too: 29.6%), plane_room 9.8% -> 9.5%, the other sample scenes unchanged (/tmp
+#   script of 2026-12-24). Tried and left: testing where the segment x -> c_i crosses plane j
+#   against every other plane of the dual cell (K^2 per probe, as the pieces' side tests do for x):
+#   4 of the 100 turned rooms leaked (where a wall's kept piece was the part inside another wall),
+#   and its node group outgrew EEVEE's uniform block at 2 levels; n . (y - x) at that crossing y
+#   instead of at the probe: the same numbers. The node group computes rho_j once per plane and two
+#   nodes per corner and plane group: more ran Cycles' SVM stack out at 2 levels (nodelookup.py).
 # TOLERANCE is in cells: planes stand for curved surfaces to within it (a radius of 5 cells bends
 # away from its tangent plane by 0.01 cell across half a cell), and float32 positions hold it.
 TOLERANCE = 0.05
 FALLBACK = 1e-2
 ON_PIECE_ALIGNMENT = 0.7  # |n . n_j| from which a point starts to count as on piece j (full at 0.9)
+PARALLEL_LEFT_OUT = 100.0  # the fallback leaves out a plane parallel to x's surface for probes 0.01 tolerances in front of x
 ANCHOR_RAMP = 0.01  # x's distance to a plane (in TOLERANCEs) from which its side decides which piece x is on
+
+
+def _fallback_tests(side_c, a, sign_x, along, ahead_c, anchor_ahead, tolerance) -> np.ndarray:
+    """f_i (N,) of one corner probe c (the comment above): prod_j (1 - a_j (1 - clamp(sgn(s_j(x))
+    s_j(c) / TOLERANCE, 0, 1)) clamp(1 + rho_j n . (c - x) / TOLERANCE, 0, 1)); side_c, a and along
+    (K, N) are s_j(c), a_j and l_j, ahead_c (N,) n . (c - x), anchor_ahead (K, N) d_j."""
+    rho = np.clip(anchor_ahead / (ANCHOR_RAMP * tolerance), -1.0, 1.0) - PARALLEL_LEFT_OUT * along
+    beyond = 1.0 - np.clip(sign_x * side_c / tolerance, 0.0, 1.0)
+    return np.prod(1.0 - a * beyond * np.clip(1.0 + rho * ahead_c[None] / tolerance, 0.0, 1.0), axis=0)
 
 
 def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes: np.ndarray, grid: Grid, points, normals,
@@ -272,8 +312,13 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
         on = used * np.clip(2.0 - 2.0 * off_piece / tolerance, 0.0, 1.0) * along
         if anchor is not None:
             side_anchor = np.einsum("kjn,mjn->mkn", plane[:, :3], anchor[:, :3]) + plane[None, :, 3]  # (piece m, plane k, N)
+            anchor_ahead = np.einsum("kjn,nj->kn", anchor[:, :3], n) - np.einsum("nj,nj->n", p - centre, n)[None]  # n . (anchor_j - x)
             same_side = np.clip(sign_x[None] * side_anchor / tolerance, 0.0, 1.0)
-            apart = np.clip(2.0 * np.abs(side_anchor) / tolerance - 1.0, 0.0, 1.0)  # g_jk
+            # g_jk: for a plane k parallel to piece j's (l_jk = 1) a ramp from half a tolerance to one,
+            # for one that crosses it (l_jk = 0) sharp, as a_k is
+            parallel = np.clip((np.abs(np.einsum("mjn,kjn->mkn", plane[:, :3], plane[:, :3])) - ON_PIECE_ALIGNMENT) / 0.2, 0.0, 1.0)
+            apart = parallel * np.clip(2.0 * np.abs(side_anchor) / tolerance - 1.0, 0.0, 1.0) + \
+                (1.0 - parallel) * np.clip(np.abs(side_anchor) / (ANCHOR_RAMP * tolerance), 0.0, 1.0)
             on = on * np.prod(1.0 - sharp[None] * apart * (1.0 - same_side), axis=1)
         on_total = on.sum(axis=0)
         on_share = np.minimum(on_total, 1.0)
@@ -298,11 +343,14 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
         v = np.clip(np.einsum("ij,ij->i", c - p, n) / tolerance, 0.0, 1.0)  # b_i
         side_c = np.einsum("kjn,nj->kn", plane[:, :3], c - centre) + plane[:, 3]
         tests = np.prod(1.0 - a * (1.0 - np.clip(sign_x * side_c / tolerance, 0.0, 1.0)), axis=0)
+        fallback_v = v  # b_i f_i
         if plane_visibility is not None:
+            if anchor is not None:
+                fallback_v = v * _fallback_tests(side_c, a, sign_x, along, np.einsum("ij,ij->i", c - p, n), anchor_ahead, tolerance)
             tests = on_share * piece[corner] + (1.0 - on_share) * tests
         if corner_visibility is not None:
             tests = np.asarray(corner_visibility, dtype=np.float64)[:, corner]
-        corners.append((w * mask_here, v, v * tests, flat))
+        corners.append((w * mask_here, fallback_v, v * tests, flat))
     visible = sum(wm * seen for wm, _, seen, _ in corners)
     traced = sum(wm for wm, _, _, _ in corners)
     alpha = np.minimum(np.divide(visible, FALLBACK * traced, out=np.zeros_like(visible), where=traced > 0.0), 1.0)

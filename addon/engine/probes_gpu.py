@@ -187,6 +187,7 @@ class _LevelBuffers:
         _set(prog, "lookup_alignment", float(lookup.ON_PIECE_ALIGNMENT))
         _set(prog, "lookup_anchor_offset", int(self.anchor_offset))
         _set(prog, "lookup_anchor_ramp", float(lookup.ANCHOR_RAMP))
+        _set(prog, "lookup_parallel_left_out", float(lookup.PARALLEL_LEFT_OUT))
         self.radiance.bind_to_storage_buffer(6)
         if self.surfaces is not None:
             self.surfaces.bind_to_storage_buffer(7)

@@ -78,11 +78,11 @@ def visibility_triangles() -> np.ndarray:
         triangles += _quad_triangles([(x, y, _plane_height(plane, x, y)) for x, y in ((x0, y0), (x1, y0), (x1, y1), (x0, y1))])
     triangles += _quad_triangles([(-0.83, -1.2, -0.4), (-0.83, 1.2, -0.4), (-0.83, 1.2, 1.6), (-0.83, -1.2, 1.6)])
     triangles += _quad_triangles([(-0.05, -1.2, -0.4), (0.45, 1.2, -0.4), (0.45, 1.2, 1.6), (-0.05, -1.2, 1.6)])
-    # Two walls 0.8 cells apart across the first plane, between two probe rows (y = 0.325 and
+    # Two walls 0.8 cells apart standing on the first plane, between two probe rows (y = 0.325 and
     # 0.575): on the strip between them the planes drop every probe, and a point on no piece
-    # falls back to the probes in front of it (lookup.py).
+    # falls back to the probes in front of it that the walls do not stop (lookup.py's f_i).
     for y in (0.35, 0.55):
-        triangles += _quad_triangles([(-1.3, y, -0.4), (-0.4, y, -0.4), (-0.4, y, 1.6), (-1.3, y, 1.6)])
+        triangles += _quad_triangles([(-1.3, y, 0.35), (-0.4, y, 0.35), (-0.4, y, 1.6), (-1.3, y, 1.6)])
     # A layer 2 cm under half of the tilted plane (a floor laid over the ground): their pieces
     # have a half thickness, and the points on the plane lie off the pieces' planes by 0.04 cells.
     tilted = PLANES[1]
