@@ -35,11 +35,11 @@ def floor_and_wall() -> tuple[SceneData, Grid]:
 
 
 def probes_under_the_floor() -> tuple[SceneData, Grid]:
-    """The floor and wall on a grid whose lowest probes lie 1e-4 cells under the floor: the rays
-    that meet it that close are traced again from past it (probes.ON_SURFACE)."""
+    """The floor and wall on a grid whose lowest probes lie 1e-5 cells under the floor: the rays
+    that meet it that close are traced again from past it (probes.on_surface_distance)."""
     scene, _ = floor_and_wall()
     h = 0.42
-    return scene, Grid((-0.1, -0.1, -0.5 * h - 1e-4 * h), h, (10, 10, 7))
+    return scene, Grid((-0.1, -0.1, -0.5 * h - 1e-5 * h), h, (10, 10, 7))
 
 
 def box_with_a_hole() -> tuple[SceneData, Grid]:
@@ -93,7 +93,7 @@ def cpu_rays(scene: SceneData, grid: Grid, mask: np.ndarray, rays: int, previous
     origins = np.repeat(centres.astype(np.float32), rays, axis=0)
     directions = probes.direction_sets(rays)[probes.set_of(cells)].reshape(-1, 3)
     towards, irradiance = probes.sun_terms(scene)
-    on_surface = probes.ON_SURFACE * h
+    on_surface = probes.on_surface_distance(h, scale)
     with CpuRayTracer(scene.triangles) as tracer:
         radiance, _, _ = probes.hit_radiance(tracer, origins, directions, towards, irradiance, scene.albedo, scale,
                                              on_surface, previous)

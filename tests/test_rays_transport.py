@@ -318,9 +318,10 @@ def test_a_sealed_room_stays_dark_out_to_its_corners(seed):
 
 
 # Sealed rooms turned about the vertical (`leaks --rotated`) that leaked before the fallback's
-# plane tests (lookup.py's f_i) and the sharp g_jk for planes crossing a piece's (67 and 91): single
-# planes and 5 and 15 cm slabs, 12-254% of the outer wall's light inside before.
-TURNED_LEAKED_BEFORE = [0, 5, 18, 19, 29, 51, 67, 91]
+# plane tests (lookup.py's f_i), the sharp g_jk for planes crossing a piece's (67 and 91) and
+# probes.ON_SURFACE at 1e-4 cells (23: a probe 0.1 mm inside a wall saw through it): single planes
+# and 5 and 15 cm slabs, 3.6-254% of the outer wall's light inside before.
+TURNED_LEAKED_BEFORE = [0, 5, 18, 19, 23, 29, 51, 67, 91]
 
 
 @pytest.mark.parametrize("seed", TURNED_LEAKED_BEFORE)

@@ -76,7 +76,7 @@ def test_a_bounce_from_the_lattice_matches_the_per_ray_lookup():
         directions = sets[s].reshape(-1, 3)
         origins = np.repeat(centres.astype(np.float32), 64, axis=0)
         radiance, _, _ = probes.hit_radiance(tracer, origins, directions, towards, sun, scene.albedo, scale,
-                                             probes.ON_SURFACE * grid.cell_size, level)
+                                             probes.on_surface_distance(grid.cell_size, scale), level)
     per_ray = (radiance.reshape(len(cells), 64, 3).mean(axis=1) * (4.0 * np.pi * sh.Y00)).T
     total_lattice, total_rays = lattice.sum(), per_ray.sum()
     assert total_lattice == pytest.approx(total_rays, rel=0.01)  # measured -0.3%

@@ -234,7 +234,8 @@ def irradiance_gpu(gpu, volume_buffer, grid: Grid, points, normals) -> np.ndarra
 #   out, as before, for the probes more than 1/PARALLEL_LEFT_OUT of a tolerance in front of x (only
 #   those count, b_i): whether its piece reaches over x is what x's plane cannot tell. Measured
 #   (`python -m tools.accuracy.leaks`): turned rooms (`--rotated --seeds 0:100`) 24 of 100 leaked,
-#   now 1 (seed 23: a probe 0.2 mm from a wall); axis-aligned ones (0:300) and the add-on's
+#   now 1 (seed 23, a probe 0.1 mm inside a wall that saw through it: probes.ON_SURFACE mends it,
+#   and then none leaks); axis-aligned ones (0:300) and the add-on's
 #   defaults (--planned, 0:40) stay at 0; the one speck in the sealed_room sample scene (0.23 W/m^2
 #   on the floor behind a cabinet) went to 0; atrium at Final 26.8% -> 27.3% (with the parallel
 #   planes' tests too: 29.6%), plane_room 9.8% -> 9.5%, the other sample scenes unchanged (/tmp

@@ -25,11 +25,16 @@ rotated by one of DIRECTION_SETS fixed random rotations chosen per probe from it
 that neighbouring probes do not share one pattern (shared patterns alias into stripes); the seeds
 are fixed, so a bake is deterministic and both backends trace the same rays.
 
-Probes lying on a surface (within ON_SURFACE of a cell) would see through it in half their
-directions; a ray that meets a surface closer than that is traced again from just past it, in the
-same direction: the probe then sees the side it lies on... and the one behind. The planner keeps
-axis-aligned surfaces away from probe centres (planner.aligned_grid) so this is rare; the lookup's
-back-face weight (lookup.py) drops such a probe for receivers on that surface.
+Probes lying on a surface (within on_surface_distance: float32 rounding of the scene's
+coordinates, or ON_SURFACE of a cell) would see through it in half their directions; a ray that
+meets a surface closer than that is traced again from just past it, in the same direction: the
+probe then sees the side it lies on... and the one behind. The planner keeps axis-aligned surfaces
+away from probe centres (planner.aligned_grid) so this is rare; the lookup's back-face weight
+(lookup.py) drops such a probe for receivers on that surface. A probe merely near a surface is not
+on it: with ON_SURFACE at 1e-3 cells a probe 0.1 mm inside a turned single-plane wall (5e-4 cells)
+saw the sunlit ground through it, and the ceiling beside read 3.6% of the outer wall's light in a
+sealed room (`python -m tools.accuracy.leaks --rotated`, seed 23); at 1e-4 it reads 0, and no
+sample scene's error moved by 0.05 points.
 """
 
 from __future__ import annotations
@@ -54,7 +59,14 @@ DEFAULT_RAYS = 256
 DIRECTION_SETS = 16
 CHUNK_RAYS = 1 << 16  # primary rays per chunk: a chunk's arrays stay in the tens of MB
 DIRECTION_SEED = 20261217
-ON_SURFACE = 1e-3  # cells
+ON_SURFACE = 1e-4  # cells
+
+
+def on_surface_distance(cell_size: float, scale: float) -> float:
+    """How close to a probe a ray's first hit counts as the probe lying on that surface (module
+    docstring): ON_SURFACE cells, and at least 2^-20 of the scene's largest coordinate `scale` (8
+    float32 ulps there: a probe that close to a surface may lie on it as float32 positions go)."""
+    return float(np.float32(max(ON_SURFACE * cell_size, scale * 2.0**-20)))
 
 
 def fibonacci_directions(count: int) -> np.ndarray:
@@ -162,8 +174,8 @@ def gather_probes_cpu(scene: SceneData, grid: Grid, cells: np.ndarray, rays: int
             s = probe_set[index]
             directions = sets[s].reshape(-1, 3)
             origins = np.repeat(centres[index].astype(np.float32), rays, axis=0)
-            radiance, shadow, retraced = hit_radiance(tracer, origins, directions, towards, sun_irradiance, albedo, scale, ON_SURFACE * h,
-                                                      previous)
+            radiance, shadow, retraced = hit_radiance(tracer, origins, directions, towards, sun_irradiance, albedo, scale,
+                                                      on_surface_distance(h, scale), previous)
             radiance = radiance.reshape(len(index), rays, 3)
             # (P, 3, R) x (P, R, 9): each probe's samples against its set's weighted basis.
             out[index] = np.matmul(radiance.transpose(0, 2, 1), basis[s])

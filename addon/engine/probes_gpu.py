@@ -40,7 +40,7 @@ import numpy as np
 from . import bvh as bvh_module
 from . import lookup, sh, surface_light
 from .grid import Grid
-from .probes import DEFAULT_RAYS, DIRECTION_SETS, ON_SURFACE, GatherResult, direction_sets, set_of, sun_terms
+from .probes import DEFAULT_RAYS, DIRECTION_SETS, GatherResult, direction_sets, on_surface_distance, set_of, sun_terms
 from .scene import SceneData
 from .surface_light import SurfaceLight
 
@@ -370,7 +370,7 @@ def gather_gpu(gpu, scene: SceneData, grid: Grid, probe_mask: np.ndarray, rays: 
         _set(prog, "rays", rays)
         _set(prog, "sun_count", len(suns))
         _set(prog, "scale", scale)
-        _set(prog, "on_surface", float(np.float32(ON_SURFACE * h)))
+        _set(prog, "on_surface", on_surface_distance(h, scale))
 
         done = 0
         slice_probes = max(1, FIRST_SLICE_RAYS // rays)
