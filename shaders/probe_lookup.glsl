@@ -143,16 +143,13 @@ vec3 lookup_visible(lvec3 p, lvec3 n) {
     for (int k = 0; k < LOOKUP_PLANES; ++k) {
 #ifdef LOOKUP_ANCHORS
         // On piece k only on the side of every other plane that the piece's anchor lies on; a plane
-        // the anchor lies on (the piece's own) tells nothing (g_jk in lookup.py: a ramp for a plane
-        // parallel to the piece's, sharp for one that crosses it).
+        // the anchor lies on (the piece's own) tells nothing (g_jk in lookup.py).
         lvec3 anchor;
         for (int j = 0; j < 3; ++j) anchor[j] = lreal(uintBitsToFloat(lookup_surfaces[lookup_anchor_offset + (k * 4 + j) * duals + dual]));
         anchor_ahead[k] = dot(n, anchor - (p - centre));
         for (int m = 0; m < LOOKUP_PLANES; ++m) {
             lreal side_anchor = dot(plane[m].xyz, anchor) + plane[m].w;
-            lreal parallel = clamp((abs(dot(plane[k].xyz, plane[m].xyz)) - lookup_alignment) / 0.2, 0.0, 1.0);
-            lreal apart = parallel * clamp(2.0 * abs(side_anchor) / tolerance - 1.0, 0.0, 1.0)
-                          + (1.0 - parallel) * clamp(abs(side_anchor) / (lookup_anchor_ramp * tolerance), 0.0, 1.0);
+            lreal apart = clamp(2.0 * abs(side_anchor) / tolerance - 1.0, 0.0, 1.0);
             on[k] *= 1.0 - sharp[m] * apart * (1.0 - clamp(side_sign[m] * side_anchor / tolerance, 0.0, 1.0));
         }
 #endif

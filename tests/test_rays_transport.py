@@ -318,7 +318,8 @@ def test_a_sealed_room_stays_dark_out_to_its_corners(seed):
 
 
 # Sealed rooms turned about the vertical (`leaks --rotated`) that leaked before the fallback's
-# plane tests (lookup.py's f_i), the sharp g_jk for planes crossing a piece's (67 and 91) and
+# plane tests (lookup.py's f_i), anchors cleared of the planes crossing their piece's
+# (visibility._clear_of_crossing_planes: 67 and 91) and
 # probes.ON_SURFACE at 1e-4 cells (23: a probe 0.1 mm inside a wall saw through it): single planes
 # and 5 and 15 cm slabs, 3.6-254% of the outer wall's light inside before.
 TURNED_LEAKED_BEFORE = [0, 5, 18, 19, 23, 29, 51, 67, 91]

@@ -387,32 +387,20 @@ def _piece_visibility(build: NodeBuilder, tag: str, shared: Shared, count: int, 
         near = build.map_range(off_piece, (0.5 * tol,) * 3, (tol,) * 3, (1.0,) * 3, (0.0,) * 3, f"{group.name} Near", True)
         on_x.append(build.separate(build.vector_math("MULTIPLY", near, group.aligned, label=f"{group.name} On Plane"), f"{group.name} On")[:3])
     weights = []
-    ramp = lookup.ANCHOR_RAMP * tol
     for m in range(count):
         name = f"{tag}Piece {m}"
         anchor = build.add("ShaderNodeSeparateColor", f"{name} Anchor XYZ", {0: textures["anchors"][m].outputs["Color"]}, mode="RGB").outputs
         anchor_xyz = [build.combine(anchor[a], anchor[a], anchor[a], f"{name} Anchor {'XYZ'[a]} Splat") for a in range(3)]
-        normal = build.add("ShaderNodeSeparateColor", f"{name} Normal XYZ", {0: textures["planes"][m].outputs["Color"]}, mode="RGB").outputs
-        normal_xyz = [build.combine(normal[a], normal[a], normal[a], f"{name} Normal {'XYZ'[a]} Splat") for a in range(3)]
         # x on the same side of every plane k as the piece's anchor: 1 - a'_k g_k (1 - clamp(sgn(s_k(x))
         # s_k(anchor) / TOL h, 0, 1)), a Map Range of s_k(anchor) from [0, sgn TOL h] to [1 - a'_k g_k, 1],
-        # with g_k = l_k clamp(2 |s_k(anchor)| / TOL h - 1, 0, 1) + (1 - l_k) clamp(|s_k(anchor)| /
-        # (ANCHOR_RAMP TOL h), 0, 1), l_k = clamp((|n_m . n_k| - 0.7) / 0.2, 0, 1): a plane the anchor
-        # lies on (the piece's own) tells nothing, one crossing the piece's tells from a little off
-        # it (lookup.py)
+        # with g_k = clamp(2 |s_k(anchor)| / TOL h - 1, 0, 1): a plane the anchor lies on (the piece's
+        # own) tells nothing (lookup.py)
         tests = []
         for g, group in enumerate(groups):
             label = f"{name} {group.name}"
             side_anchor = _linear_at(build, group, anchor_xyz, f"{label} Anchor Side")
-            distance = build.vector_math("ABSOLUTE", side_anchor, label=f"{label} Anchor Distance")
-            parallel_ramp = build.map_range(distance, (0.5 * tol,) * 3, (tol,) * 3, (0.0,) * 3, (1.0,) * 3, f"{label} Anchor Apart Parallel", True)
-            sharp_ramp = build.map_range(distance, (0.0,) * 3, (ramp,) * 3, (0.0,) * 3, (1.0,) * 3, f"{label} Anchor Apart Sharp", True)
-            facing = build.vector_math("ABSOLUTE", _linear_at(build, group, normal_xyz, f"{label} Normals", beta=(0.0, 0.0, 0.0)),
-                                       label=f"{label} Normals Facing")
-            parallel = build.map_range(facing, (lookup.ON_PIECE_ALIGNMENT,) * 3, (lookup.ON_PIECE_ALIGNMENT + 0.2,) * 3, (0.0,) * 3,
-                                       (1.0,) * 3, f"{label} Parallel", True)
-            difference = build.vector_math("SUBTRACT", parallel_ramp, sharp_ramp, label=f"{label} Anchor Apart Difference")
-            apart = build.vector_math("MULTIPLY_ADD", parallel, difference, sharp_ramp, label=f"{label} Anchor Apart")
+            apart = build.map_range(build.vector_math("ABSOLUTE", side_anchor, label=f"{label} Anchor Distance"), (0.5 * tol,) * 3,
+                                    (tol,) * 3, (0.0,) * 3, (1.0,) * 3, f"{label} Anchor Apart", True)
             floor = build.map_range(apart, (0.0,) * 3, (1.0,) * 3, (1.0,) * 3, group.not_sharp, f"{label} Test Floor", True)
             tests.append(build.map_range(side_anchor, (0.0,) * 3, group.signed, floor, (1.0,) * 3, f"{label} Same Side", True))
         same_side = _product(build, tests, min(3, count), f"{name} Same Side")

@@ -171,9 +171,7 @@ def irradiance_gpu(gpu, volume_buffer, grid: Grid, points, normals) -> np.ndarra
 # thickness, visibility.py, facing along its normal, and on the same
 # side of every other plane k as the piece's anchor: q_j = prod_k (1 - a'_k g_jk (1 - clamp(sgn(s_k(x))
 # s_k(anchor_j) / TOLERANCE, 0, 1))), a'_k = clamp(|s_k(x)| / (ANCHOR_RAMP TOLERANCE), 0, 1), g_jk =
-# l_jk clamp(2 |s_k(anchor_j)| / TOLERANCE - 1, 0, 1) + (1 - l_jk) clamp(|s_k(anchor_j)| / (ANCHOR_RAMP
-# TOLERANCE), 0, 1), l_jk = clamp((|n_j . n_k| - 0.7) / 0.2, 0, 1) (plane k parallel to piece j's).
-# A point on a ceiling where it meets a wall lies near
+# clamp(2 |s_k(anchor_j)| / TOLERANCE - 1, 0, 1). A point on a ceiling where it meets a wall lies near
 # the wall's plane too, a point on a cabinet 2 cm from a wall near the wall's, and a floor inside a
 # room is coplanar with the ground outside it, but the wall's piece, or the ground's, sees the
 # wall's other side. g_jk leaves out the planes the anchor lies on, the piece's own above all (and
@@ -194,11 +192,9 @@ def irradiance_gpu(gpu, volume_buffer, grid: Grid, points, normals) -> np.ndarra
 # point on a room's ceiling 2 mm from a slab wall counted 81% as on the ceiling's piece over the
 # wall, 1.2 tolerances past the wall's inner face, whose merged outer layer sees the sunlit
 # outside (0.15 W/m^2 in a sealed room, exact 0; /tmp leak hunt of 2026-12-24, seed 150). Those
-# ramps are for planes parallel to the piece's; for a plane that crosses it g_jk is sharp, as a_k
-# is: a piece may be a strip beside a wall (the ground outside a turned room, whose anchor lay 0.6
-# tolerances from the wall), and with the parallel ramp a point on the floor inside counted 36% as
-# on it and read the sunlit probe it sees (0.32 W/m^2, exact 0; `python -m tools.accuracy.leaks
-# --rotated`, seed 91). The ramp a'_k is ANCHOR_RAMP tolerances wide: light does
+# ramps are for planes parallel to the piece's: the bake moves an anchor a tolerance clear of the
+# planes that cross its piece's (visibility._clear_of_crossing_planes: a strip of ground beside a
+# wall had its anchor 0.6 tolerances from the wall). The ramp a'_k is ANCHOR_RAMP tolerances wide: light does
 # change sides there, and at 0.1 a point on a floor 5 mm from a single-plane wall counted 22% as on
 # the sunlit ground's piece outside it at 1.3 m cells (0.17 W/m^2, exact 0).
 # o = min(1, sum_j o_j),
@@ -315,11 +311,7 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
             side_anchor = np.einsum("kjn,mjn->mkn", plane[:, :3], anchor[:, :3]) + plane[None, :, 3]  # (piece m, plane k, N)
             anchor_ahead = np.einsum("kjn,nj->kn", anchor[:, :3], n) - np.einsum("nj,nj->n", p - centre, n)[None]  # n . (anchor_j - x)
             same_side = np.clip(sign_x[None] * side_anchor / tolerance, 0.0, 1.0)
-            # g_jk: for a plane k parallel to piece j's (l_jk = 1) a ramp from half a tolerance to one,
-            # for one that crosses it (l_jk = 0) sharp, as a_k is
-            parallel = np.clip((np.abs(np.einsum("mjn,kjn->mkn", plane[:, :3], plane[:, :3])) - ON_PIECE_ALIGNMENT) / 0.2, 0.0, 1.0)
-            apart = parallel * np.clip(2.0 * np.abs(side_anchor) / tolerance - 1.0, 0.0, 1.0) + \
-                (1.0 - parallel) * np.clip(np.abs(side_anchor) / (ANCHOR_RAMP * tolerance), 0.0, 1.0)
+            apart = np.clip(2.0 * np.abs(side_anchor) / tolerance - 1.0, 0.0, 1.0)  # g_jk
             on = on * np.prod(1.0 - sharp[None] * apart * (1.0 - same_side), axis=1)
         on_total = on.sum(axis=0)
         on_share = np.minimum(on_total, 1.0)

@@ -40,6 +40,7 @@ import numpy as np
 
 from . import occlusion
 from .grid import Grid
+from .lookup import ANCHOR_RAMP, TOLERANCE  # anchors are cleared of crossing planes by a tolerance (_clear_of_crossing_planes)
 
 PIECES_PER_DUAL_CELL = 4
 ANCHOR_WIDTH = 4  # a piece's anchor (x, y, z) and its half thickness
@@ -201,12 +202,54 @@ class FirstPass:
         planes[cell, rank] = self.plane_of_cell[cell, pieces.plane[kept]]
         anchors[cell, rank, :3] = pieces.anchor[kept]
         anchors[cell, rank, 3] = pieces.half_thickness[kept]
+        _clear_of_crossing_planes(planes, anchors, TOLERANCE * grid.cell_size)
         visibility = None
         if traced is not None:
             visibility = np.ones((D, K, 8), dtype=np.float32)
             visibility[cell, rank] = traced[kept]
             visibility = columns(visibility)
         return SurfaceData(self.probe_mask, columns(planes), len(pieces.key) - len(kept), self.count, visibility, columns(anchors), region)
+
+
+def _clear_of_crossing_planes(planes: np.ndarray, anchors: np.ndarray, tolerance: float) -> None:
+    """Move each piece's anchor (anchors (D, K, 4), in place) within its plane (planes (D, K, 4)) to
+    a tolerance from every other plane of its dual cell that crosses its own (|n_j . n_k| < 0.9),
+    on the side it lies on, where it lies between ANCHOR_RAMP tolerances and one tolerance from it.
+    Why: the lookup reads a piece's side of plane k from its anchor with a ramp over a tolerance
+    (g_jk, lookup.py), right for a plane parallel to the piece's (an anchor is a mean of samples
+    and lies a little off its own plane); but a piece may be a strip of ground beside a wall, with
+    its anchor near the wall's plane, and then a floor point inside counted 36% as on that strip
+    and read the sunlit probe it sees (0.32 W/m^2 in a turned sealed room, exact 0: `python -m
+    tools.accuracy.leaks --rotated`, seed 91). Moved, its side of the wall is clear. An anchor that
+    cannot be cleared of all its crossing planes without changing a side (a strip narrower than two
+    tolerances between two walls) keeps its place."""
+    normal = planes[..., :3].astype(np.float64)  # (D, K, 3)
+    used = np.any(normal != 0.0, axis=2)
+    start = anchors[..., :3].astype(np.float64)
+
+    def sides(points):  # s_k(point_j): (D, j, k)
+        return np.einsum("dkc,djc->djk", normal, points) + planes[:, None, :, 3]
+
+    alignment = np.abs(np.einsum("djc,dkc->djk", normal, normal))
+    K = planes.shape[1]
+    crossing = used[:, :, None] & used[:, None, :] & (alignment < 0.9) & ~np.eye(K, dtype=bool)[None]
+    side = np.sign(sides(start))
+    crossing &= np.abs(sides(start)) >= ANCHOR_RAMP * tolerance
+    if not crossing.any():
+        return
+    moved = start.copy()
+    for _ in range(3):  # one plane at a time, a few rounds: a corner's two walls both push
+        for k in range(K):
+            short = crossing[:, :, k] & (side[:, :, k] * sides(moved)[:, :, k] < tolerance)  # (D, j)
+            if not short.any():
+                continue
+            n_k = normal[:, None, k, :]  # (D, 1, 3)
+            along = n_k - np.einsum("dc,djc->dj", normal[:, k], normal)[..., None] * normal  # n_k in plane j
+            length = np.linalg.norm(along, axis=2, keepdims=True)
+            step = (tolerance - side[:, :, k] * sides(moved)[:, :, k])[..., None] / np.maximum(length, 1e-12) ** 2
+            moved = np.where(short[..., None], moved + side[:, :, k, None] * step * along, moved)
+    clear = np.all(~crossing | (side * sides(moved) >= tolerance * (1.0 - 1e-6)), axis=2)
+    anchors[..., :3] = np.where(clear[..., None], moved, start).astype(np.float32)
 
 
 def first_pass(triangles: np.ndarray, grid: Grid, region: Optional[np.ndarray] = None,
