@@ -17,6 +17,7 @@ import numpy as np
 
 from . import sh
 from .grid import Grid
+from .visibility import ANCHOR_RAMP, TOLERANCE  # defined with the pieces, whose anchors the bake clears by them
 
 
 def _check_points(points, normals) -> tuple[np.ndarray, np.ndarray]:
@@ -241,13 +242,13 @@ def irradiance_gpu(gpu, volume_buffer, grid: Grid, points, normals) -> np.ndarra
 #   and its node group outgrew EEVEE's uniform block at 2 levels; n . (y - x) at that crossing y
 #   instead of at the probe: the same numbers. The node group computes rho_j once per plane and two
 #   nodes per corner and plane group: more ran Cycles' SVM stack out at 2 levels (nodelookup.py).
-# TOLERANCE is in cells: planes stand for curved surfaces to within it (a radius of 5 cells bends
-# away from its tangent plane by 0.01 cell across half a cell), and float32 positions hold it.
-TOLERANCE = 0.05
+# TOLERANCE (0.05) is in cells: planes stand for curved surfaces to within it (a radius of 5 cells
+# bends away from its tangent plane by 0.01 cell across half a cell), and float32 positions hold
+# it. It and ANCHOR_RAMP (0.01 tolerances) are defined in visibility.py, whose bake clears the
+# pieces' anchors of crossing planes by a tolerance.
 FALLBACK = 1e-2
 ON_PIECE_ALIGNMENT = 0.7  # |n . n_j| from which a point starts to count as on piece j (full at 0.9)
 PARALLEL_LEFT_OUT = 100.0  # the fallback leaves out a plane parallel to x's surface for probes 0.01 tolerances in front of x
-ANCHOR_RAMP = 0.01  # x's distance to a plane (in TOLERANCEs) from which its side decides which piece x is on
 
 
 def _fallback_tests(side_c, a, sign_x, along, ahead_c, anchor_ahead, tolerance) -> np.ndarray:

@@ -40,7 +40,6 @@ import numpy as np
 
 from . import occlusion
 from .grid import Grid
-from .lookup import ANCHOR_RAMP, TOLERANCE  # anchors are cleared of crossing planes by a tolerance (_clear_of_crossing_planes)
 
 PIECES_PER_DUAL_CELL = 4
 ANCHOR_WIDTH = 4  # a piece's anchor (x, y, z) and its half thickness
@@ -59,6 +58,11 @@ SIDE_MARGIN = 0.05
 # Samples per piece (on average, at random over it) whose rays to the 8 corner probes give
 # plane_visibility: a piece holds about 8 per square cell (sub-triangles of SAMPLE_EDGE cells).
 VISIBILITY_SAMPLES = 8
+# The lookup's tolerance and sharp ramp (lookup.py's comment block says why these values), in
+# cells: the bake clears anchors of the planes crossing their piece's by TOLERANCE
+# (_clear_of_crossing_planes), so they are defined here, with the pieces.
+TOLERANCE = 0.05
+ANCHOR_RAMP = 0.01  # x's distance to a plane (in TOLERANCEs) from which its side decides which piece x is on
 
 
 @dataclass
