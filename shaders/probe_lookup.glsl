@@ -179,24 +179,25 @@ vec3 lookup_visible(lvec3 p, lvec3 n) {
         lvec3 w3 = mix(1.0 - f, f, lvec3(pick));
         lreal wm = w3.x * w3.y * w3.z;
         lvec3 c = lookup_origin + (lvec3(ci) + 0.5) * h;
-        lreal v = clamp(dot(c - p, n) / tolerance, 0.0, 1.0);
+        lreal ahead_c = dot(c - p, n);  // n . (c - p)
+        lreal v = clamp(ahead_c / tolerance, 0.0, 1.0);
         lreal tests = 1.0;
         lreal fallback_tests = 1.0;  // f_i
 #if LOOKUP_PLANES > 0
-        lreal side_c[LOOKUP_PLANES];
+        lreal dropped[LOOKUP_PLANES];  // what plane k's test takes from the probe
         for (int k = 0; k < LOOKUP_PLANES; ++k) {
-            side_c[k] = dot(plane[k].xyz, c - centre) + plane[k].w;
-            tests *= 1.0 - across[k] * (1.0 - clamp(side_sign[k] * side_c[k] / tolerance, 0.0, 1.0));
+            lreal side_c = dot(plane[k].xyz, c - centre) + plane[k].w;
+            dropped[k] = across[k] * (1.0 - clamp(side_sign[k] * side_c / tolerance, 0.0, 1.0));
+            tests *= 1.0 - dropped[k];
         }
 #if defined(LOOKUP_PLANE_VISIBILITY) && defined(LOOKUP_ANCHORS)
         // The fallback keeps the test of a plane j crossing p's surface for a probe on the side of
         // that surface where j's anchor is (or within a tolerance of it), and leaves out a plane
         // parallel to it: f_i in lookup.py.
-        lreal ahead_c = dot(c - p, n);
         for (int j = 0; j < LOOKUP_PLANES; ++j) {
             lreal rho = clamp(anchor_ahead[j] / (lookup_anchor_ramp * tolerance), -1.0, 1.0) - lookup_parallel_left_out * along_p[j];
             lreal on_piece = clamp(1.0 + rho * ahead_c / tolerance, 0.0, 1.0);
-            fallback_tests *= 1.0 - across[j] * (1.0 - clamp(side_sign[j] * side_c[j] / tolerance, 0.0, 1.0)) * on_piece;
+            fallback_tests *= 1.0 - dropped[j] * on_piece;
         }
 #endif
 #ifdef LOOKUP_PLANE_VISIBILITY

@@ -251,13 +251,13 @@ ON_PIECE_ALIGNMENT = 0.7  # |n . n_j| from which a point starts to count as on p
 PARALLEL_LEFT_OUT = 100.0  # the fallback leaves out a plane parallel to x's surface for probes 0.01 tolerances in front of x
 
 
-def _fallback_tests(side_c, a, sign_x, along, ahead_c, anchor_ahead, tolerance) -> np.ndarray:
+def _fallback_tests(dropped, along, ahead_c, anchor_ahead, tolerance) -> np.ndarray:
     """f_i (N,) of one corner probe c (the comment above): prod_j (1 - a_j (1 - clamp(sgn(s_j(x))
-    s_j(c) / TOLERANCE, 0, 1)) clamp(1 + rho_j n . (c - x) / TOLERANCE, 0, 1)); side_c, a and along
-    (K, N) are s_j(c), a_j and l_j, ahead_c (N,) n . (c - x), anchor_ahead (K, N) d_j."""
+    s_j(c) / TOLERANCE, 0, 1)) clamp(1 + rho_j n . (c - x) / TOLERANCE, 0, 1)); dropped (K, N) is
+    a_j (1 - clamp(...)), what plane j's test takes from the probe, along (K, N) l_j, ahead_c (N,)
+    n . (c - x), anchor_ahead (K, N) d_j."""
     rho = np.clip(anchor_ahead / (ANCHOR_RAMP * tolerance), -1.0, 1.0) - PARALLEL_LEFT_OUT * along
-    beyond = 1.0 - np.clip(sign_x * side_c / tolerance, 0.0, 1.0)
-    return np.prod(1.0 - a * beyond * np.clip(1.0 + rho * ahead_c[None] / tolerance, 0.0, 1.0), axis=0)
+    return np.prod(1.0 - dropped * np.clip(1.0 + rho * ahead_c[None] / tolerance, 0.0, 1.0), axis=0)
 
 
 def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes: np.ndarray, grid: Grid, points, normals,
@@ -334,13 +334,15 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
             mask_here = flat_mask[flat] * stored_probe
         else:
             mask_here = flat_mask[flat]
-        v = np.clip(np.einsum("ij,ij->i", c - p, n) / tolerance, 0.0, 1.0)  # b_i
+        ahead_c = np.einsum("ij,ij->i", c - p, n)  # n . (c - x)
+        v = np.clip(ahead_c / tolerance, 0.0, 1.0)  # b_i
         side_c = np.einsum("kjn,nj->kn", plane[:, :3], c - centre) + plane[:, 3]
-        tests = np.prod(1.0 - a * (1.0 - np.clip(sign_x * side_c / tolerance, 0.0, 1.0)), axis=0)
+        dropped = a * (1.0 - np.clip(sign_x * side_c / tolerance, 0.0, 1.0))
+        tests = np.prod(1.0 - dropped, axis=0)
         fallback_v = v  # b_i f_i
         if plane_visibility is not None:
             if anchor is not None:
-                fallback_v = v * _fallback_tests(side_c, a, sign_x, along, np.einsum("ij,ij->i", c - p, n), anchor_ahead, tolerance)
+                fallback_v = v * _fallback_tests(dropped, along, ahead_c, anchor_ahead, tolerance)
             tests = on_share * piece[corner] + (1.0 - on_share) * tests
         if corner_visibility is not None:
             tests = np.asarray(corner_visibility, dtype=np.float64)[:, corner]

@@ -217,7 +217,7 @@ class FirstPass:
 
 def _clear_of_crossing_planes(planes: np.ndarray, anchors: np.ndarray, tolerance: float) -> None:
     """Move each piece's anchor (anchors (D, K, 4), in place) within its plane (planes (D, K, 4)) to
-    a tolerance from every other plane of its dual cell that crosses its own (|n_j . n_k| < 0.9),
+    a tolerance from every other plane of its dual cell that crosses its own (|n_j . n_k| < LAYER_ALIGNMENT),
     on the side it lies on, where it lies between ANCHOR_RAMP tolerances and one tolerance from it.
     Why: the lookup reads a piece's side of plane k from its anchor with a ramp over a tolerance
     (g_jk, lookup.py), right for a plane parallel to the piece's (an anchor is a mean of samples
@@ -236,21 +236,23 @@ def _clear_of_crossing_planes(planes: np.ndarray, anchors: np.ndarray, tolerance
 
     alignment = np.abs(np.einsum("djc,dkc->djk", normal, normal))
     K = planes.shape[1]
-    crossing = used[:, :, None] & used[:, None, :] & (alignment < 0.9) & ~np.eye(K, dtype=bool)[None]
-    side = np.sign(sides(start))
-    crossing &= np.abs(sides(start)) >= ANCHOR_RAMP * tolerance
+    initial = sides(start)
+    side = np.sign(initial)
+    crossing = used[:, :, None] & used[:, None, :] & (alignment < LAYER_ALIGNMENT) & ~np.eye(K, dtype=bool)[None]
+    crossing &= np.abs(initial) >= ANCHOR_RAMP * tolerance
     if not crossing.any():
         return
     moved = start.copy()
     for _ in range(3):  # one plane at a time, a few rounds: a corner's two walls both push
         for k in range(K):
-            short = crossing[:, :, k] & (side[:, :, k] * sides(moved)[:, :, k] < tolerance)  # (D, j)
+            clearance = side[:, :, k] * sides(moved)[:, :, k]  # (D, j)
+            short = crossing[:, :, k] & (clearance < tolerance)
             if not short.any():
                 continue
             n_k = normal[:, None, k, :]  # (D, 1, 3)
             along = n_k - np.einsum("dc,djc->dj", normal[:, k], normal)[..., None] * normal  # n_k in plane j
             length = np.linalg.norm(along, axis=2, keepdims=True)
-            step = (tolerance - side[:, :, k] * sides(moved)[:, :, k])[..., None] / np.maximum(length, 1e-12) ** 2
+            step = (tolerance - clearance)[..., None] / np.maximum(length, 1e-12) ** 2
             moved = np.where(short[..., None], moved + side[:, :, k, None] * step * along, moved)
     clear = np.all(~crossing | (side * sides(moved) >= tolerance * (1.0 - 1e-6)), axis=2)
     anchors[..., :3] = np.where(clear[..., None], moved, start).astype(np.float32)
