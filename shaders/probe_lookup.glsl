@@ -36,6 +36,7 @@ uniform int lookup_anchor_offset;  // LOOKUP_ANCHORS
 uniform lreal lookup_anchor_ramp;  // lookup.ANCHOR_RAMP
 uniform lreal lookup_parallel_left_out;  // lookup.PARALLEL_LEFT_OUT
 uniform lreal lookup_alignment;  // lookup.ON_PIECE_ALIGNMENT
+uniform vec2 lookup_piece_facing;  // lookup.ON_PIECE_FACING
 uniform lreal lookup_tolerance;  // lookup.TOLERANCE, in cells
 uniform lreal lookup_fallback;  // lookup.FALLBACK
 #endif
@@ -120,20 +121,22 @@ vec3 lookup_visible(lvec3 p, lvec3 n) {
         lreal side = dot(plane[k].xyz, p - centre) + plane[k].w;
         // A plane p's own surface may be (facing along it) drops nothing within the tolerance; one
         // it crosses tells its side from lookup_anchor_ramp tolerances on (a_j in lookup.py).
-        lreal along = clamp((abs(dot(plane[k].xyz, n)) - lookup_alignment) / 0.2, 0.0, 1.0);
+        lreal facing = abs(dot(plane[k].xyz, n));
+        lreal along = clamp((facing - lookup_alignment) / 0.2, 0.0, 1.0);
         along_p[k] = along;
         sharp[k] = clamp(abs(side) / (lookup_anchor_ramp * tolerance), 0.0, 1.0);
         across[k] = along * clamp(abs(side) / tolerance - 1.0, 0.0, 1.0) + (1.0 - along) * sharp[k];
         side_sign[k] = sign(side);
 #ifdef LOOKUP_PLANE_VISIBILITY
         // On piece j: within half the tolerance of its surface (its half thickness off its plane)
-        // and facing along its normal.
+        // and facing along its normal (lookup.ON_PIECE_FACING).
         bool used = any(notEqual(plane[k].xyz, lvec3(0.0)));
         lreal off_piece = abs(side);
 #ifdef LOOKUP_ANCHORS
         off_piece = max(off_piece - lreal(uintBitsToFloat(lookup_surfaces[lookup_anchor_offset + (k * 4 + 3) * duals + dual])), lreal(0.0));
 #endif
-        on[k] = used ? clamp(2.0 - 2.0 * off_piece / tolerance, 0.0, 1.0) * along : lreal(0.0);
+        lreal facing_piece = clamp((facing - lreal(lookup_piece_facing.x)) / lreal(lookup_piece_facing.y - lookup_piece_facing.x), 0.0, 1.0);
+        on[k] = used ? clamp(2.0 - 2.0 * off_piece / tolerance, 0.0, 1.0) * facing_piece : lreal(0.0);
 #endif
     }
 #if defined(LOOKUP_PLANE_VISIBILITY) && defined(LOOKUP_ANCHORS)

@@ -336,6 +336,55 @@ def test_a_turned_sealed_room_stays_dark_out_to_its_corners(seed):
     assert share <= LEAK_SHARE, f"{room.describe()}: {share:.2%} at {point} (normal {normal})"
 
 
+# Sealed rooms beside a lit one (`leaks --shape partition|door`) that read the lit room or the
+# sunlit outside through a wall before the rules of slots.py, each one kind (planned: the add-on's
+# defaults): an inner slab wall dropped for the outer wall's faces (41, 25), a ceiling that lost
+# all its pieces (26), a wall's plane moved towards a door leaf merged with it (door 17), a buried
+# piece kept for its plane (turned 19), at the add-on's defaults (partition 0). 1.7-107% of a
+# wall facing the sunlit ground before.
+BESIDE_A_LIT_ROOM_LEAKED_BEFORE = [("partition", 41, False, False), ("partition", 25, False, False), ("partition", 26, False, False),
+                                   ("door", 17, False, False), ("partition", 19, True, False), ("partition", 0, False, True)]
+
+
+@pytest.mark.parametrize("shape, seed, rotated, planned", BESIDE_A_LIT_ROOM_LEAKED_BEFORE)
+def test_a_sealed_room_beside_a_lit_one_stays_dark(shape, seed, rotated, planned):
+    """The sealed room reads at most 1% of a wall facing the sunlit ground, out to 2 mm from its
+    corners, while the lit room next door, behind one wall, holds its light."""
+    from tools.accuracy.leaks import LEAK_SHARE, lit_room_light, sealed_room, worst_inside
+
+    room = sealed_room(seed, planned, rotated, shape)
+    vol = bake(room.scene, room.settings)
+    share, point, normal = worst_inside(room, vol)
+    assert share <= LEAK_SHARE, f"{room.describe()}: {share:.2%} at {point} (normal {normal})"
+    assert lit_room_light(room, vol) > 0.02
+
+
+# Sealed rooms of single planes under a gable roof (`leaks --shape gable`) whose ridge read the
+# sunlit outside before lookup.ON_PIECE_FACING: a point within a tolerance of both slopes counted
+# as on both pieces, and the other slope's piece sees the probes over the roof from its outer
+# side (288%, 204% and 163% of a wall facing the sunlit ground; slopes 10-20 degrees).
+UNDER_A_RIDGE_LEAKED_BEFORE = [8, 39, 63]
+
+
+@pytest.mark.parametrize("seed", UNDER_A_RIDGE_LEAKED_BEFORE)
+def test_a_sealed_room_under_a_shallow_gable_roof_stays_dark_up_to_its_ridge(seed):
+    from tools.accuracy.leaks import LEAK_SHARE, sealed_room, worst_inside
+
+    room = sealed_room(seed, shape="gable")
+    share, point, normal = worst_inside(room)
+    assert share <= LEAK_SHARE, f"{room.describe()}: {share:.2%} at {point} (normal {normal})"
+
+
+def test_the_gpu_lookup_reads_a_gable_ridge_as_the_cpu_does(gpu):
+    """lookup.ON_PIECE_FACING in probe_lookup.glsl: the same light under the ridge."""
+    from tools.accuracy.leaks import inner_points, sealed_room
+
+    room = sealed_room(UNDER_A_RIDGE_LEAKED_BEFORE[0], shape="gable")
+    vol = bake(room.scene, room.settings)
+    points, normals = inner_points(room)
+    np.testing.assert_allclose(vol.irradiance(points, normals, backend="gpu"), vol.irradiance(points, normals), rtol=1e-3, atol=1e-5)
+
+
 @pytest.mark.parametrize("seed", [5, 51])
 def test_the_gpu_lookup_reads_the_turned_rooms_as_the_cpu_does(gpu, seed):
     """The fallback's plane tests and the sharp g_jk in probe_lookup.glsl: the same light inside

@@ -279,8 +279,8 @@ def _offset_level(build: NodeBuilder, tag: str, source: GroupLevel, shared: Shar
 
 def _plane_textures(build: NodeBuilder, tag: str, source: GroupLevel, cell, cell_z, frames: SequenceFrames) -> dict:
     """The planes image's texture nodes of the dual cell `cell` by page: "planes" (one per plane)
-    and, for a level with pieces, "anchors" (one per piece) and "visibility" (two per piece:
-    corners 0-3, 4-7), atlas.anchor_page and visibility_page."""
+    and, for a level with pieces, "anchors" (one per piece) and "visibility", a reader of piece m's
+    page `half` (builder, m, half) (corners 0-3, 4-7), atlas.anchor_page and visibility_page."""
     layout = source.planes_layout
     base = _texel_uv(build, f"{tag}Plane", cell, layout)
     uv, _ = _slice_uv(build, f"{tag}Plane Z", cell_z, base, layout, upper=False)
@@ -292,8 +292,15 @@ def _plane_textures(build: NodeBuilder, tag: str, source: GroupLevel, cell, cell
     nodes = {"planes": [read(k, f"{tag}Plane {k}") for k in range(count)]}
     if source.pieces:
         nodes["anchors"] = [read(anchor_page(count, m), f"{tag}Anchor {m}") for m in range(count)]
-        nodes["visibility"] = [[read(visibility_page(count, m, half), f"{tag}Piece {m} Visibility {4 * half}-{4 * half + 3}")
-                                for half in range(2)] for m in range(count)]
+        # Read where they are summed (_piece_visibility), by the builder given: made here with the
+        # planes, their 32 values were alive on Cycles' SVM stack across the plane tests' set-up,
+        # and the facing test (lookup.ON_PIECE_FACING) ran Blender 4.2's out of it.
+        def read_visibility(part: NodeBuilder, m: int, half: int):
+            label = f"{tag}Piece {m} Visibility {4 * half}-{4 * half + 3}"
+            return _texture(part, label, _offset_uv(part, uv, layout.page_offset(visibility_page(count, m, half)), f"{label} UV"),
+                            source.images["planes"], frames)
+
+        nodes["visibility"] = read_visibility
     return nodes
 
 
@@ -303,7 +310,8 @@ class _PlaneGroup:
     next group; unused rows: normal 0, d 0): `columns` the planes' normals per axis, `beta` their
     d, `side` s_j(x), `distance` |s_j(x)|, and the ramps of lookup.py that depend on x only
     (_side_ramps): `aligned` how much x's surface may be plane j's (clamp((|n . n_j| -
-    ON_PIECE_ALIGNMENT) / 0.2, 0, 1)), `not_sharp` 1 - clamp(|s_j(x)| / (ANCHOR_RAMP TOL h), 0, 1)
+    ON_PIECE_ALIGNMENT) / 0.2, 0, 1)), `facing_piece` how much x may lie on plane j's piece
+    (lookup.ON_PIECE_FACING), `not_sharp` 1 - clamp(|s_j(x)| / (ANCHOR_RAMP TOL h), 0, 1)
     and `signed` sgn(s_j(x)) TOL h (exact wherever not_sharp < 1)."""
 
     name: str
@@ -313,6 +321,7 @@ class _PlaneGroup:
     side: object
     distance: object
     aligned: object = None
+    facing_piece: object = None
     not_sharp: object = None
     signed: object = None
 
@@ -326,6 +335,8 @@ def _side_ramps(build: NodeBuilder, tag: str, shared: Shared, groups: list, tol:
                                    label=f"{group.name} Alignment")
         group.aligned = build.map_range(facing, (lookup.ON_PIECE_ALIGNMENT,) * 3, (lookup.ON_PIECE_ALIGNMENT + 0.2,) * 3, (0.0,) * 3,
                                         (1.0,) * 3, f"{group.name} Aligned", True)
+        group.facing_piece = build.map_range(facing, (lookup.ON_PIECE_FACING[0],) * 3, (lookup.ON_PIECE_FACING[1],) * 3, (0.0,) * 3,
+                                             (1.0,) * 3, f"{group.name} Facing Its Piece", True)
         group.not_sharp = build.map_range(group.distance, (0.0,) * 3, (ramp,) * 3, (1.0,) * 3, (0.0,) * 3, f"{group.name} Not Sharp", True)
         # a ramp far inside not_sharp's, so where it is not yet +-TOL h, not_sharp is 1 and the
         # tests that use it pass whatever it gives
@@ -385,7 +396,7 @@ def _piece_visibility(build: NodeBuilder, tag: str, shared: Shared, count: int, 
         thickness = build.combine(*(rows + [0.0] * (3 - group.rows)), f"{group.name} Half Thickness")
         off_piece = build.vector_math("SUBTRACT", group.distance, thickness, label=f"{group.name} Off Piece")
         near = build.map_range(off_piece, (0.5 * tol,) * 3, (tol,) * 3, (1.0,) * 3, (0.0,) * 3, f"{group.name} Near", True)
-        on_x.append(build.separate(build.vector_math("MULTIPLY", near, group.aligned, label=f"{group.name} On Plane"), f"{group.name} On")[:3])
+        on_x.append(build.separate(build.vector_math("MULTIPLY", near, group.facing_piece, label=f"{group.name} On Plane"), f"{group.name} On")[:3])
     weights = []
     for m in range(count):
         name = f"{tag}Piece {m}"
@@ -413,7 +424,7 @@ def _piece_visibility(build: NodeBuilder, tag: str, shared: Shared, count: int, 
     for half in range(2):
         colour, alpha = BLACK, 0.0
         for m in range(count):
-            texture = textures["visibility"][m][half]
+            texture = textures["visibility"](build, m, half)
             label = f"{tag}Piece {m} Visibility {half}"
             colour = build.mix("RGBA", weights[m], colour, texture.outputs["Color"], f"{label} Sum", blend_type="ADD", clamp_factor=False)
             alpha = build.math("MULTIPLY_ADD", texture.outputs["Alpha"], weights[m], alpha, label=f"{label} Alpha Sum")

@@ -167,9 +167,9 @@ def irradiance_gpu(gpu, volume_buffer, grid: Grid, points, normals) -> np.ndarra
 # With plane_visibility (traced segments from each plane's surface piece to the dual cell's corner
 # probes, visibility.py), a point on a piece uses the piece's traced fraction V_ji instead of the
 # plane tests, which stand for the whole plane and so also drop probes past a free edge or a convex
-# corner: with o_j = clamp(2 - 2 max(0, |s_j(x)| - tau_j) / TOLERANCE, 0, 1) clamp((|n . n_j| - 0.7)
-# / 0.2, 0, 1) q_j (x on piece j: within half the tolerance of its surface, tau_j the piece's half
-# thickness, visibility.py, facing along its normal, and on the same
+# corner: with o_j = clamp(2 - 2 max(0, |s_j(x)| - tau_j) / TOLERANCE, 0, 1) clamp((|n . n_j| - 0.95)
+# / 0.02, 0, 1) q_j (x on piece j: within half the tolerance of its surface, tau_j the piece's half
+# thickness, visibility.py, facing along its normal to within 14-18 degrees, ON_PIECE_FACING, and on the same
 # side of every other plane k as the piece's anchor: q_j = prod_k (1 - a'_k g_jk (1 - clamp(sgn(s_k(x))
 # s_k(anchor_j) / TOLERANCE, 0, 1))), a'_k = clamp(|s_k(x)| / (ANCHOR_RAMP TOLERANCE), 0, 1), g_jk =
 # clamp(2 |s_k(anchor_j)| / TOLERANCE - 1, 0, 1). A point on a ceiling where it meets a wall lies near
@@ -247,6 +247,15 @@ def irradiance_gpu(gpu, volume_buffer, grid: Grid, points, normals) -> np.ndarra
 # it. It and ANCHOR_RAMP (0.01 tolerances) are defined in visibility.py, whose bake clears the
 # pieces' anchors of crossing planes by a tolerance.
 FALLBACK = 1e-2
+# |n . n_j| from which x starts to count as on piece j, and from which fully (about 18 and 14
+# degrees). Why so close: where two planes meet at a shallow angle (the two slopes of a gable roof
+# at its ridge, 10-20 degrees each), a point within a tolerance of both counted fully as on both
+# pieces with the plane tests' ramp (0.7 to 0.9, 26-46 degrees), and the other slope's piece, a
+# single plane, sees the sunlit probes over the roof from its outer side: 288% of a wall facing the
+# sunlit ground under the ridge of a sealed room (`python -m tools.accuracy.leaks --shape gable`,
+# seed 8). A plane group's normals agree to about 10 degrees (visibility.NORMAL_STEP), so a point
+# on a curved surface still counts as on its piece.
+ON_PIECE_FACING = (0.95, 0.97)
 ON_PIECE_ALIGNMENT = 0.7  # |n . n_j| from which a point starts to count as on piece j (full at 0.9)
 PARALLEL_LEFT_OUT = 100.0  # the fallback leaves out a plane parallel to x's surface for probes 0.01 tolerances in front of x
 
@@ -307,7 +316,8 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
         used = np.any(plane[:, :3] != 0.0, axis=1)  # (K, N)
         anchor = per_dual_cell(anchors) if anchors is not None else None  # (K, 4, N): from the centre, and the half thickness
         off_piece = np.abs(side_x) if anchor is None else np.maximum(np.abs(side_x) - anchor[:, 3], 0.0)
-        on = used * np.clip(2.0 - 2.0 * off_piece / tolerance, 0.0, 1.0) * along
+        facing_piece = np.clip((facing - ON_PIECE_FACING[0]) / (ON_PIECE_FACING[1] - ON_PIECE_FACING[0]), 0.0, 1.0)
+        on = used * np.clip(2.0 - 2.0 * off_piece / tolerance, 0.0, 1.0) * facing_piece
         if anchor is not None:
             side_anchor = np.einsum("kjn,mjn->mkn", plane[:, :3], anchor[:, :3]) + plane[None, :, 3]  # (piece m, plane k, N)
             anchor_ahead = np.einsum("kjn,nj->kn", anchor[:, :3], n) - np.einsum("nj,nj->n", p - centre, n)[None]  # n . (anchor_j - x)

@@ -185,6 +185,7 @@ class _LevelBuffers:
         _set(prog, "lookup_fallback", float(lookup.FALLBACK))
         _set(prog, "lookup_outside_fade", float(lookup.OUTSIDE_FADE_CELLS))
         _set(prog, "lookup_alignment", float(lookup.ON_PIECE_ALIGNMENT))
+        _set(prog, "lookup_piece_facing", tuple(float(v) for v in lookup.ON_PIECE_FACING))
         _set(prog, "lookup_anchor_offset", int(self.anchor_offset))
         _set(prog, "lookup_anchor_ramp", float(lookup.ANCHOR_RAMP))
         _set(prog, "lookup_parallel_left_out", float(lookup.PARALLEL_LEFT_OUT))

@@ -9,13 +9,13 @@ dual cell, from samples on the triangles (occlusion.sample_points, at most half 
 - probe_mask (nz, ny, nx): the probes that some shading point can read, the corners of every dual
   cell that holds a surface. Only these are traced (probes.py); the lookup weighs the others 0, so
   a point outside the baked region never mixes in an unbaked, black probe.
-- pieces: up to PIECES_PER_DUAL_CELL pieces of surface per dual cell, the largest. Samples
-  are first grouped by plane (normal to about 10 degrees, offset to a quarter of a cell, so
-  coplanar triangles are one plane and the two faces of a wall thinner than a quarter cell are
-  one too), and the largest PIECES_PER_DUAL_CELL planes of the dual cell kept; then each plane's
-  samples are split by the side of the other kept planes they lie on, so that a floor inside a
-  room and the ground outside it, coplanar but on either side of a wall, are two pieces; the
-  piece of each plane that splits another plane's pieces is kept first (_select). Per piece:
+- pieces: up to PIECES_PER_DUAL_CELL pieces of surface per dual cell. Samples are first
+  grouped by plane (normal to about 10 degrees, offset to a quarter of a cell, so coplanar
+  triangles are one plane and the two faces of a wall thinner than a quarter cell are one too),
+  and PIECES_PER_DUAL_CELL planes of the dual cell kept (slots.py: each direction's largest
+  first); then each plane's samples are split by the side of the other kept planes they lie on,
+  so that a floor inside a room and the ground outside it, coplanar but on either side of a
+  wall, are two pieces, and slots.select keeps PIECES_PER_DUAL_CELL of them. Per piece:
     planes (K, 4, dz, dy, dx): (nx, ny, nz, d) of its plane, s(y) = n . (y - centre) + d with
       `centre` the dual cell's centre and |n| = 1 (an unused slot is 0);
     anchors (K, 4, dz, dy, dx): the mean of its samples, from the dual cell's centre (metres),
@@ -38,8 +38,9 @@ from typing import Optional
 
 import numpy as np
 
-from . import occlusion
+from . import occlusion, slots
 from .grid import Grid
+from .slots import LAYER_ALIGNMENT, rank_in_group, run_starts
 
 PIECES_PER_DUAL_CELL = 4
 ANCHOR_WIDTH = 4  # a piece's anchor (x, y, z) and its half thickness
@@ -199,7 +200,7 @@ class FirstPass:
                                columns(np.zeros((D, K, ANCHOR_WIDTH), np.float32)), region)
         pieces = _pieces(self.prepared, grid, self.plane_keys, self.plane_of_cell, region)
         traced = _piece_visibility(self.triangles, grid, pieces, region) if tracer_available() else None
-        kept, rank = _select(pieces, traced)
+        kept, rank = slots.select(pieces, traced, slots.inside_slabs(pieces, self.plane_of_cell, grid.cell_size), K)
         cell = pieces.cell[kept]
         planes = np.zeros((D, K, 4), dtype=np.float32)
         anchors = np.zeros((D, K, ANCHOR_WIDTH), dtype=np.float32)
@@ -310,14 +311,16 @@ def _planes(prepared, grid: Grid, region: Optional[np.ndarray] = None):
     # spread; the mean offset then belongs to the renormalised plane: d / |mean normal|.
     offset = np.divide(offset * area, length, out=np.zeros_like(offset), where=length > 0.0)
     cell = unique // _KEY_CELL
-    order = np.lexsort((-area, cell))
-    rank = _rank_in_group(cell[order])
+    # Each direction's largest plane first, then the rest by area (slots.leading_planes says why).
+    direction = unique // _KEY_OFFSET  # the cell and the normal's steps
+    order = np.lexsort((-area, ~slots.leading_planes(direction, area), cell))
+    rank = rank_in_group(cell[order])
     keep = (rank < K) & (length[order] > 0.0)
     kept = order[keep]
     group_rank = np.full(len(unique), -1, dtype=np.int64)
     group_rank[kept] = rank[keep]
-    target = _parallel_target(grid, unique, offset, length, group_rank)
-    normal, offset = _merged_planes(target, normal, offset, length)
+    span = 4.0 * _KEY_OFFSET * OFFSET_STEP * grid.cell_size  # wider than any offset in a cell
+    target = slots.parallel_target(direction, span, offset, length, group_rank, grid.cell_size)
     plane_of_cell = np.zeros((D, K, 4))
     plane_of_cell[cell[kept], rank[keep], :3] = normal[kept]
     plane_of_cell[cell[kept], rank[keep], 3] = offset[kept]
@@ -327,63 +330,9 @@ def _planes(prepared, grid: Grid, region: Optional[np.ndarray] = None):
     return occupied, (unique, plane_index), plane_of_cell, count
 
 
-# A plane group that a dual cell cannot keep joins a kept parallel one closer than this (cells).
-MERGE_DISTANCE = 0.5
-
-
-def _parallel_target(grid: Grid, keys, offset, length, group_rank) -> np.ndarray:
-    """The group each plane group's samples go to (G,): itself where kept (group_rank >= 0); for
-    a group its cell cannot keep, the nearest kept group with the same normal step within
-    MERGE_DISTANCE, as one piece of two layers (the half thickness, _piece_visibility's layers);
-    else -1. Why: the corner of three slab walls holds six planes, the inner and outer faces, and
-    the outer ones are larger in the corner's dual cell: with four kept, the inner faces of two
-    walls were dropped, and a point in the room's corner on no piece read the sunlit probes outside
-    (0.27 W/m^2 in a sealed room of 5 cm slabs, exact 0; /tmp leak hunt of 2026-12-24, seeds 41 and
-    69). Merging every parallel group of a crowded cell instead (kept ones too) made floor slabs,
-    the ground under them and buried faces of overlapping wall boxes one piece and let the outside
-    in elsewhere (seed 61), and cost the atrium 0.7% of relative RMSE."""
-    target = np.where(group_rank >= 0, np.arange(len(keys)), -1)
-    dropped = np.flatnonzero((group_rank < 0) & (length > 0.0))
-    kept = np.flatnonzero(group_rank >= 0)
-    if len(dropped) == 0 or len(kept) == 0:
-        return target
-    direction = keys // _KEY_OFFSET  # the cell and the normal's steps
-    span = 4.0 * _KEY_OFFSET * OFFSET_STEP * grid.cell_size  # wider than any offset in a cell
-    sort_key = direction[kept] * span + offset[kept]
-    order = np.argsort(sort_key)
-    kept, sort_key = kept[order], sort_key[order]
-    at = np.searchsorted(sort_key, direction[dropped] * span + offset[dropped])
-    best = np.full(len(dropped), -1, dtype=np.int64)
-    best_gap = np.full(len(dropped), np.inf)
-    for neighbour in (np.maximum(at - 1, 0), np.minimum(at, len(kept) - 1)):
-        candidate = kept[neighbour]
-        gap = np.abs(offset[candidate] - offset[dropped])
-        better = (direction[candidate] == direction[dropped]) & (gap <= MERGE_DISTANCE * grid.cell_size) & (gap < best_gap)
-        best = np.where(better, candidate, best)
-        best_gap = np.where(better, gap, best_gap)
-    target[dropped] = best
-    return target
-
-
-def _merged_planes(target, normal, offset, length) -> tuple[np.ndarray, np.ndarray]:
-    """Each kept group's plane with the groups merged into it (_parallel_target): the sums of
-    their area-weighted normals and offsets (a group's normal and offset times its length),
-    renormalised as _planes does."""
-    joined = target >= 0
-    summed = np.zeros_like(normal)
-    np.add.at(summed, target[joined], normal[joined] * length[joined, None])
-    offsets = np.zeros_like(offset)
-    np.add.at(offsets, target[joined], offset[joined] * length[joined])
-    total = np.linalg.norm(summed, axis=1)
-    merged = (total > 0.0) & (np.bincount(target[joined], minlength=len(target)) > 1)
-    normal = np.where(merged[:, None], np.divide(summed, total[:, None], out=np.zeros_like(summed), where=total[:, None] > 0.0), normal)
-    offset = np.where(merged, np.divide(offsets, total, out=np.zeros_like(offsets), where=total > 0.0), offset)
-    return normal, offset
-
-
 @dataclass
 class _Pieces:
-    """Pass 2's pieces, every one of them (_select keeps up to PIECES_PER_DUAL_CELL per cell)."""
+    """Pass 2's pieces, every one of them (slots.select keeps up to PIECES_PER_DUAL_CELL per cell)."""
 
     key: np.ndarray  # (P,) sorted: (cell * K + plane) * 2^K + side bits
     cell: np.ndarray  # (P,) flat dual cell of each piece (its column over a region)
@@ -443,7 +392,7 @@ def _sample_hash(index: np.ndarray) -> np.ndarray:
 
 
 def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell, region=None) -> _Pieces:
-    """Pass 2: the kept planes' samples split into pieces by side bits, every piece (_select
+    """Pass 2: the kept planes' samples split into pieces by side bits, every piece (slots.select
     keeps PIECES_PER_DUAL_CELL per cell), with its area, anchor and half thickness, and the
     samples its traced visibility is measured from (VISIBILITY_SAMPLES of least _sample_hash, and
     more for a piece of layers)."""
@@ -483,9 +432,9 @@ def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell, region=None) -> _Pi
         order = np.argsort((inverse.astype(np.int64) << (hash_bits + 1)) | ((~candidate).astype(np.int64) << hash_bits)
                            | (hash_ok >> np.uint64(64 - hash_bits)).astype(np.int64))
         grouped = inverse[order]
-        chosen = order[(_rank_in_group(grouped) < VISIBILITY_SAMPLES) & candidate[order]]
+        chosen = order[(rank_in_group(grouped) < VISIBILITY_SAMPLES) & candidate[order]]
         # Every piece of `unique` has a sample, so the runs of `grouped` are the pieces in order.
-        thickest = np.maximum.reduceat(np.abs(off_plane[ok])[order], np.flatnonzero(_run_starts(grouped))) if len(order) else np.zeros(0)
+        thickest = np.maximum.reduceat(np.abs(off_plane[ok])[order], np.flatnonzero(run_starts(grouped))) if len(order) else np.zeros(0)
         thicknesses.append(thickest)
         # A piece of layers (_piece_visibility) measures each side from the samples of the layer
         # facing it: the VISIBILITY_SAMPLES / 2 samples farthest out on each side come too, or a
@@ -498,7 +447,7 @@ def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell, region=None) -> _Pi
             extremes = [chosen]
             for towards in (side, -side):
                 by_side = np.lexsort((hash_ok[layers], -towards, inverse[layers]))
-                extremes.append(layers[by_side[_rank_in_group(inverse[layers][by_side]) < VISIBILITY_SAMPLES // 2]])
+                extremes.append(layers[by_side[rank_in_group(inverse[layers][by_side]) < VISIBILITY_SAMPLES // 2]])
             chosen = np.unique(np.concatenate(extremes))
         placement = np.flatnonzero(ok)[chosen]
         picked["key"].append(key[chosen])
@@ -514,54 +463,6 @@ def _pieces(prepared, grid: Grid, plane_keys, plane_of_cell, region=None) -> _Pi
     chosen_key = np.concatenate(picked["key"])
     return _Pieces(unique, cell, (unique >> K) % K, unique % (1 << K), area, anchor, half_thickness, chosen_key,
                    np.concatenate(picked["point"]), np.concatenate(picked["normal"]))
-
-
-def _run_starts(group: np.ndarray) -> np.ndarray:
-    """bool: where each run of equal values of a grouped array begins."""
-    return np.r_[True, group[1:] != group[:-1]] if len(group) else np.zeros(0, dtype=bool)
-
-
-def _rank_in_group(group: np.ndarray) -> np.ndarray:
-    """Each element's place (0, 1, ...) within its run of equal values of a grouped array."""
-    index = np.arange(len(group))
-    return index - np.maximum.accumulate(np.where(_run_starts(group), index, 0))
-
-
-def _select(pieces: _Pieces, traced: Optional[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """(the indices of the pieces kept, each one's slot): up to PIECES_PER_DUAL_CELL per cell.
-
-    The lookup tells a plane's pieces apart by the planes that split them (their side bits), and
-    a plane none of whose pieces is kept is gone from its data. So one piece of each plane that
-    splits another plane's pieces is kept first: its largest that sees a corner probe (`traced`,
-    (P, 8), None: its largest), then the largest pieces. Kept by area alone, a floor and the
-    ground around a room's corner, split by both walls into four pieces, took all four slots: the
-    walls' planes were gone, a point on the floor 1 cm from them counted as on all four pieces and
-    read the outer ones' visibility of the sunlit probes outside (0.23 W/m^2 where the exact light
-    is 0, the outer wall's 0.45: tests/test_rays_transport.py). Keeping every plane's largest piece
-    first instead cost plane_room's Final 0.3% of relative RMSE. Why one that sees: slab walls
-    modelled as overlapping boxes hold faces buried in each other, and the buried part of a wall's
-    inner face, the larger in a room's corner, took its plane's slot from the part in the room (a
-    point there, on no piece, read the probes outside through the fallback: 0.11 W/m^2 in a sealed
-    room, exact 0; /tmp leak hunt of 2026-12-24, seed 19)."""
-    K = PIECES_PER_DUAL_CELL
-    key, cell, area = pieces.key, pieces.cell, pieces.area
-    if len(key) == 0:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    plane_group = key >> K  # cell * K + plane; `key` is sorted, so a plane's pieces are adjacent
-    bits = key % (1 << K)
-    starts = np.flatnonzero(_run_starts(plane_group))
-    varying = np.bitwise_or.reduceat(bits, starts) ^ np.bitwise_and.reduceat(bits, starts)
-    splitting = np.zeros(int(cell.max()) + 1, dtype=np.int64)
-    np.bitwise_or.at(splitting, plane_group[starts] // K, varying)  # per cell: bit k set where plane k splits some plane's pieces
-    sees = np.ones(len(key), dtype=bool) if traced is None else traced.max(axis=1) > 0.0
-    by_plane = np.lexsort((-area, ~sees, plane_group))
-    first = by_plane[_run_starts(plane_group[by_plane])]
-    needed = np.zeros(len(key), dtype=bool)
-    needed[first] = ((splitting[cell[first]] >> (plane_group[first] % K)) & 1).astype(bool)
-    order = np.lexsort((-area, ~needed, cell))
-    rank = _rank_in_group(cell[order])
-    keep = rank < K
-    return order[keep], rank[keep]
 
 
 # Group keys packed into one int64: the dual cell, the normal's three steps (|n| NORMAL_STEP at most:
@@ -638,11 +539,6 @@ def _piece_visibility(triangles: np.ndarray, grid: Grid, pieces: _Pieces, region
     # 0; /tmp leak hunt of 2026-12-24, seed 279).
     visible = np.divide(free_facing, facing, out=np.zeros_like(free_facing), where=facing > 0)
     return np.where(total > 0, visible, 1.0).reshape(slots, 8).astype(np.float32)
-
-
-# |cos| between a sample's normal and a surface over it from which that surface counts as a layer
-# of the same plane (_covered): the plane groups' normals agree to about 10 degrees.
-LAYER_ALIGNMENT = 0.9
 
 
 def _covered(tracer, points: np.ndarray, directions: np.ndarray, offset, length: np.ndarray) -> np.ndarray:

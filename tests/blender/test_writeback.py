@@ -67,6 +67,9 @@ def _quad_triangles(corners) -> list:
     return [(a, b, c), (a, c, d)]
 
 
+RIDGE_X, RIDGE_SLOPE = -1.1, float(np.tan(np.radians(15.0)))
+
+
 def visibility_triangles() -> np.ndarray:
     """What the 'visible' test volumes' probe mask and planes are analysed from: the render scene's
     planes (PLANES, as build_render_scene makes them) and two walls that are not in the render
@@ -87,6 +90,11 @@ def visibility_triangles() -> np.ndarray:
     # have a half thickness, and the points on the plane lie off the pieces' planes by 0.04 cells.
     tilted = PLANES[1]
     triangles += _quad_triangles([(x, y, _plane_height(tilted, x, y) - 0.02) for x, y in ((0.2, -1.05), (0.65, -1.05), (0.65, 1.05), (0.2, 1.05))])
+    # A plane 15 degrees off the first one, crossing it along x = RIDGE_X (a shallow roof's ridge
+    # seen from inside): points on the first plane near that line lie within the tolerance of both
+    # planes, and only the piece whose plane they face along counts (lookup.ON_PIECE_FACING).
+    ridge = ((-1.25, -1.05), (-0.95, -1.05), (-0.95, 0.3), (-1.25, 0.3))
+    triangles += _quad_triangles([(x, y, 0.35 + RIDGE_SLOPE * (x - RIDGE_X)) for x, y in ridge])
     return np.array(triangles, dtype=np.float64)
 
 
@@ -412,7 +420,11 @@ def test_node_group_irradiance_matches_engine(scene, tmp_path, engine, kind):
         # thickness) changes its light.
         layered = (volume.anchors[:, 3] > 0.0)[:, None]
         pattern = np.array([1.0, 0.2, 0.6, 1.0, 0.3, 1.0, 0.8, 0.4], dtype=np.float32)[None, :, None, None, None]
-        volume = dataclasses.replace(volume, plane_visibility=np.where(layered, volume.plane_visibility * pattern, volume.plane_visibility))
+        # So do the pieces of the plane across the first one (visibility_triangles' ridge), so
+        # that counting a point beside the ridge as on them or not changes its light too.
+        ridge = np.array([-RIDGE_SLOPE, 0.0, 1.0]) / np.hypot(RIDGE_SLOPE, 1.0)
+        ridge = (np.abs(np.einsum("kczyx,c->kzyx", volume.planes[:, :3], ridge)) > 0.999)[:, None]
+        volume = dataclasses.replace(volume, plane_visibility=np.where(layered | ridge, volume.plane_visibility * pattern, volume.plane_visibility))
     scene.lpv.intensity = 1.25
     writeback.write_back(scene, volume, 1, [])
     group = bpy.data.node_groups[writeback.NODE_GROUP_NAME]
@@ -431,6 +443,11 @@ def test_node_group_irradiance_matches_engine(scene, tmp_path, engine, kind):
         thickness_change = _max_relative_error(1.25 * dataclasses.replace(volume, anchors=flat).irradiance(points, normals), expected)
         print(f"half thickness changes the light by up to {thickness_change:.3f}")
         assert thickness_change > 0.03
+        with pytest.MonkeyPatch.context() as patch:  # and the facing test (the points beside the ridge)
+            patch.setattr(lookup, "ON_PIECE_FACING", (lookup.ON_PIECE_ALIGNMENT, lookup.ON_PIECE_ALIGNMENT + 0.2))
+            facing_change = _max_relative_error(1.25 * volume.irradiance(points, normals), expected)
+        print(f"the facing test changes the light by up to {facing_change:.3f}")
+        assert facing_change > 0.03
     error = float(_footprint_errors(lambda p, n: 1.25 * volume.irradiance(p, n), rendered[pixels[:, 0], pixels[:, 1]],
                                     points, normals, FOOTPRINTS[engine]).max())
     print(f"\n{engine} {kind}: {len(points)} points, max relative error {error:.2e}, render {seconds:.2f} s, {len(nodegroup.all_nodes(group))} nodes")
