@@ -256,7 +256,7 @@ FALLBACK = 1e-2
 # seed 8). A plane group's normals agree to about 10 degrees (visibility.NORMAL_STEP), so a point
 # on a curved surface still counts as on its piece.
 ON_PIECE_FACING = (0.95, 0.97)
-ON_PIECE_ALIGNMENT = 0.7  # |n . n_j| from which a point starts to count as on piece j (full at 0.9)
+ON_PIECE_ALIGNMENT = 0.7  # |n . n_j| from which x's surface may be plane j's for the plane tests, l_j (full at 0.9)
 PARALLEL_LEFT_OUT = 100.0  # the fallback leaves out a plane parallel to x's surface for probes 0.01 tolerances in front of x
 
 
