@@ -112,15 +112,17 @@ def rectangle_with_hole(axis: int, at: float, lower, upper, hole_lower, hole_upp
     return np.concatenate(parts)
 
 
-def shell(lower, upper, t: float) -> list:
-    """A closed box room: six single planes (t = 0) or six slab walls t thick inside lower-upper,
-    overlapping at the edges as artists model them."""
+def shell(lower, upper, t: float, top: bool = True) -> list:
+    """A box room: six single planes (t = 0) or six slab walls t thick inside lower-upper,
+    overlapping at the edges as artists model them; without its top (the ceiling) if not `top`."""
     if t == 0.0:
-        return [box(lower, upper)]
+        planes = box(lower, upper)  # box's order: bottom, top, front, back, left, right
+        return [planes if top else np.delete(planes, [2, 3], axis=0)]
     lo, hi = lower, upper
-    return [box(a, b) for a, b in (((lo[0], lo[1], lo[2]), (hi[0], hi[1], lo[2] + t)), ((lo[0], lo[1], hi[2] - t), (hi[0], hi[1], hi[2])),
-                                   ((lo[0], lo[1], lo[2]), (lo[0] + t, hi[1], hi[2])), ((hi[0] - t, lo[1], lo[2]), (hi[0], hi[1], hi[2])),
-                                   ((lo[0], lo[1], lo[2]), (hi[0], lo[1] + t, hi[2])), ((lo[0], hi[1] - t, lo[2]), (hi[0], hi[1], hi[2])))]
+    slabs = [((lo[0], lo[1], lo[2]), (hi[0], hi[1], lo[2] + t))] + ([((lo[0], lo[1], hi[2] - t), (hi[0], hi[1], hi[2]))] if top else []) + [
+        ((lo[0], lo[1], lo[2]), (lo[0] + t, hi[1], hi[2])), ((hi[0] - t, lo[1], lo[2]), (hi[0], hi[1], hi[2])),
+        ((lo[0], lo[1], lo[2]), (hi[0], lo[1] + t, hi[2])), ((lo[0], hi[1] - t, lo[2]), (hi[0], hi[1], hi[2]))]
+    return [box(a, b) for a, b in slabs]
 
 
 @dataclass
@@ -196,12 +198,7 @@ def _partition_room(rng, lower, upper, t, door: bool):
     hole_lo = (inner_lo[0] + margin[0], inner_lo[1] + margin[1])
     hole_hi = (split - 0.5 * t - margin[0], inner_hi[1] - margin[1])
     lo, hi = lower, upper
-    parts = [] if t == 0.0 else [box(a, b) for a, b in (
-        ((lo[0], lo[1], lo[2]), (hi[0], hi[1], lo[2] + t)), ((lo[0], lo[1], lo[2]), (lo[0] + t, hi[1], hi[2])),
-        ((hi[0] - t, lo[1], lo[2]), (hi[0], hi[1], hi[2])), ((lo[0], lo[1], lo[2]), (hi[0], lo[1] + t, hi[2])),
-        ((lo[0], hi[1] - t, lo[2]), (hi[0], hi[1], hi[2])))]
-    if t == 0.0:  # the box less its ceiling (box's order: bottom, top, front, back, left, right)
-        parts.append(np.delete(box(lower, upper), [2, 3], axis=0))
+    parts = shell(lower, upper, t, top=False)
     parts.append(rectangle_with_hole(2, hi[2], (lo[0], lo[1]), (hi[0], hi[1]), hole_lo, hole_hi, t, -1.0))
     dark_face = split + 0.5 * t  # the sealed side's face of the inner wall
     if door:
@@ -257,17 +254,13 @@ def _gable_room(rng, lower, upper, t):
     mid = 0.5 * (ly + hy)
     eave, ridge = hz, hz + rise  # the roof's inner face: eave height at the walls' inner faces, ridge height at the middle
     il, ih = np.array([lx + t, ly + t, lz + t]), np.array([hx - t, hy - t, eave])
-    parts, faces = [], box_faces(il, ih)[:5]  # not its top: air under the roof
+    parts, faces = shell(lower, upper, t, top=False), box_faces(il, ih)[:5]  # not its top: air under the roof
     if t == 0.0:
-        parts.append(np.delete(box(lower, upper), [2, 3], axis=0))
         for y in (ly, hy):
             parts.append(quad((lx, y, eave), (hx - lx, 0, 0), (0, mid - y, rise)))
         for x in (lx, hx):
             parts.append(np.array([[(x, ly, eave), (x, hy, eave), (x, mid, ridge)]], dtype=np.float32))
     else:
-        parts += [box(a, b) for a, b in (((lx, ly, lz), (hx, hy, lz + t)), ((lx, ly, lz), (lx + t, hy, hz)),
-                                         ((hx - t, ly, lz), (hx, hy, hz)), ((lx, ly, lz), (hx, ly + t, hz)),
-                                         ((lx, hy - t, lz), (hx, hy, hz)))]
         for y, inner_y in ((ly, ly + t), (hy, hy - t)):
             run = mid - inner_y
             slope = np.array([0.0, run, rise])
