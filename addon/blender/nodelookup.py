@@ -285,8 +285,8 @@ def _plane_textures(build: NodeBuilder, tag: str, source: GroupLevel, cell, cell
     base = _texel_uv(build, f"{tag}Plane", cell, layout)
     uv, _ = _slice_uv(build, f"{tag}Plane Z", cell_z, base, layout, upper=False)
 
-    def read(page: int, label: str):
-        return _texture(build, label, _offset_uv(build, uv, layout.page_offset(page), f"{label} UV"), source.images["planes"], frames)
+    def read(page: int, label: str, part: NodeBuilder = build):
+        return _texture(part, label, _offset_uv(part, uv, layout.page_offset(page), f"{label} UV"), source.images["planes"], frames)
 
     count = source.planes
     nodes = {"planes": [read(k, f"{tag}Plane {k}") for k in range(count)]}
@@ -295,12 +295,8 @@ def _plane_textures(build: NodeBuilder, tag: str, source: GroupLevel, cell, cell
         # Read where they are summed (_piece_visibility), by the builder given: made here with the
         # planes, their 32 values were alive on Cycles' SVM stack across the plane tests' set-up,
         # and the facing test (lookup.ON_PIECE_FACING) ran Blender 4.2's out of it.
-        def read_visibility(part: NodeBuilder, m: int, half: int):
-            label = f"{tag}Piece {m} Visibility {4 * half}-{4 * half + 3}"
-            return _texture(part, label, _offset_uv(part, uv, layout.page_offset(visibility_page(count, m, half)), f"{label} UV"),
-                            source.images["planes"], frames)
-
-        nodes["visibility"] = read_visibility
+        nodes["visibility"] = lambda part, m, half: read(visibility_page(count, m, half), f"{tag}Piece {m} Visibility {4 * half}-{4 * half + 3}",
+                                                         part)
     return nodes
 
 
@@ -326,8 +322,9 @@ class _PlaneGroup:
     signed: object = None
 
 
-def _side_ramps(build: NodeBuilder, tag: str, shared: Shared, groups: list, tol: float) -> None:
-    """Each group's aligned, not_sharp and signed (_PlaneGroup), used by the plane tests and the pieces."""
+def _side_ramps(build: NodeBuilder, tag: str, shared: Shared, groups: list, tol: float, pieces: bool) -> None:
+    """Each group's aligned, not_sharp and signed (_PlaneGroup), used by the plane tests and the
+    pieces, and facing_piece for a level with pieces."""
     normal_xyz = [build.combine(c, c, c, f"{tag}Normal {'XYZ'[axis]} Splat") for axis, c in enumerate(shared.normal_xyz)]
     ramp = lookup.ANCHOR_RAMP * tol
     for group in groups:
@@ -335,8 +332,9 @@ def _side_ramps(build: NodeBuilder, tag: str, shared: Shared, groups: list, tol:
                                    label=f"{group.name} Alignment")
         group.aligned = build.map_range(facing, (lookup.ON_PIECE_ALIGNMENT,) * 3, (lookup.ON_PIECE_ALIGNMENT + 0.2,) * 3, (0.0,) * 3,
                                         (1.0,) * 3, f"{group.name} Aligned", True)
-        group.facing_piece = build.map_range(facing, (lookup.ON_PIECE_FACING[0],) * 3, (lookup.ON_PIECE_FACING[1],) * 3, (0.0,) * 3,
-                                             (1.0,) * 3, f"{group.name} Facing Its Piece", True)
+        if pieces:
+            group.facing_piece = build.map_range(facing, (lookup.ON_PIECE_FACING[0],) * 3, (lookup.ON_PIECE_FACING[1],) * 3, (0.0,) * 3,
+                                                 (1.0,) * 3, f"{group.name} Facing Its Piece", True)
         group.not_sharp = build.map_range(group.distance, (0.0,) * 3, (ramp,) * 3, (1.0,) * 3, (0.0,) * 3, f"{group.name} Not Sharp", True)
         # a ramp far inside not_sharp's, so where it is not yet +-TOL h, not_sharp is 1 and the
         # tests that use it pass whatever it gives
@@ -496,7 +494,7 @@ def _visibility_factors(build: NodeBuilder, tag: str, source: GroupLevel, shared
     q000 = [-0.5 * h if n > 1 else 0.0 for n in grid.dims]
     x, y, z = shared.normal_xyz
     groups = _plane_groups(build, tag, textures["planes"], offset_xyz) if textures.get("planes") else []
-    _side_ramps(build, tag, shared, groups, tol)
+    _side_ramps(build, tag, shared, groups, tol, source.pieces)
     ramps = []
     for group in groups:
         # 1 - a_j = aligned (1 - clamp(|s_j(x)| / (TOL h) - 1, 0, 1)) + (1 - aligned) not_sharp: a
