@@ -35,6 +35,7 @@ uniform int lookup_visibility_offset;  // LOOKUP_PLANE_VISIBILITY
 uniform int lookup_anchor_offset;  // LOOKUP_ANCHORS
 uniform lreal lookup_anchor_ramp;  // lookup.ANCHOR_RAMP
 uniform lreal lookup_parallel_left_out;  // lookup.PARALLEL_LEFT_OUT
+uniform lreal lookup_closed_step;  // visibility.CLOSED_SIDE_STEP
 uniform lreal lookup_alignment;  // lookup.ON_PIECE_ALIGNMENT
 uniform vec2 lookup_piece_facing;  // lookup.ON_PIECE_FACING
 uniform lreal lookup_tolerance;  // lookup.TOLERANCE, in cells
@@ -115,6 +116,7 @@ vec3 lookup_visible(lvec3 p, lvec3 n) {
 #ifdef LOOKUP_PLANE_VISIBILITY
     lreal on[LOOKUP_PLANES];  // o_j: p on plane j's surface piece
     lreal on_total = 0.0;
+    lreal closed_far[LOOKUP_PLANES];  // z_j: piece j closes the side of its plane that p is not on
 #endif
     for (int k = 0; k < LOOKUP_PLANES; ++k) {
         for (int j = 0; j < 4; ++j) plane[k][j] = lreal(uintBitsToFloat(lookup_surfaces[(k * 4 + j) * duals + dual]));
@@ -133,7 +135,13 @@ vec3 lookup_visible(lvec3 p, lvec3 n) {
         bool used = any(notEqual(plane[k].xyz, lvec3(0.0)));
         lreal off_piece = abs(side);
 #ifdef LOOKUP_ANCHORS
-        off_piece = max(off_piece - lreal(uintBitsToFloat(lookup_surfaces[lookup_anchor_offset + (k * 4 + 3) * duals + dual])), lreal(0.0));
+        // The anchor's w: the half thickness plus lookup_closed_step cells times the closed sides'
+        // flags (visibility.pack_anchor_w; bit 0 the positive side, bit 1 the negative side).
+        lreal w = lreal(uintBitsToFloat(lookup_surfaces[lookup_anchor_offset + (k * 4 + 3) * duals + dual]));
+        lreal flags = floor(w / (lookup_closed_step * h) + 0.25);
+        off_piece = max(off_piece - max(w - flags * lookup_closed_step * h, lreal(0.0)), lreal(0.0));
+        lreal closed_negative = floor(0.5 * flags);
+        closed_far[k] = side > 0.0 ? closed_negative : flags - 2.0 * closed_negative;  // the side p is not on
 #endif
         lreal facing_piece = clamp((facing - lreal(lookup_piece_facing.x)) / lreal(lookup_piece_facing.y - lookup_piece_facing.x), 0.0, 1.0);
         on[k] = used ? clamp(2.0 - 2.0 * off_piece / tolerance, 0.0, 1.0) * facing_piece : lreal(0.0);
@@ -198,7 +206,8 @@ vec3 lookup_visible(lvec3 p, lvec3 n) {
         // that surface where j's anchor is (or within a tolerance of it), and leaves out a plane
         // parallel to it: f_i in lookup.py.
         for (int j = 0; j < LOOKUP_PLANES; ++j) {
-            lreal rho = clamp(anchor_ahead[j] / (lookup_anchor_ramp * tolerance), -1.0, 1.0) - lookup_parallel_left_out * along_p[j];
+            lreal rho = max(clamp(anchor_ahead[j] / (lookup_anchor_ramp * tolerance), -1.0, 1.0) - lookup_parallel_left_out * along_p[j],
+                            (lookup_parallel_left_out + 2.0) * closed_far[j] - lookup_parallel_left_out - 1.0);
             lreal on_piece = clamp(1.0 + rho * ahead_c / tolerance, 0.0, 1.0);
             fallback_tests *= 1.0 - dropped[j] * on_piece;
         }

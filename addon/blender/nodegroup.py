@@ -159,7 +159,8 @@ def _fill_node_group(tree, levels: list[GroupLevel], frames: SequenceFrames, int
     tree["lpv_probes"] = json.dumps(levels[0].probes_layout.to_json())
     tree["lpv_channels"] = ("probes: page j = SH9_ORDER coefficient j, RGB = red, green, blue, A = 1 (page 0: the probe mask); "
                             "planes: page k = plane k, RGBA = (nx, ny, nz, d); with pieces page K + m = piece m's anchor (RGB) "
-                            "and half thickness (A), pages 2K + 2m, 2K + 2m + 1 = its traced visibility of corners 0-3, 4-7")
+                            "and half thickness with its closed sides (A, visibility.pack_anchor_w), "
+                            "pages 2K + 2m, 2K + 2m + 1 = its traced visibility of corners 0-3, 4-7")
     # Every level, finest first (level 0 repeats the properties above): what a sequence shares.
     tree["lpv_level_count"] = len(levels)
     tree["lpv_levels"] = json.dumps([

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Optional
 
-from ..engine import lookup, sh
+from ..engine import lookup, sh, visibility
 from ..engine.grid import Grid
 from ..formats.atlas import PagedLayout, anchor_page, visibility_page
 from .nodebuild import NodeBuilder, SequenceFrames, apply_to_image_user
@@ -142,6 +142,11 @@ def _texture(build: NodeBuilder, label: str, uv, image, frames: SequenceFrames):
     texture.image = image
     apply_to_image_user(texture.image_user, frames)
     return texture
+
+
+# A UV offset far inside a texel (1/4 of one at 250,000 texels across) that float32 holds beside
+# a page's offset (< 1): _plane_textures' second reads of a page.
+UV_NUDGE = 1e-6
 
 
 def _offset_uv(build: NodeBuilder, uv, offset, label: str):
@@ -285,13 +290,20 @@ def _plane_textures(build: NodeBuilder, tag: str, source: GroupLevel, cell, cell
     base = _texel_uv(build, f"{tag}Plane", cell, layout)
     uv, _ = _slice_uv(build, f"{tag}Plane Z", cell_z, base, layout, upper=False)
 
-    def read(page: int, label: str, part: NodeBuilder = build):
-        return _texture(part, label, _offset_uv(part, uv, layout.page_offset(page), f"{label} UV"), source.images["planes"], frames)
+    def read(page: int, label: str, part: NodeBuilder = build, again: int = 0):
+        # `again`: a second read of a page already read (its UV nudged by again * UV_NUDGE, far
+        # inside the texel, which reads the same texel): Cycles merges identical nodes, and one
+        # read for two uses far apart keeps its values on the SVM stack between them
+        offset = layout.page_offset(page)
+        return _texture(part, label, _offset_uv(part, uv, (offset[0] + again * UV_NUDGE, offset[1]), f"{label} UV"), source.images["planes"],
+                        frames)
 
     count = source.planes
     nodes = {"planes": [read(k, f"{tag}Plane {k}") for k in range(count)]}
     if source.pieces:
         nodes["anchors"] = [read(anchor_page(count, m), f"{tag}Anchor {m}") for m in range(count)]
+        # the fallback's own reads of the anchors (_fallback_ranges), after the pieces' part
+        nodes["anchors again"] = lambda m: read(anchor_page(count, m), f"{tag}Fallback Anchor {m}", again=1)
         # Read where they are summed (_piece_visibility), by the builder given: made here with the
         # planes, their 32 values were alive on Cycles' SVM stack across the plane tests' set-up,
         # and the facing test (lookup.ON_PIECE_FACING) ran Blender 4.2's out of it.
@@ -390,8 +402,7 @@ def _piece_visibility(build: NodeBuilder, tag: str, shared: Shared, count: int, 
     for g, group in enumerate(groups):
         # within half the tolerance of the piece's surface (full), out to the tolerance (none):
         # |s_j(x)| less the piece's half thickness (its anchor's alpha), negative inside it
-        rows = [textures["anchors"][3 * g + r].outputs["Alpha"] for r in range(group.rows)]
-        thickness = build.combine(*(rows + [0.0] * (3 - group.rows)), f"{group.name} Half Thickness")
+        thickness = _half_thickness(build, group, textures, g, tol)
         off_piece = build.vector_math("SUBTRACT", group.distance, thickness, label=f"{group.name} Off Piece")
         near = build.map_range(off_piece, (0.5 * tol,) * 3, (tol,) * 3, (1.0,) * 3, (0.0,) * 3, f"{group.name} Near", True)
         on_x.append(build.separate(build.vector_math("MULTIPLY", near, group.facing_piece, label=f"{group.name} On Plane"), f"{group.name} On")[:3])
@@ -432,14 +443,31 @@ def _piece_visibility(build: NodeBuilder, tag: str, shared: Shared, count: int, 
     return share, values
 
 
+def _half_thickness(build: NodeBuilder, group, textures: dict, g: int, tol: float):
+    """Plane group g's pieces' half thicknesses as a vector, from their anchors' alpha w = half
+    thickness + step flags (visibility.unpack_anchor_w: flags = floor(w / step + 1/4), step =
+    CLOSED_SIDE_STEP cells); tol = TOLERANCE h."""
+    rows = [textures["anchors"][3 * g + r].outputs["Alpha"] for r in range(group.rows)]
+    w = build.combine(*(rows + [0.0] * (3 - group.rows)), f"{group.name} Anchor W")
+    step = visibility.CLOSED_SIDE_STEP * tol / lookup.TOLERANCE
+    flags = build.vector_math("FLOOR", build.vector_math("MULTIPLY_ADD", w, (1.0 / step,) * 3, (0.25,) * 3, label=f"{group.name} Closed Steps"),
+                              label=f"{group.name} Closed Flags")
+    return build.vector_math("MAXIMUM", build.vector_math("MULTIPLY_ADD", flags, (-step,) * 3, w, label=f"{group.name} Half Thickness W"),
+                             (0.0, 0.0, 0.0), label=f"{group.name} Half Thickness")
+
+
 def _fallback_ranges(build: NodeBuilder, tag: str, shared: Shared, textures: dict, groups: list, back_beta, tol: float) -> list:
-    """Per plane group, rho_j of lookup._fallback_tests for every corner: clamp(d_j / (ANCHOR_RAMP TOL
-    h), -1, 1) - PARALLEL_LEFT_OUT l_j, with d_j = n . (anchor_j - x) = n . anchor_j + back_beta
-    (back_beta = -n . (x - centre)). One vector per group, and two nodes per corner and group
-    (_fallback_tests): with more, two cascade levels ran out of Cycles' SVM stack."""
+    """Per plane group, rho_j of lookup._fallback_tests for every corner (lookup._fallback_sides):
+    max(clamp(d_j / (ANCHOR_RAMP TOL h), -1, 1) - PARALLEL_LEFT_OUT l_j, (PARALLEL_LEFT_OUT + 2) z_j
+    - PARALLEL_LEFT_OUT - 1), with d_j = n . (anchor_j - x) = n . anchor_j + back_beta (back_beta =
+    -n . (x - centre)) and z_j whether piece j closes the side of its plane that x is not on (its
+    anchor's flags, visibility.unpack_anchor_w). One vector per group, and two nodes per corner and group
+    (_fallback_tests): with more, two cascade levels ran out of Cycles' SVM stack; z_j is folded
+    into rho_j here, before the corners, for that reason."""
     ramp = lookup.ANCHOR_RAMP * tol
     ahead = []
-    for m, anchor in enumerate(textures["anchors"]):  # n . anchor_m from the anchor's components (a colour into a vector
+    anchors = [textures["anchors again"](m) for m in range(len(textures["anchors"]))]
+    for m, anchor in enumerate(anchors):  # n . anchor_m from the anchor's components (a colour into a vector
         # socket would be a conversion node, which Cycles compiles after all others: nodegroup.py)
         components = build.add("ShaderNodeSeparateColor", f"{tag}Fallback Anchor {m} XYZ", {0: anchor.outputs["Color"]}, mode="RGB").outputs
         value = back_beta
@@ -451,7 +479,22 @@ def _fallback_ranges(build: NodeBuilder, tag: str, shared: Shared, textures: dic
         rows = ahead[3 * g : 3 * g + group.rows]
         d = build.combine(*(rows + [0.0] * (3 - len(rows))), f"{group.name} Anchors Ahead")
         rho = build.map_range(d, (-ramp,) * 3, (ramp,) * 3, (-1.0,) * 3, (1.0,) * 3, f"{group.name} Anchors Side", True)
-        sides.append(build.vector_math("MULTIPLY_ADD", group.aligned, (-lookup.PARALLEL_LEFT_OUT,) * 3, rho, label=f"{group.name} Fallback Side"))
+        rho = build.vector_math("MULTIPLY_ADD", group.aligned, (-lookup.PARALLEL_LEFT_OUT,) * 3, rho, label=f"{group.name} Fallback Side")
+        # z_j = floor((w_j / step + 1/4) m) mod 2, m = 1 where x lies on the negative side (bit 0,
+        # the positive side's flag) and 1/2 where on the positive side (bit 1): one vector alive
+        # at a time (two cascade levels had no room for the flags' decoding on Cycles' SVM stack)
+        rows = [anchors[3 * g + r].outputs["Alpha"] for r in range(group.rows)]
+        w = build.combine(*(rows + [0.0] * (3 - group.rows)), f"{group.name} Fallback Anchor W")
+        step = visibility.CLOSED_SIDE_STEP * tol / lookup.TOLERANCE
+        scale = build.map_range(group.signed, (-tol,) * 3, (tol,) * 3, (1.0 / step,) * 3, (0.5 / step,) * 3, f"{group.name} Far Flag Scale", True)
+        bit = build.vector_math("MULTIPLY_ADD", w, scale, build.vector_math("MULTIPLY", scale, (0.25 * step,) * 3,
+                                                                             label=f"{group.name} Far Flag Offset"),
+                                label=f"{group.name} Far Flag Steps")
+        closed_far = build.vector_math("MODULO", build.vector_math("FLOOR", bit, label=f"{group.name} Far Flag Floor"), (2.0, 2.0, 2.0),
+                                       label=f"{group.name} Closed Far Side")
+        floor = build.vector_math("MULTIPLY_ADD", closed_far, (lookup.PARALLEL_LEFT_OUT + 2.0,) * 3, (-lookup.PARALLEL_LEFT_OUT - 1.0,) * 3,
+                                  label=f"{group.name} Closed Side Floor")
+        sides.append(build.vector_math("MAXIMUM", rho, floor, label=f"{group.name} Fallback Side Closed"))
     return sides
 
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from . import sh
 from .grid import Grid
-from .visibility import ANCHOR_RAMP, TOLERANCE  # defined with the pieces, whose anchors the bake clears by them
+from .visibility import ANCHOR_RAMP, TOLERANCE, unpack_anchor_w  # defined with the pieces, whose anchors the bake clears by them
 
 
 def _check_points(points, normals) -> tuple[np.ndarray, np.ndarray]:
@@ -225,11 +225,25 @@ def irradiance_gpu(gpu, volume_buffer, grid: Grid, points, normals) -> np.ndarra
 #   e_ij = clamp(1 + rho_j n . (c_i - x) / TOLERANCE, 0, 1), rho_j = clamp(d_j / (ANCHOR_RAMP
 #   TOLERANCE), -1, 1) - PARALLEL_LEFT_OUT l_j: the sign of d_j = n . (anchor_j - x) (0 for an
 #   anchor on x's plane, which so keeps the test), less a large number for a plane parallel to x's
-#   surface. A column's other faces lie behind the face x is on, so they pass the probes in front
+#   surface; and rho_j is at least 1 where piece j closes the side of its plane that x is not on
+#   (z_j = 1: it sees less than half the corner probes on that side, visibility.closed_sides):
+#   rho_j = max(that, (PARALLEL_LEFT_OUT + 2) z_j - PARALLEL_LEFT_OUT - 1) (_fallback_sides).
+#   A column's other faces lie behind the face x is on, so they pass the probes in front
 #   of it (past their edges); a wall standing on the floor x is on rises in front of it and stops
-#   the probes beyond it. A plane parallel to x's surface (l_j = 1: a ceiling over a floor) is left
-#   out, as before, for the probes more than 1/PARALLEL_LEFT_OUT of a tolerance in front of x (only
-#   those count, b_i): whether its piece reaches over x is what x's plane cannot tell. Measured
+#   the probes beyond it. A piece that closes its far side stops the probes beyond it wherever its
+#   anchor lies: a slab ceiling's inner face whose anchor lay in the top of the wall x is on (the
+#   ceiling runs on over the wall), or across a room's concave corner, behind x's surface, let a
+#   point on that wall 2 mm under the ceiling read the sunlit probe over the roof (34% of a wall
+#   facing the sunlit ground; `python -m tools.accuracy.leaks --shape l_plan --rotated`, seed 51).
+#   Rooms that leak of 100 (tools.accuracy.leaks), before / with z_j: turned L plans 11 / 4,
+#   turned partitions 5 / 0, turned doors 5 / 0, turned boxes 1 / 0, gables 12 / 6, turned gables
+#   16 / 5; the axis-aligned shapes stay at 0. Tried: each probe's own V_ji instead of a side's
+#   (e_ij -> 1 - (1 - e_ij) V_ji): 3 / 0 / 0 / 0 / 5 / 5, but its 32 more texels per shading
+#   point ran Cycles' SVM stack out at one level on Blender 4.2 and at two on 5.0.
+#   A plane parallel to x's surface (l_j = 1: a ceiling over a floor) is left out, as before,
+#   for the probes more than 1/PARALLEL_LEFT_OUT of a tolerance in front of x (only those count,
+#   b_i): whether its piece reaches over x is what x's plane cannot tell (unless it closes its far
+#   side: z_j keeps its test too). Measured
 #   (`python -m tools.accuracy.leaks`): turned rooms (`--rotated --seeds 0:100`) 24 of 100 leaked,
 #   now 1 (seed 23, a probe 0.1 mm inside a wall that saw through it: probes.ON_SURFACE mends it,
 #   and then none leaks); axis-aligned ones (0:300) and the add-on's
@@ -260,12 +274,20 @@ ON_PIECE_ALIGNMENT = 0.7  # |n . n_j| from which x's surface may be plane j's fo
 PARALLEL_LEFT_OUT = 100.0  # the fallback leaves out a plane parallel to x's surface for probes 0.01 tolerances in front of x
 
 
-def _fallback_tests(dropped, along, ahead_c, anchor_ahead, tolerance) -> np.ndarray:
+def _fallback_sides(anchor_ahead, closed_far, along, tolerance) -> np.ndarray:
+    """rho_j (K, N) of the fallback's tests (the comment above): max(clamp(d_j / (ANCHOR_RAMP
+    TOLERANCE), -1, 1) - PARALLEL_LEFT_OUT l_j, (PARALLEL_LEFT_OUT + 2) z_j - PARALLEL_LEFT_OUT
+    - 1), anchor_ahead d_j, closed_far z_j (0 or 1), along l_j: rho_j >= 1 where z_j = 1, and the
+    first term (never below -PARALLEL_LEFT_OUT - 1) where z_j = 0."""
+    rho = np.clip(anchor_ahead / (ANCHOR_RAMP * tolerance), -1.0, 1.0) - PARALLEL_LEFT_OUT * along
+    return np.maximum(rho, (PARALLEL_LEFT_OUT + 2.0) * closed_far - PARALLEL_LEFT_OUT - 1.0)
+
+
+def _fallback_tests(dropped, rho, ahead_c, tolerance) -> np.ndarray:
     """f_i (N,) of one corner probe c (the comment above): prod_j (1 - a_j (1 - clamp(sgn(s_j(x))
     s_j(c) / TOLERANCE, 0, 1)) clamp(1 + rho_j n . (c - x) / TOLERANCE, 0, 1)); dropped (K, N) is
-    a_j (1 - clamp(...)), what plane j's test takes from the probe, along (K, N) l_j, ahead_c (N,)
-    n . (c - x), anchor_ahead (K, N) d_j."""
-    rho = np.clip(anchor_ahead / (ANCHOR_RAMP * tolerance), -1.0, 1.0) - PARALLEL_LEFT_OUT * along
+    a_j (1 - clamp(...)), what plane j's test takes from the probe, rho (K, N) _fallback_sides,
+    ahead_c (N,) n . (c - x)."""
     return np.prod(1.0 - dropped * np.clip(1.0 + rho * ahead_c[None] / tolerance, 0.0, 1.0), axis=0)
 
 
@@ -315,12 +337,16 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
     if plane_visibility is not None:
         used = np.any(plane[:, :3] != 0.0, axis=1)  # (K, N)
         anchor = per_dual_cell(anchors) if anchors is not None else None  # (K, 4, N): from the centre, and the half thickness
-        off_piece = np.abs(side_x) if anchor is None else np.maximum(np.abs(side_x) - anchor[:, 3], 0.0)
+        if anchor is not None:
+            half_thickness, closed_positive, closed_negative = unpack_anchor_w(anchor[:, 3], h)
+        off_piece = np.abs(side_x) if anchor is None else np.maximum(np.abs(side_x) - half_thickness, 0.0)
         facing_piece = np.clip((facing - ON_PIECE_FACING[0]) / (ON_PIECE_FACING[1] - ON_PIECE_FACING[0]), 0.0, 1.0)
         on = used * np.clip(2.0 - 2.0 * off_piece / tolerance, 0.0, 1.0) * facing_piece
         if anchor is not None:
             side_anchor = np.einsum("kjn,mjn->mkn", plane[:, :3], anchor[:, :3]) + plane[None, :, 3]  # (piece m, plane k, N)
             anchor_ahead = np.einsum("kjn,nj->kn", anchor[:, :3], n) - np.einsum("nj,nj->n", p - centre, n)[None]  # n . (anchor_j - x)
+            # z_j: piece j closes the side of its plane that x does not lie on
+            rho = _fallback_sides(anchor_ahead, np.where(sign_x > 0.0, closed_negative, closed_positive), along, tolerance)
             same_side = np.clip(sign_x[None] * side_anchor / tolerance, 0.0, 1.0)
             apart = np.clip(2.0 * np.abs(side_anchor) / tolerance - 1.0, 0.0, 1.0)  # g_jk
             on = on * np.prod(1.0 - sharp[None] * apart * (1.0 - same_side), axis=1)
@@ -352,7 +378,7 @@ def probe_irradiance_cpu(radiance_sh: np.ndarray, probe_mask: np.ndarray, planes
         fallback_v = v  # b_i f_i
         if plane_visibility is not None:
             if anchor is not None:
-                fallback_v = v * _fallback_tests(dropped, along, ahead_c, anchor_ahead, tolerance)
+                fallback_v = v * _fallback_tests(dropped, rho, ahead_c, tolerance)
             tests = on_share * piece[corner] + (1.0 - on_share) * tests
         if corner_visibility is not None:
             tests = np.asarray(corner_visibility, dtype=np.float64)[:, corner]

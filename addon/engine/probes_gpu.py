@@ -38,7 +38,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from . import bvh as bvh_module
-from . import lookup, sh, surface_light
+from . import lookup, sh, surface_light, visibility
 from .grid import Grid
 from .probes import DEFAULT_RAYS, DIRECTION_SETS, GatherResult, direction_sets, on_surface_distance, set_of, sun_terms
 from .scene import SceneData
@@ -189,6 +189,7 @@ class _LevelBuffers:
         _set(prog, "lookup_anchor_offset", int(self.anchor_offset))
         _set(prog, "lookup_anchor_ramp", float(lookup.ANCHOR_RAMP))
         _set(prog, "lookup_parallel_left_out", float(lookup.PARALLEL_LEFT_OUT))
+        _set(prog, "lookup_closed_step", float(visibility.CLOSED_SIDE_STEP))
         self.radiance.bind_to_storage_buffer(6)
         if self.surfaces is not None:
             self.surfaces.bind_to_storage_buffer(7)

@@ -21,7 +21,8 @@ dual cell, from samples on the triangles (occlusion.sample_points, at most half 
     anchors (K, 4, dz, dy, dx): the mean of its samples, from the dual cell's centre (metres),
       and the piece's half thickness: the largest distance of its samples from its plane (a
       plane group holds every surface within a quarter cell of its plane: both faces of a slab
-      wall thinner than that, a floor laid over the ground);
+      wall thinner than that, a floor laid over the ground), with the sides of its plane that
+      the piece closes packed into the same number (closed_sides, pack_anchor_w);
     plane_visibility (K, 8, dz, dy, dx): from samples spread over the piece, the fraction of free
       segments to each of the 8 corner probes (Embree rays, each leaving the surface on the side
       the probe is on), corners in the lookup's order (x fastest).
@@ -64,6 +65,15 @@ VISIBILITY_SAMPLES = 8
 # (_clear_of_crossing_planes), so they are defined here, with the pieces.
 TOLERANCE = 0.05
 ANCHOR_RAMP = 0.01  # x's distance to a plane (in TOLERANCEs) from which its side decides which piece x is on
+# A piece closes a side of its plane where it sees less than this share of the corner probes on
+# it (closed_sides). Measured on the leak hunts (`python -m tools.accuracy.leaks --shape S
+# --rotated` and gable rooms; rooms that leak of 100, l_plan turned / gable / gable turned /
+# partition turned): closed only where it sees none of them 6 / 10 / 11 / 2, below half 4 / 6 / 5 /
+# 0, below three quarters: see docs/accuracy.md.
+CLOSED_SIDE_SEEN = 0.5
+# The flags' step in an anchor's fourth component (pack_anchor_w), in cells: more than twice any
+# half thickness (a plane group's layers lie within MERGE_DISTANCE + OFFSET_STEP of its plane).
+CLOSED_SIDE_STEP = 4.0
 
 
 @dataclass
@@ -212,8 +222,47 @@ class FirstPass:
         if traced is not None:
             visibility = np.ones((D, K, 8), dtype=np.float32)
             visibility[cell, rank] = traced[kept]
+            anchors[..., 3] = pack_anchor_w(anchors[..., 3], closed_sides(grid, planes, visibility), grid.cell_size)
             visibility = columns(visibility)
         return SurfaceData(self.probe_mask, columns(planes), len(pieces.key) - len(kept), self.count, visibility, columns(anchors), region)
+
+
+def closed_sides(grid: Grid, planes: np.ndarray, visibility: np.ndarray) -> np.ndarray:
+    """Which sides of each piece's plane it closes, int (D, K): bit 0 its positive side, bit 1 its
+    negative side, from planes (D, K, 4) and traced visibility (D, K, 8): a side is closed where
+    the piece sees less than CLOSED_SIDE_SEEN of the dual cell's corner probes on it (the mean of
+    its visibility of them; a side with no corner probe is not). The inner face of a slab ceiling
+    closes its upper side (its other face is over it), a single-plane ceiling under the open sky
+    does not; the part of a ceiling that runs on over a wall's top sees nothing above it either.
+    The lookup's fallback keeps the test of a plane whose piece closes the side a probe is on,
+    whatever side of x's surface its anchor lies (lookup._fallback_tests)."""
+    dims = np.asarray(grid.dims)
+    corner = np.where(dims > 1, CORNER_BITS - 0.5, 0.0) * grid.cell_size  # (8, 3): the corner probes from the dual cell's centre
+    side = np.einsum("dkj,cj->dkc", planes[..., :3].astype(np.float64), corner) + planes[..., 3:4]  # (D, K, 8)
+    flags = np.zeros(planes.shape[:2], dtype=np.int64)
+    for bit, on_side in enumerate((side > 0.0, side < 0.0)):
+        count = on_side.sum(axis=2)
+        seen = np.divide((visibility * on_side).sum(axis=2), count, out=np.ones(count.shape), where=count > 0)
+        flags |= (seen < CLOSED_SIDE_SEEN).astype(np.int64) << bit
+    return flags
+
+
+def pack_anchor_w(half_thickness: np.ndarray, flags: np.ndarray, h: float) -> np.ndarray:
+    """An anchor's fourth component: the piece's half thickness plus CLOSED_SIDE_STEP cells times
+    its closed_sides flags (unpack_anchor_w reads them back). The lookups read a piece's anchor
+    as four numbers (a texel of the planes image, 4 words of the GPU buffer), so the flags share
+    the half thickness's number, which is less than a cell."""
+    return (np.minimum(half_thickness, 0.5 * CLOSED_SIDE_STEP * h) + CLOSED_SIDE_STEP * h * flags).astype(np.float32)
+
+
+def unpack_anchor_w(w: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(half thickness, positive side closed, negative side closed) of anchors' fourth components
+    (pack_anchor_w; an anchor saved before the flags holds its half thickness alone: none closed)."""
+    # A quarter step up: the half thickness is at most half a step, and a float32 w of flags
+    # times the step with no thickness may round to just under it.
+    flags = np.floor(np.asarray(w, dtype=np.float64) / (CLOSED_SIDE_STEP * h) + 0.25)
+    negative = np.floor(0.5 * flags)
+    return np.maximum(w - flags * CLOSED_SIDE_STEP * h, 0.0), flags - 2.0 * negative, negative
 
 
 def _clear_of_crossing_planes(planes: np.ndarray, anchors: np.ndarray, tolerance: float) -> None:

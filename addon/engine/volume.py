@@ -51,9 +51,11 @@ class LightVolume:
     planes: float32 (K, 4, dz, dy, dx), the dual cells' surface planes (visibility.py; None: none).
     plane_visibility: float32 (K, 8, dz, dy, dx), each surface piece's fraction of free segments
     to each corner probe of its dual cell, and anchors: float32 (K, 4, dz, dy, dx), the mean of
-    each piece's samples from its dual cell's centre and the piece's half thickness (visibility.py;
-    None: the plane tests alone). Anchors of 3 components (a bake saved before the half thickness
-    existed) read as half thickness 0, the lookup they were baked for.
+    each piece's samples from its dual cell's centre and the piece's half thickness with the
+    sides of its plane it closes packed in (visibility.pack_anchor_w; None: the plane tests
+    alone). Anchors of 3 components (a bake saved before the half thickness existed) read as half
+    thickness 0, and a fourth component without the flags as no side closed: the lookup they were
+    baked for.
     intensity_sh: the 'lpv' transport's own result, float32 (3, 4, nz, ny, nx): the radiant
     intensity (W/sr) accumulated over the injected light and every propagation step, which
     radiance_sh is derived from (from_intensity); None for other transports.

@@ -28,7 +28,8 @@ cascades multiply the levels.
     page k          plane k, RGBA = (nx, ny, nz, d), s(x) = n . (x - dual centre) + d (unused: 0);
   and for a level with pieces (plane_visibility and anchors; 4 K pages, 4 x 4 for K = 4):
     page K + m      piece m's anchor (from the dual cell's centre, metres): RGB, A = its half
-                    thickness (metres; 0 in images written before it existed);
+                    thickness (metres; 0 in images written before it existed) plus the sides
+                    of its plane it closes (visibility.pack_anchor_w);
     page 2K + 2m    piece m's traced visibility of corners 0-3 (corner c = px + 2 py + 4 pz) as RGBA,
     page 2K + 2m + 1  of corners 4-7.
 

@@ -258,7 +258,7 @@ def test_exr_files_load_as_rgba_float_images(scene, kind):
     group = bpy.data.node_groups[writeback.NODE_GROUP_NAME]
     textures = [n for n in nodegroup.all_nodes(group) if n.bl_idname == "ShaderNodeTexImage"]
     # 8 corner probes x the pages of the bands that hold light (4: band 0-1; 9: band 0-2), and the
-    # surfaces' pages (4 planes, 4 anchors, 2 x 4 visibility).
+    # surfaces' pages (4 planes, 4 anchors, 2 x 4 visibility, the 4 anchors again for the fallback).
     assert len(textures) == TEXTURES_PER_LEVEL[kind]
     for node in textures:
         assert node.interpolation == "Closest" and node.extension == "EXTEND"
@@ -418,13 +418,21 @@ def test_node_group_irradiance_matches_engine(scene, tmp_path, engine, kind):
         # The pieces with a half thickness (the layer under the tilted plane) see the corners in
         # a pattern the plane tests do not give, so that counting a point as on them or not (the
         # thickness) changes its light.
-        layered = (volume.anchors[:, 3] > 0.0)[:, None]
+        h = volume.grid.cell_size
+        thickness, positive, negative = visibility.unpack_anchor_w(volume.anchors[:, 3], h)
+        layered = (thickness > 0.0)[:, None]
         pattern = np.array([1.0, 0.2, 0.6, 1.0, 0.3, 1.0, 0.8, 0.4], dtype=np.float32)[None, :, None, None, None]
         # So do the pieces of the plane across the first one (visibility_triangles' ridge), so
         # that counting a point beside the ridge as on them or not changes its light too.
         ridge = np.array([-RIDGE_SLOPE, 0.0, 1.0]) / np.hypot(RIDGE_SLOPE, 1.0)
         ridge = (np.abs(np.einsum("kczyx,c->kzyx", volume.planes[:, :3], ridge)) > 0.999)[:, None]
         volume = dataclasses.replace(volume, plane_visibility=np.where(layered | ridge, volume.plane_visibility * pattern, volume.plane_visibility))
+        # The two walls on the first plane (visibility_triangles) close both their sides, so that
+        # the fallback keeps their tests for the points between them (visibility.closed_sides).
+        walls = np.abs(volume.planes[:, 1]) > 0.999
+        anchors = volume.anchors.copy()
+        anchors[:, 3] = visibility.pack_anchor_w(thickness, np.where(walls, 3, positive + 2 * negative).astype(np.int64), h)
+        volume = dataclasses.replace(volume, anchors=anchors)
     scene.lpv.intensity = 1.25
     writeback.write_back(scene, volume, 1, [])
     group = bpy.data.node_groups[writeback.NODE_GROUP_NAME]
@@ -438,11 +446,19 @@ def test_node_group_irradiance_matches_engine(scene, tmp_path, engine, kind):
         assert _max_relative_error(1.25 * plain.irradiance(points, normals), expected) > 0.2
         planes_only = dataclasses.replace(volume, plane_visibility=None, anchors=None)  # and the pieces change it too
         print(f"\npieces change the light by up to {_max_relative_error(1.25 * planes_only.irradiance(points, normals), expected):.2f}")
+        h = volume.grid.cell_size
+        thickness, positive, negative = visibility.unpack_anchor_w(volume.anchors[:, 3], h)
+        flags = (positive + 2 * negative).astype(np.int64)
         flat = volume.anchors.copy()
-        flat[:, 3] = 0.0  # and the pieces' half thickness (the layer under the tilted plane)
+        flat[:, 3] = visibility.pack_anchor_w(0.0 * thickness, flags, h)  # and the pieces' half thickness (the layer under the tilted plane)
         thickness_change = _max_relative_error(1.25 * dataclasses.replace(volume, anchors=flat).irradiance(points, normals), expected)
         print(f"half thickness changes the light by up to {thickness_change:.3f}")
         assert thickness_change > 0.03
+        open_sides = volume.anchors.copy()
+        open_sides[:, 3] = thickness  # and the closed sides (the walls on the first plane)
+        closed_change = _max_relative_error(1.25 * dataclasses.replace(volume, anchors=open_sides).irradiance(points, normals), expected)
+        print(f"closed sides change the light by up to {closed_change:.3f}")
+        assert closed_change > 0.03
         with pytest.MonkeyPatch.context() as patch:  # and the facing test (the points beside the ridge)
             patch.setattr(lookup, "ON_PIECE_FACING", (lookup.ON_PIECE_ALIGNMENT, lookup.ON_PIECE_ALIGNMENT + 0.2))
             facing_change = _max_relative_error(1.25 * volume.irradiance(points, normals), expected)
@@ -827,8 +843,9 @@ def _our_images() -> list[str]:
 
 
 KINDS_OF_IMAGES = {"offset": ("probes",), "visible": ("probes", "planes")}
-# 8 corners x the pages of the bands with light, + the planes, the pieces' anchors and visibility (4 K pages, K = 4)
-TEXTURES_PER_LEVEL = {"offset": 8 * 4, "visible": 8 * 9 + 4 * 4}
+# 8 corners x the pages of the bands with light, + the planes, the pieces' anchors and visibility (4 K pages, K = 4), and the
+# anchors again for the fallback (K)
+TEXTURES_PER_LEVEL = {"offset": 8 * 4, "visible": 8 * 9 + 4 * 4 + 4}
 
 
 def _level_image_names(count: int, kind: str = "offset") -> list[str]:
