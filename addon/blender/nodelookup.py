@@ -443,13 +443,18 @@ def _piece_visibility(build: NodeBuilder, tag: str, shared: Shared, count: int, 
     return share, values
 
 
+def _anchor_w(build: NodeBuilder, group, anchors: list, g: int, label: str, tol: float) -> tuple:
+    """(plane group g's pieces' anchor w as a vector, unused rows 0, from `anchors`, their texture
+    nodes' alpha; the flags' step, CLOSED_SIDE_STEP cells, in metres): visibility.pack_anchor_w."""
+    rows = [anchors[3 * g + r].outputs["Alpha"] for r in range(group.rows)]
+    return build.combine(*(rows + [0.0] * (3 - group.rows)), label), visibility.CLOSED_SIDE_STEP * tol / lookup.TOLERANCE
+
+
 def _half_thickness(build: NodeBuilder, group, textures: dict, g: int, tol: float):
     """Plane group g's pieces' half thicknesses as a vector, from their anchors' alpha w = half
     thickness + step flags (visibility.unpack_anchor_w: flags = floor(w / step + 1/4), step =
     CLOSED_SIDE_STEP cells); tol = TOLERANCE h."""
-    rows = [textures["anchors"][3 * g + r].outputs["Alpha"] for r in range(group.rows)]
-    w = build.combine(*(rows + [0.0] * (3 - group.rows)), f"{group.name} Anchor W")
-    step = visibility.CLOSED_SIDE_STEP * tol / lookup.TOLERANCE
+    w, step = _anchor_w(build, group, textures["anchors"], g, f"{group.name} Anchor W", tol)
     flags = build.vector_math("FLOOR", build.vector_math("MULTIPLY_ADD", w, (1.0 / step,) * 3, (0.25,) * 3, label=f"{group.name} Closed Steps"),
                               label=f"{group.name} Closed Flags")
     return build.vector_math("MAXIMUM", build.vector_math("MULTIPLY_ADD", flags, (-step,) * 3, w, label=f"{group.name} Half Thickness W"),
@@ -483,9 +488,7 @@ def _fallback_ranges(build: NodeBuilder, tag: str, shared: Shared, textures: dic
         # z_j = floor((w_j / step + 1/4) m) mod 2, m = 1 where x lies on the negative side (bit 0,
         # the positive side's flag) and 1/2 where on the positive side (bit 1): one vector alive
         # at a time (two cascade levels had no room for the flags' decoding on Cycles' SVM stack)
-        rows = [anchors[3 * g + r].outputs["Alpha"] for r in range(group.rows)]
-        w = build.combine(*(rows + [0.0] * (3 - group.rows)), f"{group.name} Fallback Anchor W")
-        step = visibility.CLOSED_SIDE_STEP * tol / lookup.TOLERANCE
+        w, step = _anchor_w(build, group, anchors, g, f"{group.name} Fallback Anchor W", tol)
         scale = build.map_range(group.signed, (-tol,) * 3, (tol,) * 3, (1.0 / step,) * 3, (0.5 / step,) * 3, f"{group.name} Far Flag Scale", True)
         bit = build.vector_math("MULTIPLY_ADD", w, scale, build.vector_math("MULTIPLY", scale, (0.25 * step,) * 3,
                                                                              label=f"{group.name} Far Flag Offset"),

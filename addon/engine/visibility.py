@@ -69,7 +69,7 @@ ANCHOR_RAMP = 0.01  # x's distance to a plane (in TOLERANCEs) from which its sid
 # it (closed_sides). Measured on the leak hunts (`python -m tools.accuracy.leaks --shape S
 # --rotated` and gable rooms; rooms that leak of 100, l_plan turned / gable / gable turned /
 # partition turned): closed only where it sees none of them 6 / 10 / 11 / 2, below half 4 / 6 / 5 /
-# 0, below three quarters: see docs/accuracy.md.
+# 0, below three quarters 3 / 5 / 5 / 0 but the atrium at Final 29.5% against 28.4% (docs/accuracy.md).
 CLOSED_SIDE_SEEN = 0.5
 # The flags' step in an anchor's fourth component (pack_anchor_w), in cells: more than twice any
 # half thickness (a plane group's layers lie within MERGE_DISTANCE + OFFSET_STEP of its plane).
@@ -235,7 +235,7 @@ def closed_sides(grid: Grid, planes: np.ndarray, visibility: np.ndarray) -> np.n
     closes its upper side (its other face is over it), a single-plane ceiling under the open sky
     does not; the part of a ceiling that runs on over a wall's top sees nothing above it either.
     The lookup's fallback keeps the test of a plane whose piece closes the side a probe is on,
-    whatever side of x's surface its anchor lies (lookup._fallback_tests)."""
+    whatever side of x's surface its anchor lies (lookup._fallback_sides)."""
     dims = np.asarray(grid.dims)
     corner = np.where(dims > 1, CORNER_BITS - 0.5, 0.0) * grid.cell_size  # (8, 3): the corner probes from the dual cell's centre
     side = np.einsum("dkj,cj->dkc", planes[..., :3].astype(np.float64), corner) + planes[..., 3:4]  # (D, K, 8)

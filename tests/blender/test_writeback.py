@@ -446,7 +446,6 @@ def test_node_group_irradiance_matches_engine(scene, tmp_path, engine, kind):
         assert _max_relative_error(1.25 * plain.irradiance(points, normals), expected) > 0.2
         planes_only = dataclasses.replace(volume, plane_visibility=None, anchors=None)  # and the pieces change it too
         print(f"\npieces change the light by up to {_max_relative_error(1.25 * planes_only.irradiance(points, normals), expected):.2f}")
-        h = volume.grid.cell_size
         thickness, positive, negative = visibility.unpack_anchor_w(volume.anchors[:, 3], h)
         flags = (positive + 2 * negative).astype(np.int64)
         flat = volume.anchors.copy()
