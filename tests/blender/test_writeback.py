@@ -656,12 +656,12 @@ FAILURES = [
     (2, "visible", writeback, "write_levels_file", 1),
     (2, "visible", writeback, "load_image", 3),  # level 1's probes image
     (3, "offset", nodegroup, "level_irradiance", 3),  # level 2's sub-tree of the node group
-    (2, "visible", nodelookup, "_visibility_factors", 2),  # level 1's visibility weights
+    (2, "visible", nodelookup, "visibility_factors", 2),  # level 1's visibility weights
     (3, "offset", nodegroup, "_cascade_weight", 2),  # level 1's blend weight
     (2, "visible", writeback, "insert_into_material", 2),
     (3, "offset", writeback, "load_volume_data", 1),
 ]
-GROUP_BUILDING = {"level_irradiance", "_cascade_weight", "_visibility_factors"}  # not called when the group is kept
+GROUP_BUILDING = {"level_irradiance", "_cascade_weight", "visibility_factors"}  # not called when the group is kept
 MAX_LEVELS = {"offset": 3, "visible": MAX_RAYS_CASCADES}
 
 
