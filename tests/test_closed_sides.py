@@ -48,15 +48,6 @@ CLOSED_SIDE_LEAKED_BEFORE = [("l_plan", 1, True), ("l_plan", 51, True), ("partit
                              ("door", 51, True), ("gable", 16, False)]
 
 
-@pytest.mark.parametrize("shape, seed, rotated", CLOSED_SIDE_LEAKED_BEFORE)
-def test_a_sealed_room_under_a_slab_ceiling_stays_dark_in_its_corners(shape, seed, rotated):
-    from tools.accuracy.leaks import LEAK_SHARE, sealed_room, worst_inside
-
-    room = sealed_room(seed, False, rotated, shape)
-    share, point, normal = worst_inside(room)
-    assert share <= LEAK_SHARE, f"{room.describe()}: {share:.2%} at {point} (normal {normal})"
-
-
 # Sealed rooms that read the sunlit outside through variants of the fallback that kept a trace
 # (1e-5) of what a closed side's test drops, so that a point with no other probe left reads them
 # (docs/accuracy.md): a point on a slab ceiling 3 mm from a turned room's corner, its probes in
@@ -67,9 +58,13 @@ def test_a_sealed_room_under_a_slab_ceiling_stays_dark_in_its_corners(shape, see
 CLOSED_TRACE_LEAKED = [("box", 53, True), ("gable", 72, True)]
 
 
-@pytest.mark.parametrize("shape, seed, rotated", CLOSED_TRACE_LEAKED)
-def test_a_closed_sides_trace_stays_out_of_sealed_rooms(shape, seed, rotated):
-    test_a_sealed_room_under_a_slab_ceiling_stays_dark_in_its_corners(shape, seed, rotated)
+@pytest.mark.parametrize("shape, seed, rotated", CLOSED_SIDE_LEAKED_BEFORE + CLOSED_TRACE_LEAKED)
+def test_a_sealed_room_under_a_slab_ceiling_stays_dark_in_its_corners(shape, seed, rotated):
+    from tools.accuracy.leaks import LEAK_SHARE, sealed_room, worst_inside
+
+    room = sealed_room(seed, False, rotated, shape)
+    share, point, normal = worst_inside(room)
+    assert share <= LEAK_SHARE, f"{room.describe()}: {share:.2%} at {point} (normal {normal})"
 
 
 @pytest.mark.parametrize("shape, seed, rotated", CLOSED_SIDE_LEAKED_BEFORE[1:3])
@@ -90,8 +85,8 @@ def _gap_over_a_closed_top(lower_radiance: float):
     corner 4), on no piece: as on a column base's torus 1.4 cm over its plinth. Piece 0, on z = 0,
     sees nothing below it (it closes its underside) and its anchor lies behind x (so without the
     closed side the fallback leaves its test out). Piece 1, on z = 0.3, sees every probe; its
-    plane tests drop the upper probes, and its anchor lies behind x, so the fallback leaves its
-    test out. Every plane test drops every probe, so x reads the fallback. The lower corners'
+    plane test drops the upper probes, and its anchor lies behind x, so the fallback leaves its
+    test out. Between them the plane tests drop every probe, so x reads the fallback. The lower corners'
     radiance is `lower_radiance`, the upper ones' 1 (band 0). Returns the volume, x and n."""
     from addon.engine import volume as volume_module
 
